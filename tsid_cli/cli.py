@@ -1,0 +1,172 @@
+"""The `tsid` command line: one thin typer command per stage; parse, call the library, print.
+
+Exit codes: 0 success, 1 internal error (a bug: rerun with --debug for the traceback),
+2 bad input (one line on stderr naming the file, line or channel), 3 workspace locked.
+Heavy libraries are imported inside the commands so `tsid --help` starts fast.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from . import __version__
+from .errors import TsidError, WorkspaceLocked
+
+app = typer.Typer(
+    name="tsid",
+    help="Flight-test logs to a flight-validated aerodynamic database, stage by stage.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+out = Console()
+err_console = Console(stderr=True)
+
+WorkOpt = Annotated[Path, typer.Option("--work", "-w", help="Workspace folder.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even when up to date.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
+DEFAULT_WORK = Path("tsid-work")
+
+
+def _version(value: bool) -> None:
+    if value:
+        out.print(f"tsid {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+) -> None:
+    if debug:
+        os.environ["TSID_DEBUG"] = "1"
+
+
+def print_outcomes(outcomes, as_json: bool) -> None:
+    """A rich table (or JSON) of stage outcomes: stage, status, seconds, outputs."""
+    if as_json:
+        rows = [
+            {"stage": o.stage, "status": o.status, "seconds": round(o.seconds, 4),
+             "outputs": o.outputs, "message": o.message, "warnings": o.warnings}
+            for o in outcomes
+        ]
+        sys.stdout.write(json.dumps({"stages": rows}, indent=2) + "\n")
+        return
+    table = Table(title=None)
+    table.add_column("stage")
+    table.add_column("status")
+    table.add_column("seconds", justify="right")
+    table.add_column("outputs")
+    style = {"ran": "green", "up to date": "cyan", "failed": "red"}
+    for o in outcomes:
+        shown = ", ".join(o.outputs[:4]) + (f" (+{len(o.outputs) - 4})" if len(o.outputs) > 4 else "")
+        table.add_row(o.stage, f"[{style.get(o.status, '')}]{o.status}[/]", f"{o.seconds:.2f}", shown)
+    out.print(table)
+    for o in outcomes:
+        for w in o.warnings:
+            err_console.print(f"[yellow]warning[/] {o.stage}: {w}")
+
+
+@app.command()
+def run(
+    pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],
+    work: WorkOpt = DEFAULT_WORK,
+    logs: Annotated[list[Path] | None, typer.Option("--logs", help="Logs to ingest instead of the pipeline's list (repeatable).")] = None,
+    only: Annotated[str | None, typer.Option("--only", help="Run just this stage.")] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run a pipeline's stages in order, skipping those that are up to date."""
+    from .pipeline import load_pipeline, run_pipeline
+    from .workspace import Workspace
+
+    pipe = load_pipeline(pipeline)
+    log_paths = [p.resolve() for p in logs] if logs else None
+    try:
+        with err_console.status("") as status:
+            outcomes = run_pipeline(
+                pipe, Workspace(work), logs=log_paths, only=only, force=force,
+                on_stage=lambda s: status.update(f"running {s} ..."),
+            )
+    except BaseException as err:
+        done = getattr(err, "outcomes", None)
+        if done and not isinstance(err, WorkspaceLocked):
+            print_outcomes(done, as_json)
+        raise
+    print_outcomes(outcomes, as_json)
+
+
+@app.command()
+def status(
+    pipeline: Annotated[Path | None, typer.Argument(help="Pipeline to check against (optional).")] = None,
+    work: WorkOpt = DEFAULT_WORK,
+    as_json: JsonOpt = False,
+) -> None:
+    """Each stage up to date or stale, and why."""
+    from .pipeline import load_pipeline, pipeline_status, workspace_status
+    from .workspace import Workspace
+
+    ws = Workspace(work)
+    rows = pipeline_status(load_pipeline(pipeline), ws) if pipeline else workspace_status(ws)
+    if as_json:
+        sys.stdout.write(json.dumps({"stages": [
+            {"stage": s, "up_to_date": not r, "reasons": r} for s, r in rows]}, indent=2) + "\n")
+        return
+    if not rows:
+        out.print(f"{work}: no stage has run in this workspace")
+        return
+    table = Table()
+    table.add_column("stage")
+    table.add_column("state")
+    table.add_column("why")
+    for stage, reasons in rows:
+        state = "[cyan]up to date[/]" if not reasons else "[yellow]stale[/]"
+        table.add_row(stage, state, "; ".join(reasons))
+    out.print(table)
+
+
+def main() -> None:
+    """Console entry point: maps errors to exit codes, one line on stderr, no traceback."""
+    debug = "--debug" in sys.argv[1:] or os.environ.get("TSID_DEBUG") == "1"
+    if debug and "--debug" in sys.argv[2:]:
+        sys.argv.remove("--debug")
+        sys.argv.insert(1, "--debug")
+    try:
+        rc = app(standalone_mode=False)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        err_console.print("tsid: interrupted")
+        sys.exit(130)
+    except WorkspaceLocked as e:
+        _fail(e, 3, debug)
+    except TsidError as e:
+        _fail(e, 2, debug)
+    except typer.TyperException as e:
+        if hasattr(e, "show"):
+            e.show()
+        sys.exit(getattr(e, "exit_code", 2))
+    except Exception as e:
+        if debug:
+            raise
+        print(f"tsid: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _fail(e: Exception, code: int, debug: bool) -> None:
+    if debug:
+        import traceback
+
+        traceback.print_exc()
+    print(f"tsid: error: {e}", file=sys.stderr)
+    sys.exit(code)
