@@ -44,7 +44,9 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")] = False,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")
+    ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
 ) -> None:
     if debug:
@@ -80,7 +82,9 @@ def print_outcomes(outcomes, as_json: bool) -> None:
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],
     work: WorkOpt = DEFAULT_WORK,
-    logs: Annotated[list[Path] | None, typer.Option("--logs", help="Logs to ingest instead of the pipeline's list (repeatable).")] = None,
+    logs: Annotated[
+        list[Path] | None, typer.Option("--logs", help="Logs to ingest instead of the pipeline's list (repeatable).")
+    ] = None,
     only: Annotated[str | None, typer.Option("--only", help="Run just this stage.")] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,

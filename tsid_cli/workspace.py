@@ -186,7 +186,9 @@ class Workspace:
                     with contextlib.suppress(FileNotFoundError):
                         path.unlink()
                     continue
-                who = f"pid {holder.get('pid')} on {holder.get('host')} since {holder.get('since')}" if holder else "another process"
+                who = "another process"
+                if holder:
+                    who = f"pid {holder.get('pid')} on {holder.get('host')} since {holder.get('since')}"
                 raise WorkspaceLocked(
                     f"{self.root}: workspace is in use by {who}; wait for it, or delete {path} if that run is gone"
                 ) from None
