@@ -154,7 +154,7 @@ def main() -> None:
     except WorkspaceLocked as e:
         _fail(e, 3, debug)
     except TsidError as e:
-        _fail(e, 2, debug)
+        _fail(e, getattr(e, "exit_code", 2), debug)
     except typer.TyperException as e:
         if hasattr(e, "show"):
             e.show()

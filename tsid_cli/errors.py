@@ -13,3 +13,10 @@ class TsidError(Exception):
 
 class WorkspaceLocked(TsidError):
     """Another tsid process holds the workspace lock."""
+
+
+class FitFailed(TsidError):
+    """An estimation could not proceed (the simulation diverges from the start values, or no
+    step reduces the cost); exit code 4."""
+
+    exit_code = 4
