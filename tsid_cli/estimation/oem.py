@@ -1,0 +1,342 @@
+"""Output-error maximum likelihood: Gauss-Newton with Levenberg-Marquardt damping and bounds.
+
+Input: `simulate(theta[B,P]) -> (y[B,S,N,ny], diverged[B,S])`, the model outputs for B parameter
+vectors over S segments of N samples; measured z[S,N,ny] in the same units; mask[S,N] (True where
+a sample counts). Optional per-segment output biases (in output units) are estimated here, added
+to the simulated outputs with analytic sensitivities.
+Output: `OemResult`: estimates, Cramer-Rao and colored-residual sigmas, correlation, R, per output
+RMS and Theil coefficient, convergence history and warnings.
+
+Cost det(R), R = diag(sum e e^T / N) re-estimated from the residuals e = z - y every iteration;
+stop when |det R change| / det R < tol. Sensitivities by forward differences (relative step
+1e-6) of all free parameters in one batched simulate call (B = 1 + n_free). A failed step
+(cost up) raises the damping; a step into divergence is halved.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import FitFailed
+from . import stats
+
+Simulate = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+LAMBDA_START = 1e-3
+LAMBDA_MAX = 1e8
+MAX_TRIES = 40
+
+
+@dataclass
+class Iteration:
+    """One accepted step: det R after it, its relative change, damping and halvings used."""
+
+    iteration: int
+    det_r: float
+    log_det_r: float
+    rel_change: float
+    damping: float
+    halvings: int
+    r: list[float]
+
+
+@dataclass
+class OemResult:
+    """Estimates over all parameters (model parameters, then biases) and the fit at them."""
+
+    names: list[str]
+    value: np.ndarray
+    free: np.ndarray
+    std: np.ndarray
+    std_corrected: np.ndarray
+    cov: np.ndarray
+    corr: np.ndarray
+    flags: list[list[str]]
+    r: np.ndarray
+    det_r: float
+    y: np.ndarray
+    residuals: np.ndarray
+    rms: np.ndarray
+    theil: np.ndarray
+    rms_total: np.ndarray
+    theil_total: np.ndarray
+    iterations: int
+    converged: bool
+    history: list[Iteration]
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    n_model: int = 0
+
+    @property
+    def rel_std(self) -> np.ndarray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.std / np.abs(self.value)
+
+    def get(self, name: str) -> float:
+        return float(self.value[self.names.index(name)])
+
+
+@dataclass
+class _Eval:
+    theta: np.ndarray
+    y: np.ndarray
+    e: np.ndarray
+    r: np.ndarray
+    log_det: float
+
+
+class _Problem:
+    """The fixed data of one estimation: simulate, measurements, parameter layout, bounds."""
+
+    def __init__(self, simulate, z, mask, n_model, bias_at, free, lower, upper, rel_step):
+        self.simulate = simulate
+        self.z = z
+        self.mask = mask
+        self.m3 = mask[..., None]
+        self.n = max(int(mask.sum()), 1)
+        self.n_model = n_model
+        self.bias_at = bias_at
+        self.free = free
+        self.lower = lower
+        self.upper = upper
+        self.rel_step = rel_step
+        self.idx = np.flatnonzero(free)
+        self.idx_model = self.idx[self.idx < n_model]
+
+    def outputs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y, diverged = self.simulate(np.ascontiguousarray(thetas[:, : self.n_model]))
+        y = np.array(y, dtype=float)
+        if len(self.bias_at):
+            s, k = self.bias_at[:, 0], self.bias_at[:, 1]
+            y[:, s, :, k] += thetas[:, self.n_model :].T[:, :, None]
+        bad = np.asarray(diverged, bool) | ~np.isfinite(np.where(self.m3, y, 0.0)).all(axis=(2, 3))
+        return y, bad
+
+    def evaluate(self, theta: np.ndarray, y: np.ndarray | None = None) -> _Eval | None:
+        if y is None:
+            ys, bad = self.outputs(theta[None])
+            if bad.any():
+                return None
+            y = ys[0]
+        e = np.where(self.m3, self.z - y, 0.0)
+        r = np.maximum((e * e).sum(axis=(0, 1)) / self.n, 1e-300)
+        return _Eval(theta, y, e, r, float(np.log(r).sum()))
+
+    def sensitivities(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dy/dtheta[S,N,ny,n_free] for the free parameters, and y at theta."""
+        idx = self.idx_model
+        d = self.rel_step * np.abs(theta[idx])
+        d[d == 0] = self.rel_step
+        d = np.where(theta[idx] + d > self.upper[idx], -d, d)
+        batch = np.repeat(theta[None], 1 + len(idx), axis=0)
+        batch[1 + np.arange(len(idx)), idx] += d
+        y, bad = self.outputs(batch)
+        if bad[0].any():
+            raise FitFailed(f"simulation diverges in segment(s) {_segments(bad[0])} at the current estimate")
+        if bad[1:].any():
+            again = np.flatnonzero(bad[1:].any(axis=1))
+            d[again] = -d[again]
+            batch2 = np.repeat(theta[None], len(again), axis=0)
+            batch2[np.arange(len(again)), idx[again]] += d[again]
+            y2, bad2 = self.outputs(batch2)
+            if bad2.any():
+                raise FitFailed("simulation diverges for a 1e-6 perturbation of "
+                                f"parameter index {idx[again[bad2.any(axis=1)][0]]}")
+            y[1 + again] = y2
+        sens = np.moveaxis((y[1:] - y[0]) / d[:, None, None, None], 0, -1)
+        nb = len(self.idx) - len(idx)
+        if nb:
+            sb = np.zeros(sens.shape[:-1] + (nb,))
+            for j, (s, k) in enumerate(self.bias_at[self.idx[len(idx):] - self.n_model]):
+                sb[s, :, k, j] = 1.0
+            sens = np.concatenate([sens, sb], axis=-1)
+        return sens, y[0]
+
+    def normal(self, sens: np.ndarray, ev: _Eval) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w = sens * (self.m3 / ev.r)[..., None]
+        info = np.einsum("snkp,snkq->pq", w, sens)
+        grad = np.einsum("snkp,snk->p", w, ev.e)
+        return info, grad, w
+
+    def step(self, info: np.ndarray, grad: np.ndarray, lam: float, theta: np.ndarray) -> np.ndarray:
+        """Damped Gauss-Newton step on the free parameters, holding those pushed into a bound."""
+        th = theta[self.idx]
+        lo, hi = self.lower[self.idx], self.upper[self.idx]
+        d = np.sqrt(np.diag(info))
+        active = d > 0
+        delta = np.zeros(len(self.idx))
+        for _ in range(len(self.idx) + 1):
+            a = np.flatnonzero(active)
+            if not len(a):
+                break
+            da = d[a]
+            scaled = info[np.ix_(a, a)] / np.outer(da, da) + lam * np.eye(len(a))
+            x = np.linalg.lstsq(scaled, grad[a] / da, rcond=1e-14)[0] / da
+            delta[:] = 0.0
+            delta[a] = x
+            pushed = ((th <= lo) & (delta < 0)) | ((th >= hi) & (delta > 0))
+            if not pushed.any():
+                break
+            active &= ~pushed
+        full = np.zeros_like(theta)
+        full[self.idx] = delta
+        return full
+
+
+def _segments(bad: np.ndarray) -> str:
+    return ", ".join(str(i) for i in np.flatnonzero(bad))
+
+
+def estimate(
+    simulate: Simulate,
+    z: np.ndarray,
+    mask: np.ndarray,
+    theta0: np.ndarray,
+    *,
+    names: list[str] | None = None,
+    free: np.ndarray | None = None,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+    biases: np.ndarray | None = None,
+    bias0: np.ndarray | None = None,
+    output_names: list[str] | None = None,
+    segment_names: list[str] | None = None,
+    tol: float = 1e-4,
+    max_iter: int = 50,
+    rel_step: float = 1e-6,
+) -> OemResult:
+    """Output-error ML estimate of the free parameters from theta0.
+
+    biases: bool[S,ny], True where segment s gets an estimated bias on output k (named
+    'bias_<output>_<segment>'), started from bias0[S,ny] (default 0). Bounds apply to model
+    parameters (default unbounded). Raises FitFailed when the start values make the simulation
+    diverge or no step can be found; a fit that hits max_iter returns with converged False and
+    a warning.
+    """
+    t_start = time.perf_counter()
+    z = np.asarray(z, float)
+    mask = np.asarray(mask, bool)
+    s_count, _, ny = z.shape
+    theta0 = np.asarray(theta0, float)
+    p = theta0.size
+    names = list(names) if names is not None else [f"theta{i}" for i in range(p)]
+    output_names = list(output_names) if output_names is not None else [f"y{k}" for k in range(ny)]
+    segment_names = list(segment_names) if segment_names is not None else [str(s) for s in range(s_count)]
+    bias_mask = np.zeros((s_count, ny), bool) if biases is None else np.asarray(biases, bool)
+    bias_at = np.argwhere(bias_mask)
+    b0 = np.zeros((s_count, ny)) if bias0 is None else np.asarray(bias0, float)
+    names = names + [f"bias_{output_names[k]}_{segment_names[s]}" for s, k in bias_at]
+    nb = len(bias_at)
+    free_all = np.concatenate([np.ones(p, bool) if free is None else np.asarray(free, bool), np.ones(nb, bool)])
+    lo = np.concatenate([np.full(p, -np.inf) if lower is None else np.asarray(lower, float), np.full(nb, -np.inf)])
+    hi = np.concatenate([np.full(p, np.inf) if upper is None else np.asarray(upper, float), np.full(nb, np.inf)])
+    z_clean = np.where(mask[..., None], np.nan_to_num(z), 0.0)
+    prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step)
+
+    theta = np.clip(np.concatenate([theta0, b0[bias_at[:, 0], bias_at[:, 1]] if nb else []]), lo, hi)
+    ev = prob.evaluate(theta)
+    if ev is None:
+        _, bad = prob.outputs(theta[None])
+        raise FitFailed(
+            f"simulation diverges from the start values in segment(s) "
+            f"{', '.join(segment_names[i] for i in np.flatnonzero(bad[0]))}; check start values and bounds"
+        )
+    history: list[Iteration] = []
+    lam = 0.0
+    converged = False
+    warnings: list[str] = []
+    iteration = 0
+    for iteration in range(1, max_iter + 1):
+        sens, y0 = prob.sensitivities(theta)
+        ev = prob.evaluate(theta, y0)
+        info, grad, _ = prob.normal(sens, ev)
+        new, halvings, alpha, optimum = None, 0, 1.0, False
+        for _ in range(MAX_TRIES):
+            delta = prob.step(info, grad, lam, theta)
+            if not np.any(delta):
+                optimum = True
+                break
+            trial = prob.evaluate(np.clip(theta + alpha * delta, lo, hi))
+            if trial is None:
+                alpha *= 0.5
+                halvings += 1
+                continue
+            if trial.log_det <= ev.log_det:
+                new = trial
+                break
+            if np.expm1(trial.log_det - ev.log_det) < tol * 1e-2:
+                optimum = True
+                break
+            lam = LAMBDA_START if lam == 0.0 else lam * 10.0
+            if lam > LAMBDA_MAX:
+                break
+        if new is None:
+            iteration -= 1
+            converged = optimum
+            if not optimum:
+                if not history:
+                    raise FitFailed("no step from the start values reduces det(R): the simulation diverges "
+                                    "or the cost rises in every direction tried; check start values and bounds")
+                warnings.append(f"fit stalled at iteration {iteration + 1}: no step reduces det(R)")
+            break
+        rel = float(abs(np.expm1(new.log_det - ev.log_det)))
+        history.append(Iteration(iteration, float(np.exp(new.log_det)), new.log_det, rel, lam, halvings,
+                                 new.r.tolist()))
+        lam_used = lam
+        theta = new.theta
+        lam = lam / 10.0 if lam > 1e-6 else 0.0
+        if rel < tol and lam_used <= LAMBDA_START and halvings == 0:
+            converged = True
+            break
+    else:
+        warnings.append(f"not converged after {max_iter} iterations (det R change {history[-1].rel_change:.2e})")
+
+    sens, y0 = prob.sensitivities(theta)
+    ev = prob.evaluate(theta, y0)
+    info, _, w = prob.normal(sens, ev)
+    cov_f, null_f = stats.crb_covariance(info)
+    ccov_f = stats.colored_covariance(cov_f, w, ev.e, mask)
+
+    n_all = len(names)
+    cov = np.full((n_all, n_all), np.nan)
+    cov[np.ix_(prob.idx, prob.idx)] = cov_f
+    ccov_diag = np.full(n_all, np.nan)
+    ccov_diag[prob.idx] = np.diag(ccov_f)
+    std = np.sqrt(np.diag(cov))
+    std_c = np.sqrt(ccov_diag)
+    corr = stats.correlation(cov)
+    null = np.zeros(n_all, bool)
+    null[prob.idx] = null_f
+    at_bound = free_all & ((theta <= lo) | (theta >= hi))
+    flags, pwarn = stats.parameter_flags(names, theta, std, corr, null, at_bound)
+    for i in np.flatnonzero(~free_all):
+        flags[i].append("fixed")
+    per_rms = stats.rms(ev.e, mask)
+    return OemResult(
+        names=names,
+        value=theta,
+        free=free_all,
+        std=std,
+        std_corrected=std_c,
+        cov=cov,
+        corr=corr,
+        flags=flags,
+        r=ev.r,
+        det_r=float(np.exp(ev.log_det)),
+        y=ev.y,
+        residuals=ev.e,
+        rms=per_rms,
+        theil=stats.theil(prob.z, ev.y, mask),
+        rms_total=stats.pooled(per_rms, mask),
+        theil_total=stats.theil_pooled(prob.z, ev.y, mask),
+        iterations=iteration,
+        converged=converged,
+        history=history,
+        warnings=warnings + pwarn,
+        seconds=time.perf_counter() - t_start,
+        n_model=p,
+    )
