@@ -79,6 +79,48 @@ def print_outcomes(outcomes, as_json: bool) -> None:
 
 
 @app.command()
+def ingest(
+    logs: Annotated[list[Path], typer.Argument(help="Raw logs: .csv, .csv.gz, .asc, .mat (v4/v5), .parquet.")],
+    channels: Annotated[Path, typer.Option("--channels", "-c", help="Channel map (TOML), see docs/channel-maps.md.")],
+    work: WorkOpt = DEFAULT_WORK,
+    repair: Annotated[bool, typer.Option(
+        "--repair", help="Fill NaN runs and time gaps up to the map's repair_max_gap_s by interpolation.")] = False,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report."""
+    from .stages import ingest as stage
+    from .workspace import Workspace, run_stage
+
+    ws = Workspace(work)
+    config = {"logs": [str(p.resolve()) for p in logs], "channels": str(channels.resolve()), "repair": repair}
+    request = stage.plan(ws, config, Path.cwd())
+    with ws.lock():
+        outcome = run_stage(ws, request, stage.run, force=force)
+    folder = ws.stage_dir("ingest")
+    flights = json.loads((folder / "flights.json").read_text(encoding="utf-8"))
+    quality = json.loads((folder / "quality.json").read_text(encoding="utf-8"))["flights"]
+    if as_json:
+        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
+               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        for f in flights:
+            f["findings"] = quality[f["flight"]]["findings"]
+        sys.stdout.write(json.dumps({"stages": [row], "flights": flights}, indent=2) + "\n")
+        return
+    print_outcomes([outcome], False)
+    table = Table()
+    for col, just in (("flight", "left"), ("rows", "right"), ("duration s", "right"), ("rate Hz", "right"),
+                      ("findings", "left")):
+        table.add_column(col, justify=just)
+    for f in flights:
+        found = quality[f["flight"]]["findings"]
+        checks = sorted({x["check"] for x in found})
+        table.add_row(f["flight"], str(f["rows"]), f"{f['t1'] - f['t0']:.2f}", f"{f['sample_rate_hz']:.4g}",
+                      f"{len(found)} ({', '.join(checks)})" if found else "none")
+    out.print(table)
+
+
+@app.command()
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],
     work: WorkOpt = DEFAULT_WORK,
