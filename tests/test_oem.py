@@ -242,18 +242,29 @@ def test_colored_info_equals_double_sum_definition():
     mask[1, 30:] = False
     w[1, 30:] = 0.0
     v[1, 30:] = 0.0
-    q = stats.colored_info(w, v, mask)
-    ref = np.zeros((p, p))
-    for seg in range(s):
-        m = mask[seg].sum()
-        vv = v[seg, :m]
-        ww = w[seg, :m]
-        rvv = {k: sum(np.outer(vv[t + k], vv[t]) for t in range(max(0, -k), m - max(0, k))) / m
-               for k in range(-m + 1, m)}
-        for i in range(m):
-            for j in range(m):
-                ref += ww[i].T @ rvv[i - j] @ ww[j]
-    np.testing.assert_allclose(q, ref, rtol=1e-9, atol=1e-9)
+    for half in (0, 4, 36):
+        q = stats.colored_info(w, v, mask, lags=half)
+        ref = np.zeros((p, p))
+        for seg in range(s):
+            m = mask[seg].sum()
+            vv, ww = v[seg, :m], w[seg, :m]
+            h = min(half, m - 1)
+            rvv = {k: sum(np.outer(vv[t + k], vv[t]) for t in range(max(0, -k), m - max(0, k))) / m
+                   * max(0.0, 1 - abs(k) / (h + 1)) for k in range(-m + 1, m)}
+            for i in range(m):
+                for j in range(m):
+                    ref += ww[i].T @ rvv[i - j] @ ww[j]
+        np.testing.assert_allclose(q, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_residual_lag_window_follows_residual_color():
+    rng = np.random.default_rng(10)
+    white = rng.standard_normal((2000, 2))
+    ar = np.zeros_like(white)
+    for k in range(1, 2000):
+        ar[k] = 0.9 * ar[k - 1] + white[k]
+    assert stats.residual_lags(white, 2000) <= 9
+    assert 60 <= stats.residual_lags(ar, 2000) <= 300
 
 
 def test_theil_and_rms():

@@ -38,20 +38,48 @@ def correlation(cov: np.ndarray) -> np.ndarray:
     return corr
 
 
-def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Middle factor of Morelli's colored-residual covariance, summed over segments.
+def residual_lags(v: np.ndarray, n: int) -> int:
+    """Half-width of the lag window for one segment's residuals v[N,ny] (n valid samples).
 
-    Q = sum_s sum_i sum_j w_i^T Rvv_s(i-j) w_j with Rvv_s(k) = 1/N_s sum_t v(t+k) v(t)^T over
-    all lags, which equals sum_s 1/N_s sum_m c_m c_m^T with c_m = sum_i w_i^T v(i-m): the
-    cross-correlation of weighted sensitivities and residuals, computed by FFT.
+    k0 is the first lag at which the output-averaged autocorrelation coefficient enters the 95 %
+    white-noise band +-1.96/sqrt(n); the window spans 3 k0 lags (at most n - 1).
     """
-    s, n, ny, p = w.shape
-    counts = np.maximum(mask.sum(axis=1), 1)
-    length = 1 << int(np.ceil(np.log2(2 * n - 1))) if n > 1 else 1
-    wf = np.fft.rfft(w, n=length, axis=1)
-    vf = np.fft.rfft(v, n=length, axis=1)
-    c = np.fft.irfft(np.einsum("sfkp,sfk->sfp", wf, np.conj(vf)), n=length, axis=1)
-    return np.einsum("smp,smq,s->pq", c, c, 1.0 / counts)
+    r0 = np.maximum((v * v).sum(axis=0), 1e-300)
+    length = 1 << int(np.ceil(np.log2(2 * max(n, 1))))
+    f = np.fft.rfft(v, n=length, axis=0)
+    acf = np.fft.irfft(np.abs(f) ** 2, n=length, axis=0)[:n]
+    rho = (acf / r0).mean(axis=1)
+    inside = np.flatnonzero(np.abs(rho[1:]) < 1.96 / np.sqrt(max(n, 1)))
+    k0 = int(inside[0]) + 1 if len(inside) else n - 1
+    return int(min(3 * k0, n - 1))
+
+
+def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | None = None) -> np.ndarray:
+    """Middle factor of Morelli's colored-residual covariance, summed over segments [P,P].
+
+    Q = sum_s sum_i sum_j w_i^T Rvv_s(i-j) w_j, with Rvv_s(k) = 1/N_s sum_t v(t+k) v(t)^T the
+    residual auto- and cross-correlation of segment s (all outputs), tapered by a Bartlett window
+    of half-width `lags` (default `residual_lags` per segment; a window keeps the estimate
+    positive semi-definite and stops the noisy long lags from cancelling the low-frequency
+    content). Evaluated in the frequency domain: Q = 1/L sum_f W(f)^H S(f) W(f).
+    """
+    s_count, n, ny, p = w.shape
+    q = np.zeros((p, p))
+    for s in range(s_count):
+        m = int(mask[s].sum())
+        if m < 2:
+            continue
+        ws, vs = w[s], v[s]
+        half = residual_lags(vs, m) if lags is None else int(min(lags, m - 1))
+        length = 1 << int(np.ceil(np.log2(n + half + 1)))
+        vf = np.fft.fft(vs, n=length, axis=0)
+        r = np.fft.ifft(np.einsum("fa,fb->fab", vf, np.conj(vf)), axis=0).real / m
+        k = np.fft.fftfreq(length, 1.0 / length)
+        taper = np.clip(1.0 - np.abs(k) / (half + 1.0), 0.0, None)
+        spec = np.fft.fft(r * taper[:, None, None], axis=0)
+        wf = np.fft.fft(ws, n=length, axis=0)
+        q += np.einsum("fap,fab,fbq->pq", np.conj(wf), spec, wf).real / length
+    return q
 
 
 def colored_covariance(cov: np.ndarray, w: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -1,0 +1,79 @@
+"""Equation-error least squares and stepwise regression against analytic truths."""
+
+import numpy as np
+import pytest
+
+from tsid_cli.estimation.lesq import ols
+from tsid_cli.estimation.swr import stepwise
+
+
+def design(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.02
+    alpha = 0.05 + 0.03 * np.sin(1.3 * t) + 0.01 * rng.standard_normal(n)
+    q = 0.02 * np.cos(2.1 * t) + 0.005 * rng.standard_normal(n)
+    de = -0.02 * np.sign(np.sin(0.9 * t))
+    junk = rng.standard_normal(n)
+    return rng, np.column_stack([alpha, q, de, junk]), ["alpha", "q", "de", "junk"]
+
+
+def test_ols_statistics_match_closed_form():
+    rng, x, names = design()
+    n = len(x)
+    xx = np.column_stack([np.ones(n), x[:, :3]])
+    truth = np.array([0.1, -0.9, -12.0, -1.5])
+    z = xx @ truth + 0.002 * rng.standard_normal(n)
+    res = ols(xx, z, ["Cm0", "Cm_alpha", "Cm_q", "Cm_de"])
+    theta = np.linalg.solve(xx.T @ xx, xx.T @ z)
+    np.testing.assert_allclose(res.value, theta, rtol=1e-10)
+    e = z - xx @ theta
+    s2 = e @ e / (n - 4)
+    np.testing.assert_allclose(res.std, np.sqrt(s2 * np.diag(np.linalg.inv(xx.T @ xx))), rtol=1e-8)
+    assert res.r2 == pytest.approx(1 - e @ e / np.sum((z - z.mean()) ** 2), rel=1e-12)
+    assert res.f == pytest.approx(((np.sum((z - z.mean()) ** 2) - e @ e) / 3) / s2, rel=1e-10)
+    h = np.diag(xx @ np.linalg.inv(xx.T @ xx) @ xx.T)
+    assert res.press == pytest.approx(np.sum((e / (1 - h)) ** 2), rel=1e-10)
+    assert np.all(np.abs(res.value - truth) < 4 * res.std)
+    # white residuals: colored-residual sigma ~ classical sigma
+    assert np.all(np.abs(res.std_corrected / res.std - 1) < 0.2)
+
+
+def test_ols_colored_residuals_inflate_corrected_sigma():
+    rng, x, _ = design(n=2000, seed=1)
+    n = len(x)
+    e = np.zeros(n)
+    w = rng.standard_normal(n)
+    for k in range(1, n):
+        e[k] = 0.95 * e[k - 1] + w[k]
+    xx = np.column_stack([np.ones(n), x[:, 0]])
+    z = xx @ [0.1, 2.0] + 0.001 * e
+    res = ols(xx, z)
+    assert res.std_corrected[1] > 2 * res.std[1]
+
+
+def test_stepwise_selects_true_structure():
+    rng, x, names = design(seed=2)
+    z = 0.05 - 0.8 * x[:, 0] - 10.0 * x[:, 1] - 1.4 * x[:, 2] + 0.003 * rng.standard_normal(len(x))
+    res = stepwise(x, z, names)
+    assert sorted(res.selected) == ["alpha", "de", "q"]
+    assert res.steps[0].action == "start"
+    assert [s.action for s in res.steps[1:4]] == ["add"] * 3
+    assert res.fit.r2 > 0.99
+    presses = [s.press for s in res.steps]
+    assert presses[-1] < presses[0]
+    for name, truth in (("alpha", -0.8), ("q", -10.0), ("de", -1.4)):
+        i = res.fit.names.index(name)
+        assert abs(res.fit.value[i] - truth) < 4 * res.fit.std[i]
+
+
+def test_stepwise_removes_regressor_made_redundant():
+    rng = np.random.default_rng(3)
+    n = 400
+    a = rng.standard_normal(n)
+    b = rng.standard_normal(n)
+    c = a + b + 0.5 * rng.standard_normal(n)  # c alone explains most of z first
+    z = a + b + 0.3 * rng.standard_normal(n)
+    res = stepwise(np.column_stack([a, b, c]), z, ["a", "b", "c"])
+    assert res.steps[1].regressor == "c"
+    assert any(s.action == "remove" and s.regressor == "c" for s in res.steps)
+    assert sorted(res.selected) == ["a", "b"]
