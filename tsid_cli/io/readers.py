@@ -149,6 +149,23 @@ def _is_number(cell: str) -> bool:
     return True
 
 
+def _looks_like_units(cells: list[str]) -> bool:
+    """A row is a units row when no cell is a number and most non-empty cells are known units."""
+    from . import units as U
+
+    filled = [c for c in cells if c]
+    if not filled or any(_is_number(c) for c in filled):
+        return False
+    known = 0
+    for c in filled:
+        try:
+            U.lookup(c)
+            known += 1
+        except U.UnknownUnit:
+            pass
+    return 2 * known >= len(filled)
+
+
 def _line_map(data_lines: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     return lambda rows: data_lines[np.clip(rows, 0, len(data_lines) - 1)]
 
@@ -197,8 +214,7 @@ def _read_csv(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
             raise TsidError(f"{path}: line {cmap.skip_lines + 1}: the header row is all numbers; "
                             f"set [map] header = \"none\" in {cmap.path} for a headerless file")
         second = [c.strip() for c in lines[1].split(delim)] if len(lines) > 1 else None
-        if header == "names+units" or (second and not all(_is_number(c) for c in second)
-                                       and sum(not _is_number(c) for c in second) * 2 >= len(second)):
+        if header == "names+units" or (second and _looks_like_units(second)):
             if second is None:
                 raise TsidError(f"{path}: header only, no units row and no data rows")
             units = second
