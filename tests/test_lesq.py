@@ -77,3 +77,42 @@ def test_stepwise_removes_regressor_made_redundant():
     assert res.steps[1].regressor == "c"
     assert any(s.action == "remove" and s.regressor == "c" for s in res.steps)
     assert sorted(res.selected) == ["a", "b"]
+
+
+def test_measured_coefficients_invert_the_rigid_body_equations():
+    """Forward: coefficients -> accelerations with the equations of docs/models.md; inverse must
+    give the coefficients back (HFB-320 data gives a realistic flight condition)."""
+    from tsid_cli.estimation import coeffs
+
+    rng = np.random.default_rng(11)
+    n = 50
+    qbar, S, b, c, m = 4000.0, 30.1, 14.5, 2.43, 7472.0
+    ixx, iyy, izz, ixz = 2.0e4, 5.0e4, 6.5e4, 1.5e3
+    alpha = 0.1 + 0.02 * rng.standard_normal(n)
+    p, q, r = (0.1 * rng.standard_normal(n) for _ in range(3))
+    CL, CD, CY = 0.4 + 0.1 * rng.standard_normal(n), 0.05 + 0.01 * rng.standard_normal(n), 0.01 * rng.standard_normal(n)
+    Cl, Cm, Cn = (0.01 * rng.standard_normal(n) for _ in range(3))
+    thrust = (11000.0, 0.0, -580.0)
+    CX = CL * np.sin(alpha) - CD * np.cos(alpha)
+    CZ = -CL * np.cos(alpha) - CD * np.sin(alpha)
+    ax, ay, az = (qbar * S * CX + thrust[0]) / m, qbar * S * CY / m, (qbar * S * CZ + thrust[2]) / m
+    L, M, N = qbar * S * b * Cl, qbar * S * c * Cm, qbar * S * b * Cn
+    inertia = np.array([[ixx, -ixz], [-ixz, izz]])
+    pr = np.linalg.solve(inertia, np.stack([L + (iyy - izz) * q * r + ixz * p * q,
+                                            N + (ixx - iyy) * p * q - ixz * q * r]))
+    pdot, rdot = pr
+    qdot = (M + (izz - ixx) * p * r + ixz * (r**2 - p**2)) / iyy
+    got = coeffs.measured(qbar, S, b, c, m, ixx, iyy, izz, ixz, alpha, ax, ay, az, p, q, r, pdot, qdot, rdot,
+                          thrust_body=thrust)
+    for name, ref in (("CL", CL), ("CD", CD), ("CY", CY), ("Cl", Cl), ("Cm", Cm), ("Cn", Cn), ("CX", CX)):
+        np.testing.assert_allclose(getattr(got, name), ref, rtol=1e-10, atol=1e-12)
+
+
+def test_rate_derivative_of_a_sine():
+    from tsid_cli.estimation.coeffs import rate_derivative
+
+    dt = 0.02
+    t = np.arange(0, 10, dt)
+    x = np.sin(1.5 * t)
+    d = rate_derivative(x, dt)
+    np.testing.assert_allclose(d[10:-10], 1.5 * np.cos(1.5 * t[10:-10]), atol=6e-3)
