@@ -101,7 +101,7 @@ def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tupl
     if huge.size:
         i = int(huge[0])
         found.append(Finding("fatal", "huge_value", name, huge.size, float(t[i]), i,
-                             f"value {x[i]:.6g} is beyond +-{HUGE:.0e} (corrupt data)"))
+                             f"value {x[i]:.6g} (SI) is beyond +-{HUGE:.0e} (corrupt data)"))
     if not finite.all():
         starts, ends = runs(~finite)
         i = int(starts[0])

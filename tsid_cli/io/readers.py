@@ -207,12 +207,12 @@ def _read_csv(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
         for i, n in enumerate(names):
             if not n:
                 raise TsidError(f"{path}: line {cmap.skip_lines + 1}: column {i + 1} of the header has no name")
-        dup = [n for i, n in enumerate(names) if n in names[:i]]
-        if dup:
-            raise TsidError(f"{path}: line {cmap.skip_lines + 1}: column name '{dup[0]}' appears twice in the header")
         if all(_is_number(n) for n in names):
             raise TsidError(f"{path}: line {cmap.skip_lines + 1}: the header row is all numbers; "
                             f"set [map] header = \"none\" in {cmap.path} for a headerless file")
+        dup = [n for i, n in enumerate(names) if n in names[:i]]
+        if dup:
+            raise TsidError(f"{path}: line {cmap.skip_lines + 1}: column name '{dup[0]}' appears twice in the header")
         second = [c.strip() for c in lines[1].split(delim)] if len(lines) > 1 else None
         if header == "names+units" or (second and _looks_like_units(second)):
             if second is None:
