@@ -88,8 +88,8 @@ def main() -> None:
     scipy.io.savemat(HERE / "no_variable.mat", {"other": matrix})
     scipy.io.savemat(HERE / "two_matrices.mat", {"a": matrix, "b": matrix * 2})
     write("not_a_mat.mat", "this is a text file that claims to be MATLAB\n" * 10)
-    write("hdf5_v73.mat", b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan 1 00:00:00 2024 HDF5 schema 1.00 ."
-          .ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(256))
+    v73 = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan 1 00:00:00 2024 HDF5 schema 1.00 ."
+    write("hdf5_v73.mat", v73.ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(256))
     write("not_parquet.parquet", "PAR0 garbage garbage garbage\n")
     table = pa.table({"time": T, "Q": [str(v) for v in Q], "ALPHA": ALPHA, "DE": DE})
     pq.write_table(table, HERE / "string_column.parquet")
