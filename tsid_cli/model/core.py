@@ -1,0 +1,324 @@
+"""The public model object: load a model file, prepare data segments, simulate batches, trim.
+
+`load_model(path) -> Model`. `Model.prepare(segments)` turns a list of segments (dict of
+canonical channel -> array, or DataFrames, each with uniformly sampled 't' in s) into a `Prepared`
+batch padded to the longest segment: t [S, N], inputs u [S, N, nu], measured outputs z [S, N, ny],
+mask [S, N], dt (s), n [S]. `Model.simulate(theta [B, P], prepared, x0=None)` integrates all
+B x S members at once and returns a `SimResult` (see system.py). `Model.trim(condition)` (aircraft
+kind) solves level-flight trim. Bad data raises a one-line `TsidError` naming segment and channel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TsidError
+from .expr import build, names, substitute
+from .spec import Parameter, Spec, load_spec, spec_from_text
+from .statespace import build_statespace
+from .system import SimResult
+
+__all__ = ["Model", "Prepared", "SimResult", "load_model", "model_from_text"]
+
+DT_TOL = 1e-3
+
+
+@dataclass
+class Prepared:
+    """Segments ready to simulate (padded to the longest; see `mask`)."""
+
+    t: np.ndarray                 # [S, N] s (continued linearly past each segment's end)
+    u: np.ndarray                 # [S, N, nu] declared inputs
+    z: np.ndarray                 # [S, N, ny] measured outputs (NaN where missing or padded)
+    mask: np.ndarray              # [S, N] True for real samples
+    dt: float                     # s
+    n: np.ndarray                 # [S] samples per segment
+    names: list[str]              # segment labels
+    E: np.ndarray                 # [S, N, nw] exogenous data: inputs, then signals read directly
+    first: dict[str, np.ndarray] = field(default_factory=dict)   # channel -> [S] at first sample
+    has_z: np.ndarray | None = None                              # [S, ny] output channel present
+
+    @property
+    def S(self) -> int:
+        return self.t.shape[0]
+
+    @property
+    def N(self) -> int:
+        return self.t.shape[1]
+
+
+def load_model(path: str | Path) -> Model:
+    """Read, validate and compile a model file (docs/models.md)."""
+    return Model(load_spec(path))
+
+
+def model_from_text(text: str, label: str = "model.toml") -> Model:
+    """Model from TOML text; errors are labelled `label`."""
+    return Model(spec_from_text(text, label))
+
+
+class Model:
+    """A compiled model file: metadata, `prepare`, `simulate`, `trim`."""
+
+    def __init__(self, spec: Spec):
+        self.spec = spec
+        self.kind = spec.kind
+        self.name = spec.name
+        self.parameters: list[Parameter] = spec.parameters
+        self.param_names = [p.name for p in spec.parameters]
+        self.theta0 = np.array([p.value for p in spec.parameters], dtype=float)
+        self.free = np.array([p.free for p in spec.parameters], dtype=bool)
+        self.lower = np.array([p.lower for p in spec.parameters], dtype=float)
+        self.upper = np.array([p.upper for p in spec.parameters], dtype=float)
+        self.inputs = list(spec.inputs)
+        self.outputs = list(spec.outputs)
+        self.signals = list(spec.signals)
+        self.options = dict(spec.options)
+        self.aircraft = None
+        if spec.kind == "state-space":
+            self.system, self.exo = build_statespace(spec)
+            self.states = list(spec.states)
+        else:
+            from .aircraft import build_aircraft
+
+            self.system, self.exo, self.aircraft = build_aircraft(spec)
+            self.states = self.aircraft.states
+        self.path = spec.path
+        self._initial = {k: substitute(e, self._const) for k, e in spec.initial.items()}
+
+    def _const(self, node):
+        from .expr import num
+
+        if node.op == "name" and node.value in self.spec.constants:
+            return num(self.spec.constants[node.value])
+        return None
+
+    def __repr__(self) -> str:
+        return (f"Model({self.name!r}, kind={self.kind!r}, states={self.states}, "
+                f"outputs={self.outputs}, parameters={len(self.parameters)})")
+
+    # -- data --------------------------------------------------------------------------------
+    def first_sample_channels(self) -> list[str]:
+        """Channels whose first sample sets initial states (first-sample/estimated modes)."""
+        if self.options["initial_state"] == "given":
+            return []
+        params = set(self.param_names)
+        chans: list[str] = []
+        if self.kind == "aircraft":
+            chans += self.aircraft.initial_channels()
+            statelist = list(self.spec.states)
+        else:
+            statelist = self.states
+        for s in statelist:
+            if s in self._initial:
+                chans += [m for m in sorted(names(self._initial[s])) if m not in params]
+            else:
+                chans.append(s)
+        out = []
+        for c in chans:
+            if c not in out and c != "t":
+                out.append(c)
+        return out
+
+    def prepare(self, segments, names: list[str] | None = None, dt: float | None = None) -> Prepared:
+        """Evaluate inputs and collect outputs for a list of segments (dicts or DataFrames).
+
+        With `dt` (s) given, samples are taken as spaced by dt whatever 't' says (records that
+        join manoeuvres with time gaps, as the published ATTAS files do); 't' then only gives
+        each segment's start time, and time expressions see t0 + k dt.
+        """
+        if not isinstance(segments, list | tuple) or not segments:
+            raise TsidError(f"{self.path}: prepare() needs a non-empty list of segments")
+        labels = list(names) if names is not None else [f"segment {i}" for i in range(len(segments))]
+        if len(labels) != len(segments):
+            raise TsidError(f"{self.path}: {len(segments)} segments but {len(labels)} names")
+        segs = [_as_dict(s, lab) for s, lab in zip(segments, labels, strict=True)]
+        ts, dts = [], []
+        for seg, lab in zip(segs, labels, strict=True):
+            t, step = _time(seg, lab, dt)
+            ts.append(t)
+            dts.append(step)
+        dt = float(np.mean(dts))
+        for d, lab in zip(dts, labels, strict=True):
+            if abs(d - dt) > 1e-6 * dt:
+                raise TsidError(f"{lab}: sample time {d:.6g} s differs from the other segments ({dts[0]:.6g} s); "
+                                "resample to one rate")
+        S = len(segs)
+        n = np.array([len(t) for t in ts])
+        N = int(n.max())
+        nu, ny = len(self.inputs), len(self.outputs)
+        E = np.empty((S, N, len(self.exo)))
+        z = np.full((S, N, ny), np.nan)
+        tt = np.empty((S, N))
+        mask = np.arange(N)[None, :] < n[:, None]
+        has_z = np.zeros((S, ny), dtype=bool)
+        first: dict[str, np.ndarray] = {c: np.full(S, np.nan) for c in self.first_sample_channels()}
+        in_nodes = self.spec.inputs
+        for i, (seg, lab) in enumerate(zip(segs, labels, strict=True)):
+            ni = n[i]
+            tt[i] = ts[i][0] + np.arange(N) * dt
+            tt[i, :ni] = ts[i]
+            for j, x in enumerate(self.exo):
+                if x in in_nodes:
+                    col = self._eval_input(x, in_nodes[x], seg, lab, ni)
+                else:
+                    col = _channel(seg, x, lab, f"read by the model equations ({self.path})")
+                bad = ~np.isfinite(col)
+                if bad.any():
+                    k = int(np.argmax(bad))
+                    what = f"input '{x}'" if x in in_nodes else f"channel '{x}'"
+                    raise TsidError(f"{lab}: {what} is not finite at sample {k} (t = {ts[i][k]:.6g} s)")
+                E[i, :ni, j] = col
+                E[i, ni:, j] = col[-1]
+            for j, y in enumerate(self.outputs):
+                if y in seg:
+                    z[i, :ni, j] = _numeric(seg[y], y, lab)
+                    has_z[i, j] = True
+            for c in first:
+                if c in seg:
+                    first[c][i] = _numeric(seg[c], c, lab)[0]
+        return Prepared(t=tt, u=E[:, :, :nu], z=z, mask=mask, dt=dt, n=n, names=labels, E=E,
+                        first=first, has_z=has_z)
+
+    def _eval_input(self, name: str, node, seg: dict, lab: str, ni: int) -> np.ndarray:
+        chans = sorted(m for m in names(node) if m not in self.spec.constants and m != "t")
+        node = substitute(node, self._const)
+        slot = {c: i for i, c in enumerate(chans)}
+        slot["t"] = len(chans)
+        vals = [_channel(seg, c, lab, f"needed by input '{name}'") for c in chans]
+        vals.append(_numeric(seg["t"], "t", lab))
+        with np.errstate(all="ignore"):
+            out = build(node, slot, self.spec.tables)(vals)
+        return np.broadcast_to(np.asarray(out, dtype=float), (ni,)).astype(float)
+
+    # -- simulation --------------------------------------------------------------------------
+    def initial_state(self, theta: np.ndarray, data: Prepared) -> np.ndarray:
+        """x0 [B, S, nx] from the model's initial-state option."""
+        theta = self._theta(theta)
+        if self.kind == "aircraft":
+            return self.aircraft.initial_state(self, theta, data)
+        B, S = theta.shape[0], data.S
+        x0 = np.empty((B, S, len(self.states)))
+        for j, s in enumerate(self.states):
+            x0[:, :, j] = self.initial_value(s, theta, data)
+        return x0
+
+    def initial_value(self, s: str, theta: np.ndarray, data: Prepared, default=None) -> np.ndarray:
+        """[B, S] initial value of state s: [initial] expression, else the channel s (first sample)."""
+        B, S = theta.shape[0], data.S
+        mode = self.options["initial_state"]
+        if s in self._initial:
+            node = self._initial[s]
+            used = sorted(names(node))
+            slot = {m: i for i, m in enumerate(used)}
+            vals = []
+            for m in used:
+                if m in self.param_names:
+                    vals.append(theta[:, self.param_names.index(m)][:, None])
+                else:
+                    vals.append(self._first(data, m, s)[None, :])
+            with np.errstate(all="ignore"):
+                out = build(node, slot, self.spec.tables)(vals)
+            return np.broadcast_to(out, (B, S))
+        if mode == "given":
+            raise TsidError(f"{self.path}: [initial] {s} missing")
+        if default is not None and np.isnan(data.first.get(s, np.array([np.nan]))).any():
+            col = data.first.get(s, np.full(S, np.nan))
+            return np.broadcast_to(np.where(np.isnan(col), default, col), (B, S))
+        return np.broadcast_to(self._first(data, s, s), (B, S))
+
+    def _first(self, data: Prepared, channel: str, state: str) -> np.ndarray:
+        col = data.first.get(channel)
+        if col is None or np.isnan(col).any():
+            i = 0 if col is None else int(np.argmax(np.isnan(col)))
+            raise TsidError(f"{data.names[i]}: missing channel '{channel}' for the initial value of state "
+                            f"'{state}' (options.initial_state = '{self.options['initial_state']}'; "
+                            "pass x0, or give an [initial] entry)")
+        return col
+
+    def _theta(self, theta) -> np.ndarray:
+        theta = np.asarray(theta, dtype=float)
+        if theta.ndim == 1:
+            theta = theta[None, :]
+        if theta.ndim != 2 or theta.shape[1] != len(self.param_names):
+            raise ValueError(f"theta must be [B, {len(self.param_names)}], got {theta.shape}")
+        return theta
+
+    def simulate(self, theta, data: Prepared, x0=None, detail: bool = True) -> SimResult:
+        """Simulate parameter vectors theta [B, P] on every segment; x0 [B, S, nx] or None.
+
+        detail=False skips the definition/coefficient histories (faster for estimation loops).
+        """
+        theta = self._theta(theta)
+        B = theta.shape[0]
+        if x0 is None:
+            x0 = self.initial_state(theta, data)
+        x0 = np.asarray(x0, dtype=float)
+        if x0.ndim == 2:
+            x0 = np.broadcast_to(x0[None], (B,) + x0.shape)
+        want = (B, data.S, len(self.states))
+        if x0.shape != want:
+            raise ValueError(f"x0 must be {want}, got {x0.shape}")
+        return self.system.simulate(theta, data.E, data.t[:, 0].copy(), data.dt, data.n, x0, detail)
+
+    def trim(self, condition: dict, theta=None):
+        """Level-flight trim (aircraft kind); see tsid_cli.dynamics.trim."""
+        if self.kind != "aircraft":
+            raise TsidError(f"{self.path}: trim needs kind = \"aircraft\"")
+        from ..dynamics.trim import trim
+
+        return trim(self, condition, self.theta0 if theta is None else np.asarray(theta, dtype=float))
+
+
+def _as_dict(seg, lab: str) -> dict:
+    if isinstance(seg, dict):
+        return seg
+    if hasattr(seg, "columns") and hasattr(seg, "__getitem__"):
+        return {str(c): seg[c].to_numpy() for c in seg.columns}
+    raise TsidError(f"{lab}: expected a dict of channel -> array or a DataFrame, got {type(seg).__name__}")
+
+
+def _numeric(x, ch: str, lab: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise TsidError(f"{lab}: channel '{ch}' is not numeric") from None
+    if a.ndim != 1:
+        raise TsidError(f"{lab}: channel '{ch}' must be one-dimensional, got shape {a.shape}")
+    return a
+
+
+def _channel(seg: dict, ch: str, lab: str, why: str) -> np.ndarray:
+    if ch not in seg:
+        raise TsidError(f"{lab}: missing channel '{ch}' ({why})")
+    a = _numeric(seg[ch], ch, lab)
+    if len(a) != len(seg["t"]):
+        raise TsidError(f"{lab}: channel '{ch}' has {len(a)} samples, 't' has {len(seg['t'])}")
+    return a
+
+
+def _time(seg: dict, lab: str, given: float | None = None) -> tuple[np.ndarray, float]:
+    if "t" not in seg:
+        raise TsidError(f"{lab}: missing channel 't' (time, s)")
+    t = _numeric(seg["t"], "t", lab)
+    if len(t) < 2:
+        raise TsidError(f"{lab}: needs at least 2 samples, got {len(t)}")
+    if not np.isfinite(t).all():
+        raise TsidError(f"{lab}: time 't' is not finite at sample {int(np.argmax(~np.isfinite(t)))}")
+    if given is not None:
+        if not given > 0:
+            raise TsidError(f"{lab}: dt must be positive, got {given}")
+        return t, float(given)
+    steps = np.diff(t)
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    if dt <= 0:
+        raise TsidError(f"{lab}: time 't' does not increase")
+    dev = np.abs(steps - dt)
+    if dev.max() > DT_TOL * dt:
+        k = int(np.argmax(dev))
+        raise TsidError(f"{lab}: time 't' is not uniformly sampled (step {steps[k]:.6g} s at sample {k}, "
+                        f"mean {dt:.6g} s)")
+    return t, float(dt)

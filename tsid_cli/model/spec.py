@@ -1,0 +1,618 @@
+"""Model files: TOML loading and validation into a `Spec` (format in docs/models.md).
+
+`load_spec(path)` reads a model file once and checks everything that can be checked without data:
+tables and keys, parameter values and bounds, option values, expression syntax (via the safe
+compiler), names (every name must be a state, input, signal, definition, parameter, constant or a
+built-in of the kind), clashes between names, cycles among definitions. Errors are one-line
+`TsidError`s naming the file, the table, the key and the offending token. Units are SI (see
+docs/models.md); this module does no numerics.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import TsidError
+from .expr import Node, Table, names, parse, uses, walk
+
+KINDS = ("state-space", "aircraft")
+METHODS = ("rk4", "rk2", "euler")
+HOLDS = ("average", "linear")
+INITIAL = ("first-sample", "given", "estimated")
+STARTS = ("given", "equation-error")
+NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+CANONICAL = {
+    "t", "v_tas", "alpha", "beta", "p", "q", "r", "phi", "theta", "psi", "ax", "ay", "az",
+    "pdot", "qdot", "rdot", "h", "qbar", "mach", "rho", "de", "da", "dr", "dsb", "flap", "gear",
+    "ramp", "load_release", "thrust", "mass", "xcg", "ixx", "iyy", "izz", "ixz", "de_l", "de_r",
+    "da_l", "da_r", "sp_l", "sp_r",
+}
+CANONICAL_RE = re.compile(r"^thrust_\d+$")
+
+TOP_COMMON = {
+    "kind", "name", "description", "inputs", "signals", "options", "constants", "parameters",
+    "tables", "definitions", "states", "outputs", "initial", "estimation",
+}
+TOP_AIRCRAFT = {"geometry", "mass", "engines", "wind", "aero", "trim"}
+OPTION_KEYS = {"method", "input_hold", "initial_state", "biases", "start", "position"}
+
+# aircraft kind: built-in variables, grouped by when they are known during a derivative call
+AC_STATES = ["u", "v", "w", "p", "q", "r", "phi", "theta", "psi", "h"]
+AC_POSITION = ["x", "y"]
+AC_AIR = [
+    "V", "alpha", "beta", "u_air", "v_air", "w_air", "rho", "a_sound", "T_air", "p_air", "mach",
+    "qbar", "p_hat", "q_hat", "r_hat", "S", "b", "c", "g",
+]
+AC_MASS = ["m_ac", "x_cg", "y_cg", "z_cg", "I_xx", "I_yy", "I_zz", "I_xz", "x_cg_mac"]
+AC_FORCE = ["thrust_total", "CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn", "X", "Y", "Z"]
+AC_DERIV = [
+    "udot", "vdot", "wdot", "pdot", "qdot", "rdot", "phidot", "thetadot", "psidot", "hdot",
+    "ax_cg", "ay_cg", "az_cg",
+]
+AC_OUTPUT_ONLY = ["alpha_dot"]
+MASS_KEYS = {"mass": "m_ac", "xcg": "x_cg", "ycg": "y_cg", "zcg": "z_cg", "ixx": "I_xx",
+             "iyy": "I_yy", "izz": "I_zz", "ixz": "I_xz"}
+WIND_KEYS = ("north", "east", "down", "u", "v", "w")
+SENSOR_QUANTITIES = ("ax", "ay", "az", "alpha", "beta", "v_tas")
+
+
+@dataclass
+class Parameter:
+    """One entry of theta: start value, free or fixed, bounds, unit, description."""
+
+    name: str
+    value: float
+    free: bool = True
+    lower: float = -math.inf
+    upper: float = math.inf
+    unit: str = ""
+    description: str = ""
+
+
+@dataclass
+class Sensor:
+    """An output measured off the c.g.: quantity in SENSOR_QUANTITIES at position (m, datum)."""
+
+    quantity: str
+    at: tuple[float, float, float]
+
+
+@dataclass
+class Engine:
+    thrust: Node
+    position: tuple[float, float, float]
+    incline: float
+    toe: float
+
+
+@dataclass
+class Aircraft:
+    """The aircraft-kind tables: geometry (m, m^2), mass expressions, engines, wind, aero terms."""
+
+    S: float
+    b: float
+    c: float
+    mrp: tuple[float, float, float]
+    x_mac_le: float
+    mass: dict[str, Node]                 # built-in name (m_ac, x_cg, ...) -> expression
+    engines: list[Engine]
+    wind: dict[str, Node]                 # north east down u v w -> expression
+    axes: str                             # "wind" | "body"
+    aero: dict[str, dict[str, Node]]      # coefficient -> term -> expression
+    trim: dict
+
+
+@dataclass
+class Spec:
+    """A validated model file."""
+
+    path: str
+    kind: str
+    name: str
+    description: str
+    options: dict
+    parameters: list[Parameter]
+    constants: dict[str, float]
+    tables: dict[str, Table]
+    inputs: dict[str, Node]
+    states: dict[str, Node]
+    definitions: dict[str, Node]          # in dependency order
+    outputs: dict[str, Node | Sensor]
+    initial: dict[str, Node]
+    signals: list[str]                    # every data channel read, sorted
+    declared_signals: list[str]
+    aircraft: Aircraft | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def load_spec(path: str | Path) -> Spec:
+    path = Path(path)
+    label = str(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise TsidError(f"{label}: cannot read model file ({err.strerror or err})") from None
+    try:
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise TsidError(f"{label}: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as err:
+        raise TsidError(f"{label}: TOML syntax error: {err}") from None
+    return _Loader(label, doc).spec()
+
+
+def spec_from_text(text: str, label: str = "model.toml") -> Spec:
+    """Spec from TOML text (tests, generated models); errors are labelled `label`."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise TsidError(f"{label}: TOML syntax error: {err}") from None
+    return _Loader(label, doc).spec()
+
+
+class _Loader:
+    def __init__(self, label: str, doc: dict):
+        self.label = label
+        self.doc = doc
+
+    def fail(self, msg: str):
+        raise TsidError(f"{self.label}: {msg}")
+
+    def table(self, key: str, required: bool = False) -> dict:
+        val = self.doc.get(key)
+        if val is None:
+            if required:
+                self.fail(f"missing table [{key}]")
+            return {}
+        if not isinstance(val, dict):
+            self.fail(f"'{key}' must be a table ([{key}])")
+        return val
+
+    def check_name(self, where: str, n: str):
+        if not isinstance(n, str) or not NAME_RE.match(n):
+            self.fail(f"{where}: '{n}' is not a valid name (letters, digits, '_', starting with a letter)")
+
+    def expr(self, where: str, text) -> Node:
+        return parse(text, f"{self.label}: {where}")
+
+    def number(self, where: str, val) -> float:
+        if isinstance(val, bool) or not isinstance(val, int | float):
+            self.fail(f"{where}: expected a number, got {val!r}")
+        return float(val)
+
+    def vector3(self, where: str, val) -> tuple[float, float, float]:
+        if not (isinstance(val, list) and len(val) == 3):
+            self.fail(f"{where}: expected [x, y, z] in metres, got {val!r}")
+        return tuple(self.number(where, v) for v in val)  # type: ignore[return-value]
+
+    # ------------------------------------------------------------------------------------------
+    def spec(self) -> Spec:
+        doc = self.doc
+        kind = doc.get("kind")
+        if kind not in KINDS:
+            self.fail(f"kind = {kind!r}: expected one of {', '.join(map(repr, KINDS))}")
+        allowed = TOP_COMMON | (TOP_AIRCRAFT if kind == "aircraft" else set())
+        for key in doc:
+            if key not in allowed:
+                extra = " (aircraft kind only)" if key in TOP_AIRCRAFT else ""
+                self.fail(f"unknown top-level key '{key}'{extra}")
+        self.kind = kind
+        options = self.options()
+        constants = self.constants()
+        parameters = self.parameters()
+        tables = self.tables()
+        inputs = self.inputs()
+        declared = self.declared_signals()
+        states = self.states()
+        definitions = {}
+        for k, v in self.table("definitions").items():
+            self.check_name("[definitions]", k)
+            definitions[k] = self.expr(f"[definitions] {k}", v)
+        outputs = self.outputs()
+        initial = {}
+        for k, v in self.table("initial").items():
+            initial[k] = self.expr(f"[initial] {k}", v)
+        aircraft = self.aircraft() if kind == "aircraft" else None
+
+        spec = Spec(
+            path=self.label, kind=kind, name=str(doc.get("name", Path(self.label).stem)),
+            description=str(doc.get("description", "")), options=options,
+            parameters=parameters, constants=constants, tables=tables, inputs=inputs,
+            states=states, definitions=definitions, outputs=outputs, initial=initial,
+            signals=[], declared_signals=declared, aircraft=aircraft,
+            extra={"estimation": self.table("estimation")},
+        )
+        _Resolver(self, spec).run()
+        return spec
+
+    def options(self) -> dict:
+        opts = self.table("options")
+        for k in opts:
+            if k not in OPTION_KEYS:
+                self.fail(f"[options] unknown key '{k}' (known: {', '.join(sorted(OPTION_KEYS))})")
+        out = {
+            "method": opts.get("method", "rk4"),
+            "input_hold": opts.get("input_hold", "linear"),
+            "initial_state": opts.get("initial_state", "first-sample"),
+            "biases": opts.get("biases", []),
+            "start": opts.get("start", "given"),
+            "position": opts.get("position", False),
+        }
+        for key, allowed in (("method", METHODS), ("input_hold", HOLDS), ("initial_state", INITIAL),
+                             ("start", STARTS)):
+            if out[key] not in allowed:
+                self.fail(f"[options] {key} = {out[key]!r}: expected one of {', '.join(map(repr, allowed))}")
+        if not (isinstance(out["biases"], list) and all(isinstance(b, str) for b in out["biases"])):
+            self.fail("[options] biases: expected a list of output names")
+        if not isinstance(out["position"], bool):
+            self.fail("[options] position: expected true or false")
+        return out
+
+    def constants(self) -> dict[str, float]:
+        out = {}
+        for k, v in self.table("constants").items():
+            self.check_name("[constants]", k)
+            out[k] = self.number(f"[constants] {k}", v)
+        return out
+
+    def parameters(self) -> list[Parameter]:
+        out = []
+        for k, v in self.table("parameters").items():
+            self.check_name("[parameters]", k)
+            where = f"[parameters] {k}"
+            if isinstance(v, dict):
+                unknown = set(v) - {"value", "free", "lower", "upper", "unit", "description"}
+                if unknown:
+                    self.fail(f"{where}: unknown key '{sorted(unknown)[0]}'")
+                if "value" not in v:
+                    self.fail(f"{where}: missing 'value'")
+                p = Parameter(
+                    k, self.number(f"{where} value", v["value"]), v.get("free", True),
+                    self.number(f"{where} lower", v.get("lower", -math.inf)),
+                    self.number(f"{where} upper", v.get("upper", math.inf)),
+                    str(v.get("unit", "")), str(v.get("description", "")),
+                )
+                if not isinstance(p.free, bool):
+                    self.fail(f"{where}: free must be true or false")
+            else:
+                p = Parameter(k, self.number(where, v))
+            if not math.isfinite(p.value):
+                self.fail(f"{where}: value must be finite")
+            if not p.lower <= p.value <= p.upper:
+                self.fail(f"{where}: value {p.value} outside bounds [{p.lower}, {p.upper}]")
+            out.append(p)
+        return out
+
+    def tables(self) -> dict[str, Table]:
+        out = {}
+        for k, v in self.table("tables").items():
+            self.check_name("[tables]", k)
+            where = f"[tables.{k}]"
+            if not isinstance(v, dict):
+                self.fail(f"{where}: expected a table with x, y (and z for 2-D)")
+            keys = set(v)
+            if keys not in ({"x", "y"}, {"x", "y", "z"}):
+                self.fail(f"{where}: expected keys x, y (1-D) or x, y, z (2-D), got {', '.join(sorted(keys))}")
+            x = self.grid(f"{where} x", v["x"])
+            if "z" not in v:
+                if not isinstance(v["y"], list):
+                    self.fail(f"{where} y: expected a list")
+                y = [self.number(f"{where} y", e) for e in v["y"]]
+                if len(y) != len(x):
+                    self.fail(f"{where}: x has {len(x)} values, y has {len(y)}")
+                out[k] = Table(k, x, y)
+            else:
+                y = self.grid(f"{where} y", v["y"])
+                z = v["z"]
+                rows_ok = isinstance(z, list) and len(z) == len(x)
+                if not (rows_ok and all(isinstance(r, list) and len(r) == len(y) for r in z)):
+                    self.fail(f"{where} z: expected {len(x)} rows (one per x) of {len(y)} values (one per y)")
+                zz = [[self.number(f"{where} z", e) for e in row] for row in z]
+                out[k] = Table(k, x, y, zz)
+        return out
+
+    def grid(self, where: str, val) -> list[float]:
+        if not isinstance(val, list) or len(val) < 2:
+            self.fail(f"{where}: expected a list of at least 2 increasing numbers")
+        g = [self.number(where, e) for e in val]
+        if any(b <= a for a, b in zip(g, g[1:], strict=False)):
+            self.fail(f"{where}: values must be strictly increasing")
+        return g
+
+    def inputs(self) -> dict[str, Node]:
+        raw = self.doc.get("inputs", {})
+        if isinstance(raw, list):
+            raw = {n: n for n in raw}
+        if not isinstance(raw, dict):
+            self.fail("inputs: expected a list of channel names or an [inputs] table")
+        out = {}
+        for k, v in raw.items():
+            self.check_name("[inputs]", k)
+            out[k] = self.expr(f"[inputs] {k}", v)
+        return out
+
+    def declared_signals(self) -> list[str]:
+        raw = self.doc.get("signals", [])
+        if not (isinstance(raw, list) and all(isinstance(s, str) for s in raw)):
+            self.fail("signals: expected a list of channel names")
+        for s in raw:
+            self.check_name("signals", s)
+        return list(raw)
+
+    def states(self) -> dict[str, Node]:
+        tab = self.table("states", required=self.kind == "state-space")
+        if self.kind == "state-space" and not tab:
+            self.fail("[states]: at least one state is needed")
+        out = {}
+        for k, v in tab.items():
+            self.check_name("[states]", k)
+            out[k] = self.expr(f"[states] {k}", v)
+        return out
+
+    def outputs(self) -> dict[str, Node | Sensor]:
+        tab = self.table("outputs")
+        out: dict[str, Node | Sensor] = {}
+        for k, v in tab.items():
+            self.check_name("[outputs]", k)
+            where = f"[outputs] {k}"
+            if isinstance(v, dict):
+                if self.kind != "aircraft":
+                    self.fail(f"{where}: sensor tables need kind = \"aircraft\"; use an expression")
+                if set(v) != {"quantity", "at"}:
+                    self.fail(f"{where}: a sensor output needs exactly the keys quantity and at")
+                if v["quantity"] not in SENSOR_QUANTITIES:
+                    self.fail(f"{where}: quantity {v['quantity']!r}: expected one of {', '.join(SENSOR_QUANTITIES)}")
+                out[k] = Sensor(v["quantity"], self.vector3(f"{where} at", v["at"]))
+            else:
+                out[k] = self.expr(where, v)
+        return out
+
+    def aircraft(self) -> Aircraft:
+        geo = self.table("geometry", required=True)
+        for k in geo:
+            if k not in ("S", "b", "c", "mrp", "x_mac_le"):
+                self.fail(f"[geometry] unknown key '{k}' (S, b, c, mrp, x_mac_le)")
+        dims = {}
+        for k in ("S", "b", "c"):
+            if k not in geo:
+                self.fail(f"[geometry] missing '{k}'")
+            dims[k] = self.number(f"[geometry] {k}", geo[k])
+            if dims[k] <= 0:
+                self.fail(f"[geometry] {k} must be positive")
+        mrp = self.vector3("[geometry] mrp", geo.get("mrp", [0.0, 0.0, 0.0]))
+        x_mac_le = self.number("[geometry] x_mac_le", geo.get("x_mac_le", 0.0))
+
+        mtab = self.table("mass", required=True)
+        mass = {}
+        for k, v in mtab.items():
+            if k not in MASS_KEYS:
+                self.fail(f"[mass] unknown key '{k}' (keys: {', '.join(MASS_KEYS)})")
+            mass[MASS_KEYS[k]] = self.expr(f"[mass] {k}", v)
+        for k in ("mass", "ixx", "iyy", "izz"):
+            if k not in mtab:
+                self.fail(f"[mass] missing '{k}'")
+        for k, default in (("x_cg", 0.0), ("y_cg", 0.0), ("z_cg", 0.0), ("I_xz", 0.0)):
+            mass.setdefault(k, parse(default, ""))
+
+        engines = []
+        raw = self.doc.get("engines", [])
+        if not isinstance(raw, list):
+            self.fail("engines: expected [[engines]] tables")
+        for i, e in enumerate(raw):
+            where = f"[[engines]] #{i + 1}"
+            if not isinstance(e, dict) or "thrust" not in e:
+                self.fail(f"{where}: needs 'thrust'")
+            for k in e:
+                if k not in ("thrust", "position", "incline", "toe"):
+                    self.fail(f"{where}: unknown key '{k}' (thrust, position, incline, toe)")
+            engines.append(Engine(
+                self.expr(f"{where} thrust", e["thrust"]),
+                self.vector3(f"{where} position", e.get("position", [0.0, 0.0, 0.0])),
+                self.number(f"{where} incline", e.get("incline", 0.0)),
+                self.number(f"{where} toe", e.get("toe", 0.0)),
+            ))
+
+        wind = {}
+        for k, v in self.table("wind").items():
+            if k not in WIND_KEYS:
+                self.fail(f"[wind] unknown key '{k}' (keys: {', '.join(WIND_KEYS)})")
+            wind[k] = self.expr(f"[wind] {k}", v)
+
+        atab = self.table("aero", required=True)
+        axes = atab.get("axes", "wind")
+        if axes not in ("wind", "body"):
+            self.fail(f"[aero] axes = {axes!r}: expected 'wind' or 'body'")
+        coefs = ("CL", "CD", "CY") if axes == "wind" else ("CX", "CY", "CZ")
+        coefs = coefs + ("Cl", "Cm", "Cn")
+        aero: dict[str, dict[str, Node]] = {c: {} for c in coefs}
+        for k, v in atab.items():
+            if k == "axes":
+                continue
+            if k not in coefs:
+                self.fail(f"[aero] unknown coefficient '{k}' (with axes = '{axes}': {', '.join(coefs)})")
+            if isinstance(v, dict):
+                for term, text in v.items():
+                    self.check_name(f"[aero.{k}]", term)
+                    aero[k][term] = self.expr(f"[aero.{k}] {term}", text)
+            else:
+                aero[k][k] = self.expr(f"[aero] {k}", v)
+
+        trim = self.table("trim")
+        for k in trim:
+            if k not in ("elevator", "thrust", "alpha", "elevator_range", "thrust_range"):
+                self.fail(f"[trim] unknown key '{k}' (elevator, thrust, alpha, elevator_range, thrust_range)")
+        for k in ("alpha", "elevator_range", "thrust_range"):
+            if k in trim:
+                r = trim[k]
+                if not (isinstance(r, list) and len(r) == 2):
+                    self.fail(f"[trim] {k}: expected [low, high]")
+                lo, hi = (self.number(f"[trim] {k}", x) for x in r)
+                if not lo < hi:
+                    self.fail(f"[trim] {k}: low must be below high")
+        return Aircraft(dims["S"], dims["b"], dims["c"], mrp, x_mac_le, mass, engines, wind,
+                        axes, aero, trim)
+
+
+class _Resolver:
+    """Name resolution: every name known, no clashes, definitions ordered, signals collected."""
+
+    def __init__(self, loader: _Loader, spec: Spec):
+        self.ld = loader
+        self.s = spec
+
+    def run(self) -> None:
+        s = self.s
+        self.signals: set[str] = set()
+        owners: dict[str, str] = {}
+
+        def own(n: str, where: str):
+            if n in owners:
+                self.ld.fail(f"{where}: name '{n}' is already defined in {owners[n]}")
+            if n in ("t", "pi"):
+                self.ld.fail(f"{where}: name '{n}' is reserved")
+            owners[n] = where
+
+        if s.kind == "aircraft":
+            builtin = AC_STATES + (AC_POSITION if s.options["position"] else []) + AC_AIR + AC_MASS
+            builtin += AC_FORCE + AC_DERIV + AC_OUTPUT_ONLY
+            for n in builtin:
+                owners[n] = "the aircraft built-ins"
+        for n in s.states:
+            own(n, "[states]")
+        for n in s.inputs:
+            own(n, "[inputs]")
+        for n in s.definitions:
+            own(n, "[definitions]")
+        for p in s.parameters:
+            own(p.name, "[parameters]")
+        for n in s.constants:
+            own(n, "[constants]")
+
+        for n, node in s.inputs.items():
+            self.check_tables(f"[inputs] {n}", node)
+            if uses(node, "delay"):
+                self.ld.fail(f"[inputs] {n}: delay() is not allowed in input expressions; use it in the equations")
+            for m in names(node):
+                if m in s.constants or m == "t":
+                    continue
+                self.signals.add(m)
+
+        self.known = set(owners) | {"t"}
+        self.signal_ok = set(s.declared_signals) | CANONICAL
+        late = set()
+        if s.kind == "aircraft":
+            late = set(AC_MASS + AC_FORCE + AC_DERIV + AC_OUTPUT_ONLY)
+        for n, node in s.definitions.items():
+            self.check(f"[definitions] {n}", node, forbidden=late)
+        s.definitions = self.order_definitions(s.definitions)
+        output_only = set(AC_OUTPUT_ONLY)
+        for n, node in s.states.items():
+            self.check(f"[states] {n}", node, forbidden=output_only)
+        for n, node in s.outputs.items():
+            if isinstance(node, Node):
+                self.check(f"[outputs] {n}", node)
+        for n, node in s.initial.items():
+            if n not in s.states and not (s.kind == "aircraft" and n in AC_STATES + AC_POSITION):
+                self.ld.fail(f"[initial] {n}: not a state")
+            self.check_initial(f"[initial] {n}", node)
+        if s.options["initial_state"] == "given":
+            statelist = list(s.states) if s.kind == "state-space" else AC_STATES + list(s.states)
+            for n in statelist:
+                if n not in s.initial:
+                    self.ld.fail(f"[initial] {n}: missing (options.initial_state = 'given' needs every state)")
+        for b in s.options["biases"]:
+            if b not in s.outputs:
+                self.ld.fail(f"[options] biases: '{b}' is not an output")
+        if not s.outputs:
+            self.ld.fail("[outputs]: at least one output is needed")
+        if s.kind == "aircraft":
+            self.check_aircraft(late, output_only)
+        s.signals = sorted(self.signals)
+
+    def check_tables(self, where: str, node: Node) -> None:
+        for n in walk(node):
+            if n.op == "table":
+                tab = self.s.tables.get(n.value)
+                if tab is None:
+                    self.ld.fail(f"{where}: table '{n.value}' is not defined ([tables.{n.value}])")
+                if len(n.args) != tab.dims:
+                    self.ld.fail(f"{where}: table '{n.value}' is {tab.dims}-D, called with {len(n.args)} coordinate(s)")
+
+    def check(self, where: str, node: Node, forbidden: set[str] = frozenset()) -> None:
+        self.check_tables(where, node)
+        for m in names(node):
+            if m in forbidden:
+                self.ld.fail(f"{where}: '{m}' is not available here "
+                             "(computed later in the evaluation order; see docs/models.md)")
+            if m in self.known:
+                continue
+            if m in self.signal_ok or CANONICAL_RE.match(m):
+                self.signals.add(m)
+                continue
+            self.ld.fail(f"{where}: unknown name '{m}' (not a state, input, signal, definition, parameter or constant; "
+                         f"declare extra data channels in signals = [...])")
+        for n in walk(node):
+            if n.op == "delay":
+                tau = n.args[1]
+                params = {p.name for p in self.s.parameters}
+                bad = [m for m in names(tau) if m not in self.s.constants and m not in params]
+                if bad:
+                    self.ld.fail(f"{where}: delay time may use parameters and constants only, not '{bad[0]}'")
+
+    def check_initial(self, where: str, node: Node) -> None:
+        params = {p.name for p in self.s.parameters}
+        given = self.s.options["initial_state"] == "given"
+        for m in names(node):
+            if m in self.s.constants or m in params:
+                continue
+            if given:
+                self.ld.fail(f"{where}: '{m}' is not a parameter or constant (initial_state = 'given')")
+            self.signals.add(m)
+        if uses(node, "delay"):
+            self.ld.fail(f"{where}: delay() is not allowed in initial values")
+        self.check_tables(where, node)
+
+    def order_definitions(self, defs: dict[str, Node]) -> dict[str, Node]:
+        deps = {n: names(e) & set(defs) for n, e in defs.items()}
+        done: dict[str, Node] = {}
+        state: dict[str, int] = {}
+
+        def visit(n: str, path: list[str]):
+            if state.get(n) == 2:
+                return
+            if state.get(n) == 1:
+                cyc = path[path.index(n):] + [n]
+                self.ld.fail(f"[definitions]: circular definitions {' -> '.join(cyc)}")
+            state[n] = 1
+            for m in sorted(deps[n]):
+                visit(m, path + [n])
+            state[n] = 2
+            done[n] = defs[n]
+
+        for n in defs:
+            visit(n, [])
+        return done
+
+    def check_aircraft(self, late: set[str], output_only: set[str]) -> None:
+        ac = self.s.aircraft
+        after_mass = late - set(AC_MASS)
+        for k, node in ac.mass.items():
+            self.check(f"[mass] {k}", node, forbidden=late)
+        for i, e in enumerate(ac.engines):
+            self.check(f"[[engines]] #{i + 1} thrust", e.thrust, forbidden=after_mass)
+        for k, node in ac.wind.items():
+            self.check(f"[wind] {k}", node, forbidden=late | set(AC_AIR) - {"S", "b", "c", "g"})
+        for coef, terms in ac.aero.items():
+            for term, node in terms.items():
+                self.check(f"[aero.{coef}] {term}", node, forbidden=after_mass - {"thrust_total"})
+        trim = ac.trim
+        for key in ("elevator", "thrust"):
+            if key in trim:
+                n = trim[key]
+                if not isinstance(n, str) or (n not in self.s.inputs and n not in self.signals):
+                    self.ld.fail(f"[trim] {key} = {n!r}: not an input or signal the model reads")
