@@ -12,6 +12,7 @@ User text is never passed to eval, exec or compile.
 from __future__ import annotations
 
 import ast
+import warnings
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -19,7 +20,7 @@ import numpy as np
 from ..errors import TsidError
 
 MAX_LENGTH = 20000
-MAX_DEPTH = 200
+MAX_DEPTH = 400
 
 # name -> (min args, max args or None, numpy function or None for special forms)
 FUNCTIONS: dict[str, tuple[int, int | None, Callable | None]] = {
@@ -93,7 +94,9 @@ def parse(text, where: str) -> Node:
     if not text.strip():
         raise TsidError(f"{shown}: empty expression")
     try:
-        tree = ast.parse(text.strip(), mode="eval")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as err:
         raise TsidError(f"{shown}: syntax error at column {err.offset or 0} ({err.msg})") from None
     except (ValueError, RecursionError, MemoryError, OverflowError) as err:
