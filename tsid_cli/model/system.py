@@ -192,12 +192,18 @@ def _state_delay_step(i: int, fn: Callable, ctx_slot: int) -> Callable:
             k = ctx.k
             if ctx.c == 0.0:
                 hist[k] = val
-            f = np.clip(k + ctx.c - taun, 0.0, k)
-            i0 = f.astype(np.intp)
-            fr = f - i0
+            c = ctx.c
+            f = np.maximum(k + c - taun, 0.0)
+            fk = np.minimum(f, k)
+            i0 = fk.astype(np.intp)
+            fr = fk - i0
             i1 = np.minimum(i0 + 1, k)
             h0 = hist[i0, m]
-            return h0 + fr * (hist[i1, m] - h0)
+            out = h0 + fr * (hist[i1, m] - h0)
+            if c > 0.0:
+                hk = hist[k]
+                out = np.where(f > k, hk + (f - k) * (1.0 / c) * (val - hk), out)
+            return out
         kk = ctx.post_k                       # [Nc] sample indices of this chunk
         if kk[-1] == ctx.last:
             hist[ctx.last] = np.broadcast_to(val, (len(kk),) + hist.shape[1:])[-1]

@@ -1,0 +1,127 @@
+"""Integration convention against the published ATTAS estimates (../shared/data/flight/README.md).
+
+At the published output-error estimates, the ML cost log det(R) must be stationary. With
+input_hold = "linear" (RK4 with u_k, u_mid, u_mid, u_k+1, u_mid the mid-step average) it is, to
+the rounding of the published table; with "average" (input held at the mid-step average for all
+stages) it is not. The linear fast path gives the numbers here; it equals the generic path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+
+from tsid_cli.model import model_from_text
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "flight"
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="flight data not available")
+R2D = np.pi / 180
+
+TC3 = """
+kind = "state-space"
+[options]
+input_hold = "{hold}"
+[inputs]
+da = "(da_r - da_l) / 2"
+dr = "dr"
+beta = "beta"
+[states]
+p = "Lp*p + Lr*r + Lda*da + Ldr*dr + Lbeta*beta + L0"
+r = "Np*p + Nr*r + Nda*da + Ndr*dr + Nbeta*beta + N0"
+[outputs]
+p = "p"
+r = "r"
+[parameters]
+Lp = -2.06748
+Lr = 1.02929
+Lda = -6.30585
+Ldr = 1.1452
+Lbeta = -3.84437
+L0 = 0.0103848
+Np = -0.18385
+Nr = -0.48560
+Nda = -0.39121
+Ndr = -1.7609
+Nbeta = 3.03138
+N0 = 0.034585
+"""
+
+TC11 = """
+kind = "state-space"
+inputs = ["de"]
+[options]
+input_hold = "{hold}"
+[states]
+alpha = "Z0 + Za*alpha + (1 + Zq)*q + Zde*de"
+q = "M0 + Ma*alpha + Mq*q + Mde*de"
+[outputs]
+alpha = "alpha"
+q = "q"
+[parameters]
+Z0 = -8.98779e-3
+Za = -0.483362
+Zq = 0.104198
+Zde = 0.676322
+M0 = 0.475234
+Ma = -4.92651
+Mq = -2.00573
+Mde = -7.20806
+"""
+
+
+def attas(name: str) -> np.ndarray:
+    d = scipy.io.loadmat(DATA / f"{name}.mat")
+    return next(v for k, v in d.items() if not k.startswith("__"))
+
+
+def tc3_segment(name):
+    a = attas(name)
+    return {"t": a[:, 0], "p": a[:, 6] * R2D, "r": a[:, 8] * R2D, "da_l": a[:, 27] * R2D,
+            "da_r": a[:, 28] * R2D, "dr": a[:, 29] * R2D, "beta": a[:, 13] * R2D}
+
+
+def tc11_segment(name):
+    a = attas(name)
+    return {"t": a[:, 0], "alpha": a[:, 12] * R2D, "q": a[:, 7] * R2D, "de": a[:, 21] * R2D}
+
+
+def cost_gradient(m, data, x0=None, rel=1e-4):
+    """d log det(R) / d log(theta_i) by central differences, one batched simulation."""
+    th = m.theta0
+    P = len(th)
+    T = np.tile(th, (2 * P, 1))
+    for i in range(P):
+        T[i, i] *= 1 + rel
+        T[P + i, i] *= 1 - rel
+    if x0 is not None:
+        x0 = np.broadcast_to(x0, (2 * P,) + x0.shape[1:])
+    res = m.simulate(T, data, x0=x0, detail=False)
+    r = res.y - data.z[None]
+    R = np.nanmean(r.reshape(2 * P, -1, r.shape[-1]) ** 2, axis=1)
+    f = np.log(np.prod(R, axis=1))
+    return (f[:P] - f[P:]) / (2 * rel)
+
+
+def test_tc3_published_estimates_are_stationary_with_linear_hold():
+    lin = model_from_text(TC3.format(hold="linear"))
+    avg = model_from_text(TC3.format(hold="average"))
+    segs = [tc3_segment("fAttasAilRud1"), tc3_segment("fAttasAilRud2")]
+    g_lin = cost_gradient(lin, lin.prepare(segs, dt=0.04))
+    g_avg = cost_gradient(avg, avg.prepare(segs, dt=0.04))
+    assert np.max(np.abs(g_lin)) < 5e-3
+    assert np.max(np.abs(g_avg)) > 5e-2
+
+
+def test_tc11_published_estimates_are_stationary_with_linear_hold():
+    segs = [tc11_segment("fAttasElv1"), tc11_segment("fAttasElv2")]
+    out = {}
+    for hold in ("linear", "average"):
+        m = model_from_text(TC11.format(hold=hold))
+        data = m.prepare(segs, dt=0.04)
+        x0 = np.broadcast_to(data.z[0, 0], (1, 2, 2))       # both from segment 1's first sample
+        out[hold] = cost_gradient(m, data, x0)
+    assert np.max(np.abs(out["linear"])) < 5e-3
+    assert np.max(np.abs(out["average"])) > 5e-2
