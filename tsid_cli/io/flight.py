@@ -11,6 +11,7 @@ description) and JSON-encoded schema metadata; `read_flight(path)` reads one bac
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ class Flight:
     findings: list[Q.Finding] = field(default_factory=list)
     repairs: list[dict[str, Any]] = field(default_factory=list)
     skipped: list[dict[str, str]] = field(default_factory=list)
+    discrete: list[str] = field(default_factory=list)  # on/off and configuration channels
 
     @property
     def rows(self) -> int:
@@ -63,31 +65,25 @@ class Flight:
         }
 
     def quality(self) -> dict[str, Any]:
-        names = list(self.columns)
-        s = Q.stats(np.column_stack([self.columns[n] for n in names]))
         return {
             "source": str(self.source),
             "rows": self.rows,
             "sample_rate_hz": {"declared": self.declared_hz, "measured": self.measured_hz},
-            "channels": {
-                n: {k: (int(v[j]) if k == "nan_count" else _num(v[j])) for k, v in s.items()}
-                for j, n in enumerate(names)
-            },
+            "channels": {n: Q.stats(x) for n, x in self.columns.items()},
             "findings": [f.as_dict() for f in self.findings],
             "skipped": self.skipped,
             "repairs": self.repairs,
         }
 
 
-def _num(v: float) -> float | None:
-    return float(v) if np.isfinite(v) else None
-
-
 def load(path: Path, cmap: ChannelMap, repair: bool = False) -> Flight:
     """Read, convert, check (and with `repair` fill short holes in) one log; see module doc."""
     path = Path(path)
     sources = list(dict.fromkeys(c.source for c in cmap.channels if c.source is not None))
-    raw = read_log(path, cmap, sources)
+    with ThreadPoolExecutor(1) as pool:  # hash the source while it is parsed (hashlib frees the GIL)
+        digest = pool.submit(sha256_file, path)
+        raw = read_log(path, cmap, sources)
+        source_sha256 = digest.result()
     columns, fields, skipped = _convert(raw, cmap)
     t = columns["t"]
     fatal = Q.time_base(t)
@@ -100,11 +96,12 @@ def load(path: Path, cmap: ChannelMap, repair: bool = False) -> Flight:
     if repair:
         t, columns, repairs = _repair(columns, step, cmap.repair_max_gap_s, hold)
     findings = Q.rate(cmap.sample_rate_hz, 1.0 / step) + Q.gaps(t, step)
+    max_step = float(np.max(np.diff(t)))
     for c in cmap.channels:
         if c.name == "t" or c.name not in columns:
             continue
         stuck = None if c.name in hold or c.stuck_min_s == 0 else (c.stuck_min_s or cmap.stuck_min_s)
-        findings += Q.channel(c.name, columns[c.name], t, c.required, c.range, stuck)
+        findings += Q.channel(c.name, columns[c.name], t, c.required, c.range, stuck, max_step)
     for f in findings:
         if f.row is not None:
             f.row = int(min(np.searchsorted(row_t, t[f.row]), raw.nrows - 1)) if repair else f.row
@@ -114,11 +111,12 @@ def load(path: Path, cmap: ChannelMap, repair: bool = False) -> Flight:
         _raise(path, raw, fatal[0])
     name = flight_name(path)
     return Flight(
-        name=name, source=path, source_sha256=sha256_file(path), columns=columns, fields=fields,
+        name=name, source=path, source_sha256=source_sha256, columns=columns, fields=fields,
         declared_hz=cmap.sample_rate_hz, measured_hz=1.0 / step, aircraft=cmap.aircraft,
         configuration=[c for c in cmap.configuration if c in columns], map_path=str(cmap.path),
         map_sha256=cmap.sha256, findings=findings,
         repairs=[{"flight": name, **r} for r in repairs], skipped=skipped,
+        discrete=[n for n in columns if n in hold],
     )
 
 
@@ -213,7 +211,9 @@ def write_parquet(flight: Flight, path: Path) -> None:
     meta = {k: json.dumps(v) for k, v in flight.metadata().items()}
     table = pa.Table.from_arrays([pa.array(flight.columns[n]) for n in flight.columns],
                                  schema=pa.schema(fields, metadata=meta))
-    pq.write_table(table, path)
+    # dictionary encoding only where values repeat (on/off, configuration); on measured floats
+    # it costs ten times the write time and gives a larger file
+    pq.write_table(table, path, use_dictionary=flight.discrete or False)
 
 
 def read_flight(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, dict[str, str]]]:

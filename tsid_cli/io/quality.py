@@ -92,12 +92,17 @@ def rate(declared: float | None, measured: float) -> list[Finding]:
 
 
 def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tuple[float, float] | None,
-            stuck_min_s: float | None) -> list[Finding]:
+            stuck_min_s: float | None, max_step: float | None = None) -> list[Finding]:
     """Findings for one channel: corrupt (huge) values, NaN/inf runs, stuck runs, out of range.
-    `stuck_min_s` None skips the stuck check (configuration and on/off channels)."""
+    `stuck_min_s` None skips the stuck check (configuration and on/off channels); `max_step`
+    (s), the largest time step, lets the stuck check skip channels that cannot have a long run."""
     found = []
-    finite = np.isfinite(x)
-    huge = np.flatnonzero(finite & (np.abs(x) > HUGE))
+    clean = np.abs(x) <= HUGE  # False for NaN, inf and corrupt values: one pass for the usual case
+    if clean.all():
+        finite, huge = clean, np.empty(0, int)
+    else:
+        finite = np.isfinite(x)
+        huge = np.flatnonzero(finite & ~clean)
     if huge.size:
         i = int(huge[0])
         found.append(Finding("fatal", "huge_value", name, huge.size, float(t[i]), i,
@@ -114,7 +119,10 @@ def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tupl
                                  f"{np.count_nonzero(~finite)} NaN/inf value(s) in {starts.size} run(s), "
                                  f"longest {longest:.6g} s, first at t = {t[i]:.6g} s"))
     if stuck_min_s is not None and x.size > 1:
-        starts, ends = runs(x[1:] == x[:-1])
+        same = x[1:] == x[:-1]
+        # k equal steps span at most k * (largest step): no run search when that is short
+        long_enough = max_step is None or np.count_nonzero(same) * max_step > stuck_min_s
+        starts, ends = runs(same) if long_enough else (np.empty(0, int), None)
         if starts.size:
             span = t[ends] - t[starts]
             k = int(np.argmax(span))
@@ -133,20 +141,15 @@ def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tupl
     return found
 
 
-def stats(matrix: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-column min, max, mean, std over finite values and the NaN/inf count (rows x columns in)."""
-    clean = np.where(np.isfinite(matrix), matrix, np.nan)
-    n = np.count_nonzero(~np.isnan(clean), axis=0)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return {
-                "min": np.nanmin(clean, axis=0), "max": np.nanmax(clean, axis=0),
-                "mean": np.nanmean(clean, axis=0), "std": np.nanstd(clean, axis=0),
-                "nan_count": matrix.shape[0] - n,
-            }
+def stats(x: np.ndarray) -> dict[str, float | int | None]:
+    """min, max, mean, std over the finite values of one channel, and its NaN/inf count."""
+    finite = np.isfinite(x)
+    bad = int(x.size - np.count_nonzero(finite))
+    if bad == x.size:
+        return {"min": None, "max": None, "mean": None, "std": None, "nan_count": bad}
+    v = x if bad == 0 else x[finite]
+    return {"min": float(v.min()), "max": float(v.max()), "mean": float(v.mean()), "std": float(v.std()),
+            "nan_count": bad}
 
 
 def fill_gaps(t: np.ndarray, columns: dict[str, np.ndarray], step: float, max_gap_s: float,

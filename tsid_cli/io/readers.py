@@ -150,20 +150,21 @@ def _is_number(cell: str) -> bool:
 
 
 def _looks_like_units(cells: list[str]) -> bool:
-    """A row is a units row when no cell is a number and most non-empty cells are known units."""
+    """A row is a units row when most non-empty cells are known units, some cell is not a
+    number, and every number in it is a unit ("1", the dimensionless unit)."""
     from . import units as U
 
     filled = [c for c in cells if c]
-    if not filled or any(_is_number(c) for c in filled):
-        return False
-    known = 0
+    known = []
     for c in filled:
         try:
             U.lookup(c)
-            known += 1
+            known.append(c)
         except U.UnknownUnit:
             pass
-    return 2 * known >= len(filled)
+    numbers = [c for c in filled if _is_number(c)]
+    return (bool(filled) and len(numbers) < len(filled) and 2 * len(known) >= len(filled)
+            and all(c in known for c in numbers))
 
 
 def _line_map(data_lines: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -229,7 +230,6 @@ def _read_csv(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
         skip_rows=cmap.skip_lines + (1 if names else 0),
         column_names=col_names,
         skip_rows_after_names=1 if units is not None else 0,
-        block_size=1 << 24,
     )
     convert = pcsv.ConvertOptions(
         column_types={col_names[i]: pa.float64() for i in include},
