@@ -1,0 +1,408 @@
+"""Data compatibility by flight-path reconstruction (FPR): kinematics driven by measured
+accelerations and rates, fitted by output-error ML to the measured air data and attitudes.
+
+States (air-relative body velocities, attitudes, altitude): u v w (m/s), phi theta psi (rad),
+h (m). With a steady wind the air-relative body velocities obey the same equations as the
+inertial ones, so no wind parameters are needed:
+    u' = r v - q w - g sin(theta) + ax      phi'   = p + (q sin(phi) + r cos(phi)) tan(theta)
+    v' = p w - r u + g cos(theta) sin(phi) + ay   theta' = q cos(phi) - r sin(phi)
+    w' = q u - p v + g cos(theta) cos(phi) + az   psi' = (q sin(phi) + r cos(phi)) / cos(theta)
+    h' = u sin(theta) - (v sin(phi) + w cos(phi)) cos(theta)
+Inputs (INPUTS): specific force at the c.g. ax ay az (m/s^2) and rates p q r (rad/s), each read as
+measured = true + bias_<ch>. Outputs (OUTPUTS): v_tas, alpha, beta seen at the pitot and vane
+positions (lever arms, `levers.flow_at`) and phi theta psi h; each read as
+measured(t) = scale_<ch> * true(t - skew_<ch>) + bias_<ch>. Any channel may carry a time skew
+(s), inputs included. Each segment has its own initial state x0_<state>_<segment>.
+
+`FprData` holds the segments; `catalog` lists every sensor-error parameter with its nominal
+value; `fit` runs `estimation.oem.estimate` and returns a `Compatibility` (estimates with
+Cramer-Rao and colored-residual sigmas, reconstructed outputs, residual RMS per channel).
+`correct` applies estimated errors to a flight's channels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import airdata, levers
+
+G = 9.80665
+STATES = ("u", "v", "w", "phi", "theta", "psi", "h")
+INPUTS = ("ax", "ay", "az", "p", "q", "r")
+OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
+AIR = ("v_tas", "alpha", "beta")
+UNITS = {"ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2", "p": "rad/s", "q": "rad/s", "r": "rad/s",
+         "v_tas": "m/s", "alpha": "rad", "beta": "rad", "phi": "rad", "theta": "rad", "psi": "rad",
+         "h": "m"}
+STATE_UNITS = {"u": "m/s", "v": "m/s", "w": "m/s", "phi": "rad", "theta": "rad", "psi": "rad", "h": "m"}
+DEFAULT_FREE = ("bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",
+                "scale_alpha", "bias_alpha", "scale_beta", "bias_beta")
+
+
+@dataclass
+class Param:
+    name: str
+    value: float
+    free: bool
+    unit: str
+    kind: str          # bias | scale | skew | initial
+    channel: str       # sensor channel, or state name for initial values
+
+
+@dataclass
+class FprData:
+    """Segments padded to one length N, at one step dt (s).
+
+    t [S, N] s; u [S, N, 6] measured INPUTS (accelerations already at the c.g.); z [S, N, ny]
+    measured outputs (psi unwrapped); mask [S, N]; arms: sensor (pitot, alpha, beta) ->
+    lever arm [S, N, 3] m; outputs: the output channel names of z.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    z: np.ndarray
+    mask: np.ndarray
+    dt: float
+    outputs: tuple[str, ...]
+    arms: dict[str, np.ndarray]
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def segments(self) -> int:
+        return self.t.shape[0]
+
+
+def catalog(outputs: tuple[str, ...], free: set[str], values: dict[str, float] | None = None,
+            skews: tuple[str, ...] = (), position_error: bool = False) -> list[Param]:
+    """Sensor-error parameters: input and output scale factors and biases, the chosen time skews
+    and (with `position_error`) the static-source coefficients pe_k0, pe_kalpha; `free` names the
+    estimated ones, `values` overrides nominal values (scale 1, others 0)."""
+    values = values or {}
+    out = []
+    for ch in (*INPUTS, *outputs):
+        out.append(Param(f"scale_{ch}", 1.0, False, "1", "scale", ch))
+        out.append(Param(f"bias_{ch}", 0.0, False, UNITS[ch], "bias", ch))
+    for ch in skews:
+        out.append(Param(f"skew_{ch}", 0.0, False, "s", "skew", ch))
+    if position_error:
+        out.append(Param("pe_k0", 0.0, False, "1", "position_error", "p_static"))
+        out.append(Param("pe_kalpha", 0.0, False, "1/rad", "position_error", "p_static"))
+    for p in out:
+        p.free = p.name in free
+        p.value = float(values.get(p.name, p.value))
+    return out
+
+
+def initial_states(data: FprData, shared: list[Param], theta: np.ndarray) -> np.ndarray:
+    """Start values of every segment's state [S, 7] from its first valid samples, with the
+    sensor errors in theta removed."""
+    val = dict(zip([p.name for p in shared], theta, strict=True))
+    x0 = np.zeros((data.segments, len(STATES)))
+    for s in range(data.segments):
+        k = int(np.flatnonzero(data.mask[s])[0])
+        z = {ch: (data.z[s, k, j] - val[f"bias_{ch}"]) / val[f"scale_{ch}"] for j, ch in enumerate(data.outputs)}
+        speed, alpha, beta = z.get("v_tas", 100.0), z.get("alpha", 0.0), z.get("beta", 0.0)
+        x0[s, :3] = levers.body_velocity(np.float64(speed), np.float64(alpha), np.float64(beta))
+        x0[s, 3:] = [z.get("phi", 0.0), z.get("theta", 0.0), z.get("psi", 0.0), z.get("h", 0.0)]
+    return x0
+
+
+class Reconstruction:
+    """The FPR model as `simulate(theta[B, P]) -> (y[B, S, N, ny], diverged[B, S])` for oem.
+
+    theta = shared sensor-error parameters, then 7 initial states per segment. Members that share
+    one segment's parameters (the finite-difference perturbations of another segment's initial
+    state) are integrated once.
+    """
+
+    def __init__(self, data: FprData, shared: list[Param]):
+        self.data = data
+        self.shared = shared
+        self.ns = len(shared)
+        self.index = {p.name: i for i, p in enumerate(shared)}
+        self.skews = [(p.channel, i) for i, p in enumerate(shared) if p.kind == "skew"]
+
+    def names(self) -> list[str]:
+        seg = self.data.names or [str(s) for s in range(self.data.segments)]
+        return [p.name for p in self.shared] + [f"x0_{x}_{n}" for n in seg for x in STATES]
+
+    def simulate(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = self.data
+        nb, ns, S = theta.shape[0], self.ns, d.segments
+        x0 = theta[:, ns:].reshape(nb, S, len(STATES))
+        seg_of, rows, inverse = [], [], np.empty((nb, S), int)
+        for s in range(S):
+            key = np.concatenate([theta[:, :ns], x0[:, s]], axis=1)
+            uniq, inv = np.unique(key, axis=0, return_inverse=True)
+            inverse[:, s] = len(rows) + inv.reshape(-1)
+            rows.extend(uniq)
+            seg_of.extend([s] * len(uniq))
+        rows = np.asarray(rows)
+        seg_of = np.asarray(seg_of)
+        y = self._run(rows[:, :ns], rows[:, ns:], seg_of)          # [M, N, ny]
+        out = y[inverse]                                             # [B, S, N, ny]
+        bad = ~np.isfinite(np.where(d.mask[None, :, :, None], out, 0.0)).all(axis=(2, 3))
+        return out, bad
+
+    def _run(self, par: np.ndarray, x0: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """Outputs [M, N, ny] of M members with shared parameters par [M, ns], x0 [M, 7]."""
+        u = self.inputs(par, seg)
+        return self.observe(self.integrate(u, x0), u, par, seg)
+
+    def inputs(self, par: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """True inputs [N, 6, M]: measured ones skewed back and with their biases removed."""
+        d = self.data
+        u = np.moveaxis(d.u[seg], 0, -1)                                  # [N, 6, M]
+        for ch, i in self.skews:
+            if ch in INPUTS:
+                j = INPUTS.index(ch)
+                u[:, j] = shift(u[:, j].T, -par[:, i] / d.dt).T
+        bias = np.stack([par[:, self.index[f"bias_{ch}"]] for ch in INPUTS])   # [6, M]
+        scale = np.stack([par[:, self.index[f"scale_{ch}"]] for ch in INPUTS])
+        return (u - bias[None]) / scale[None]
+
+    def integrate(self, u: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """States [N, 7, M] from x0 [M, 7] under inputs u [N, 6, M] (RK4, inputs linear in a step)."""
+        from ..dynamics.integrate import integrate
+
+        u_mid = 0.5 * (u[1:] + u[:-1])
+
+        def rhs(x, k, c):
+            a = u[k] if c == 0.0 else (u_mid[k] if c == 0.5 else u[k + 1])
+            return kinematics(x, a)
+
+        return integrate(rhs, x0.T.copy(), u.shape[0] - 1, self.data.dt, "rk4")
+
+    def observe(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray,
+                skew: bool = True) -> np.ndarray:
+        """Measured-output model [M, N, ny] from states x [N, 7, M] and true inputs u [N, 6, M]."""
+        d = self.data
+        ix = self.index
+        omega = u[:, 3:6]
+        vel = x[:, 0:3]
+        pe = "pe_k0" in ix
+        if pe:
+            alpha_cg = np.arctan2(x[:, 2], x[:, 0])
+            speed_cg = np.sqrt((vel * vel).sum(axis=1))
+            h_ind, v_ind = airdata.indicated(x[:, 6], speed_cg, alpha_cg, par[:, ix["pe_k0"]], par[:, ix["pe_kalpha"]])
+        cols = []
+        for ch in d.outputs:
+            if pe and ch == "h":
+                val = h_ind
+            elif pe and ch == "v_tas":
+                val = v_ind
+            elif ch in AIR:
+                arm = np.moveaxis(d.arms[_SENSOR[ch]][seg], 0, -1)         # [N, 3, M]
+                local = vel + np.cross(omega, arm, axis=1)
+                speed = np.sqrt((local * local).sum(axis=1))
+                if ch == "v_tas":
+                    val = speed
+                elif ch == "alpha":
+                    val = np.arctan2(local[:, 2], local[:, 0])
+                else:
+                    val = np.arcsin(local[:, 1] / speed)
+            else:
+                val = x[:, STATES.index(ch)]
+            cols.append(par[:, ix[f"scale_{ch}"]] * val + par[:, ix[f"bias_{ch}"]])
+        y = np.moveaxis(np.stack(cols, axis=-1), 1, 0)                    # [M, N, ny]
+        if skew:
+            for ch, i in self.skews:
+                if ch in d.outputs:
+                    j = d.outputs.index(ch)
+                    y[:, :, j] = shift(y[:, :, j], par[:, i] / d.dt)
+        return y
+
+
+_SENSOR = {"v_tas": "pitot", "alpha": "alpha", "beta": "beta"}
+
+
+def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """State derivative [7, ...] of states x [7, ...] under inputs a = (ax ay az p q r) [6, ...]."""
+    u, v, w, phi, th, _, _ = x
+    ax, ay, az, p, q, r = a
+    sphi, cphi, sth, cth = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th)
+    qr = q * sphi + r * cphi
+    out = np.empty_like(x)
+    out[0] = r * v - q * w - G * sth + ax
+    out[1] = p * w - r * u + G * cth * sphi + ay
+    out[2] = q * u - p * v + G * cth * cphi + az
+    out[3] = p + qr * sth / cth
+    out[4] = q * cphi - r * sphi
+    out[5] = qr / cth
+    out[6] = u * sth - (v * sphi + w * cphi) * cth
+    return out
+
+
+def shift(y: np.ndarray, lag: np.ndarray) -> np.ndarray:
+    """y [M, N] delayed by lag [M] samples (fractional), y_out[k] = y[k - lag], linear
+    interpolation, held at the ends."""
+    n = y.shape[-1]
+    pos = np.clip(np.arange(n)[None, :] - np.asarray(lag, float)[:, None], 0.0, n - 1.0)
+    i0 = np.minimum(np.floor(pos).astype(int), n - 2)
+    f = pos - i0
+    a = np.take_along_axis(y, i0, axis=1)
+    b = np.take_along_axis(y, i0 + 1, axis=1)
+    return a + f * (b - a)
+
+
+def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Standard deviation [6] of white noise on each measured input u [S, N, 6], from the median
+    absolute second difference (robust to manoeuvres; a smooth signal contributes ~ u'' dt^2)."""
+    d2 = u[:, 2:] - 2.0 * u[:, 1:-1] + u[:, :-2]
+    ok = mask[:, 2:] & mask[:, 1:-1] & mask[:, :-2]
+    d2 = d2[ok]
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return 1.4826 * mad / np.sqrt(6.0)
+
+
+def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, sigma_u: np.ndarray) -> np.ndarray:
+    """Information-like matrix Q [P, P] of the measured-input noise seen by an output-error fit.
+
+    The white noise eps_k (std sigma_u [6]) on the inputs that drive the reconstruction moves the
+    outputs by the linearised response dy_t = C_t Phi(t, k+1) B_k dt eps_k + D_k eps_k; with the
+    weighted sensitivities w [S, N, ny, P] (R^-1 dy/dtheta, zero where masked) the estimate's
+    covariance grows from M^-1 to M^-1 + M^-1 Q M^-1, Q = sum_k J_k^T diag(sigma_u^2) J_k,
+    J_k = sum_{t>k} w_t^T dy_t/deps_k. J is found by one backward (adjoint) sweep per segment,
+    with Jacobians along the fitted trajectory by finite differences.
+    """
+    d = model.data
+    ns, S, nx = model.ns, d.segments, len(STATES)
+    seg = np.arange(S)
+    par = np.repeat(theta[None, :ns], S, axis=0)
+    x0 = theta[ns:].reshape(S, nx)
+    u = model.inputs(par, seg)                                            # [N, 6, S]
+    x = model.integrate(u, x0)                                            # [N, 7, S]
+    f0 = _f(x, u)
+    y0 = model.observe(x, u, par, seg, skew=False)                        # [S, N, ny]
+    hx = 1e-6 * np.maximum(np.abs(x), 1.0)
+    hu = 1e-6 * np.maximum(np.abs(u), 1.0)
+    A = np.empty((x.shape[0], nx, nx, S))
+    C = np.empty(y0.shape + (nx,))
+    for i in range(nx):
+        xp = x.copy()
+        xp[:, i] += hx[:, i]
+        A[:, :, i] = (_f(xp, u) - f0) / hx[:, i][:, None]
+        C[..., i] = (model.observe(xp, u, par, seg, skew=False) - y0) / hx[:, i].T[:, :, None]
+    B = np.empty((x.shape[0], nx, len(INPUTS), S))
+    D = np.empty(y0.shape + (len(INPUTS),))
+    for j in range(len(INPUTS)):
+        up = u.copy()
+        up[:, j] += hu[:, j]
+        B[:, :, j] = (_f(x, up) - f0) / hu[:, j][:, None]
+        D[..., j] = (model.observe(x, up, par, seg, skew=False) - y0) / hu[:, j].T[:, :, None]
+    Ad = np.moveaxis(A, -1, 1) * d.dt                                     # [N, S, 7, 7]
+    Phi = np.eye(nx) + Ad + 0.5 * Ad @ Ad
+    Bt = np.moveaxis(B, -1, 1) * d.dt                                     # [N, S, 7, 6]
+    var = sigma_u**2
+    n = w.shape[1]
+    lam = np.zeros((S, nx, w.shape[-1]))
+    q = np.zeros((w.shape[-1], w.shape[-1]))
+    for k in range(n - 1, -1, -1):
+        ck = np.einsum("syi,syp->sip", C[:, k], w[:, k])
+        jk = np.einsum("syj,syp->sjp", D[:, k], w[:, k])
+        if k < n - 1:
+            jk += np.einsum("sij,sip->sjp", Bt[k], lam)
+            lam = np.einsum("sij,sip->sjp", Phi[k], lam)
+        lam += ck
+        jk *= d.mask[:, k][:, None, None]
+        q += np.einsum("sjp,j,sjq->pq", jk, var, jk)
+    return q
+
+
+def _f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """kinematics on trajectories x [N, 7, M], u [N, 6, M] -> [N, 7, M]."""
+    return np.moveaxis(kinematics(np.moveaxis(x, 1, 0), np.moveaxis(u, 1, 0)), 0, 1)
+
+
+@dataclass
+class Compatibility:
+    """The fit: every parameter (sensor errors, then initial states) with CR and colored-residual
+    sigmas; reconstructed outputs y and residuals [S, N, ny]; residual RMS per output channel."""
+
+    params: list[Param]
+    value: np.ndarray
+    std: np.ndarray
+    std_corrected: np.ndarray
+    std_total: np.ndarray
+    corr: np.ndarray
+    y: np.ndarray
+    residuals: np.ndarray
+    rms: dict[str, float]
+    input_noise: dict[str, float]
+    iterations: int
+    converged: bool
+    warnings: list[str]
+    seconds: float
+
+    def errors(self) -> list[dict]:
+        """Sensor-error entries (free ones estimated, fixed ones with sigma None)."""
+        out = []
+        for i, p in enumerate(self.params):
+            if p.kind == "initial":
+                continue
+            out.append({
+                "name": p.name, "channel": p.channel, "kind": p.kind, "value": float(self.value[i]),
+                "sigma": _num(self.std[i]) if p.free else None,
+                "sigma_corrected": _num(self.std_corrected[i]) if p.free else None,
+                "sigma_total": _num(self.std_total[i]) if p.free else None,
+                "unit": p.unit, "estimated": p.free,
+            })
+        return out
+
+    def sensor_values(self) -> dict[str, float]:
+        return {p.name: float(self.value[i]) for i, p in enumerate(self.params) if p.kind != "initial"}
+
+
+def _num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int = 30) -> Compatibility:
+    """Output-error fit of the free sensor errors and every segment's initial state."""
+    from ..estimation.oem import estimate
+
+    model = Reconstruction(data, shared)
+    th_shared = np.array([p.value for p in shared])
+    x0 = initial_states(data, shared, th_shared)
+    theta0 = np.concatenate([th_shared, x0.reshape(-1)])
+    free = np.concatenate([[p.free for p in shared], np.ones(x0.size, bool)])
+    lower = np.full(theta0.size, -np.inf)
+    upper = np.full(theta0.size, np.inf)
+    for i, p in enumerate(shared):
+        if p.kind == "scale":
+            lower[i], upper[i] = 0.5, 2.0
+        elif p.kind == "skew":
+            lower[i], upper[i] = -1.0, 1.0
+        elif p.kind == "position_error":
+            lower[i], upper[i] = -0.2, 0.2
+    res = estimate(model.simulate, data.z, data.mask, theta0, names=model.names(), free=free, lower=lower,
+                   upper=upper, output_names=list(data.outputs), segment_names=data.names or None,
+                   tol=tol, max_iter=max_iter)
+    sigma_u = input_noise(data.u, data.mask)
+    idx = np.flatnonzero(res.free)
+    sens = sensitivities(model, res.value, idx)
+    w = sens * (data.mask[..., None] / res.r)[..., None]
+    q = input_noise_info(model, res.value, w, sigma_u)
+    cov = np.nan_to_num(res.cov[np.ix_(idx, idx)])
+    total = np.full(res.value.size, np.nan)
+    total[idx] = np.sqrt(np.maximum(np.diag(res.cov)[idx] + np.diag(cov @ q @ cov), 0.0))
+    seg = data.names or [str(s) for s in range(data.segments)]
+    params = list(shared) + [Param(f"x0_{x}_{n}", 0.0, True, STATE_UNITS[x], "initial", x)
+                             for n in seg for x in STATES]
+    rms = {ch: float(res.rms_total[j]) for j, ch in enumerate(data.outputs)}
+    return Compatibility(params=params, value=res.value, std=res.std, std_corrected=res.std_corrected,
+                         std_total=total, corr=res.corr, y=res.y, residuals=res.residuals, rms=rms,
+                         input_noise=dict(zip(INPUTS, map(float, sigma_u), strict=True)),
+                         iterations=res.iterations, converged=res.converged, warnings=list(res.warnings),
+                         seconds=res.seconds)
+
+
+def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray, rel_step: float = 1e-6) -> np.ndarray:
+    """Forward-difference output sensitivities [S, N, ny, len(idx)] at theta."""
+    h = rel_step * np.maximum(np.abs(theta[idx]), 1e-3)
+    batch = np.repeat(theta[None], 1 + len(idx), axis=0)
+    batch[1 + np.arange(len(idx)), idx] += h
+    y, _ = model.simulate(batch)
+    return np.moveaxis((y[1:] - y[0]) / h[:, None, None, None], 0, -1)

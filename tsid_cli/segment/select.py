@@ -1,0 +1,120 @@
+"""`--where` filters over a table of segments, parsed by the model engine's safe expression
+compiler (tsid_cli.model.expr), never evaluated as Python.
+
+    where(columns, "kind == 'elevator_3211' and flap_deg == 0 and h > 2000")
+
+`columns` maps column name -> 1-D array (numbers, or text for columns such as `kind` and
+`flight`). Text values may be compared with `==` and `!=` against a quoted string: each string
+literal is replaced, before parsing, by a code number that the text columns are encoded with,
+so the compiled expression only ever sees numbers. Errors name the filter and the bad token:
+unknown column, string against a number column, a string no text column contains, ordering
+comparison of text, or anything the expression compiler refuses.
+"""
+
+from __future__ import annotations
+
+import io
+import tokenize
+
+import numpy as np
+
+from ..errors import TsidError
+from ..model import expr as E
+
+CODE0 = 7.0e15           # text codes: CODE0 + i, far from any number a segment table holds
+
+
+def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> np.ndarray:
+    """Boolean mask of the rows for which the filter `text` is true."""
+    n = len(next(iter(columns.values()))) if columns else 0
+    shown = f'{label} "{text}"'
+    texts = {k: np.asarray(v).astype(str) for k, v in columns.items() if _is_text(v)}
+    vocab = sorted({s for v in texts.values() for s in v.tolist()})
+    code = {s: CODE0 + i for i, s in enumerate(vocab)}
+    literals: dict[float, str] = {}
+    clean = _replace_strings(text, code, literals, shown, vocab, texts)
+    try:
+        node = E.parse(clean, label)
+    except TsidError as err:
+        problem = str(err).split('": ', 1)[-1]
+        raise TsidError(f"{shown}: {problem}") from None
+    unknown = sorted(E.names(node) - set(columns))
+    if unknown:
+        raise TsidError(f"{shown}: unknown column '{unknown[0]}' (columns: {', '.join(sorted(columns))})")
+    for bad in ("table", "delay"):
+        if E.uses(node, bad):
+            raise TsidError(f"{shown}: {bad}() is not available in a filter")
+    _check_text_use(node, set(texts), literals, shown)
+    names = sorted(E.names(node))
+    slot = {k: i for i, k in enumerate(names)}
+    values = []
+    for k in names:
+        if k in texts:
+            values.append(np.array([code[s] for s in texts[k].tolist()], dtype=float))
+        else:
+            values.append(np.asarray(columns[k], dtype=float))
+    with np.errstate(all="ignore"):
+        out = np.asarray(E.build(node, slot, {})(values), dtype=float)
+    return np.broadcast_to(np.nan_to_num(out, nan=0.0) != 0, (n,)).copy()
+
+
+def _is_text(v) -> bool:
+    a = np.asarray(v)
+    return a.dtype.kind in ("U", "S", "O")
+
+
+def _replace_strings(text: str, code: dict[str, float], literals: dict[float, str], shown: str,
+                     vocab: list[str], texts: dict[str, np.ndarray]) -> str:
+    """`text` with every string literal replaced by its code number (a lexer pass, no parsing)."""
+    lines = text.splitlines(keepends=True) or [""]
+    starts = np.cumsum([0] + [len(x) for x in lines])
+    out, pos = [], 0
+    try:
+        tokens = list(tokenize.generate_tokens(io.StringIO(text).readline))
+    except (tokenize.TokenError, SyntaxError) as err:
+        raise TsidError(f"{shown}: cannot read the filter ({err.args[0] if err.args else err})") from None
+    for tok in tokens:
+        if tok.type != tokenize.STRING:
+            continue
+        raw = tok.string
+        if raw[0] not in "'\"" or raw[:3] in ('"""', "'''") or "\\" in raw:
+            raise TsidError(f"{shown}: string {raw} is not allowed (plain quoted text only, e.g. 'elevator_3211')")
+        value = raw[1:-1]
+        if value not in code:
+            where_ = "; ".join(f"{k}: {', '.join(sorted(set(v.tolist()))[:12])}" for k, v in sorted(texts.items()))
+            raise TsidError(f"{shown}: no text column holds '{value}'" + (f" ({where_})" if vocab else
+                                                                          " (the table has no text columns)"))
+        a = int(starts[tok.start[0] - 1] + tok.start[1])
+        b = int(starts[tok.end[0] - 1] + tok.end[1])
+        out.append(text[pos:a])
+        out.append(f"({code[value]:.1f})")
+        literals[code[value]] = value
+        pos = b
+    out.append(text[pos:])
+    return "".join(out)
+
+
+def _check_text_use(node: E.Node, texts: set[str], literals: dict[float, str], shown: str) -> None:
+    """Text columns and string codes only meet each other, in == or != comparisons."""
+    allowed: set[int] = set()
+    for n in E.walk(node):
+        if n.op in E.COMPARE.values() and len(n.args) == 2:
+            a, b = n.args
+            is_code = [x.op == "num" and x.value in literals for x in (a, b)]
+            is_text = [x.op == "name" and x.value in texts for x in (a, b)]
+            if any(is_code) or any(is_text):
+                if not ((is_code[0] and is_text[1]) or (is_text[0] and is_code[1])):
+                    side = a if (is_code[0] or is_text[0]) else b
+                    what = f"'{literals[side.value]}'" if side.op == "num" else f"column '{side.value}'"
+                    raise TsidError(f"{shown}: text {what} can only be compared with == or != to "
+                                    "a quoted string or a text column")
+                if n.op not in ("eq", "ne"):
+                    raise TsidError(f"{shown}: text can only be compared with == or !=")
+                allowed.update((id(a), id(b)))
+    for n in E.walk(node):
+        if id(n) in allowed:
+            continue
+        if n.op == "num" and n.value in literals:
+            raise TsidError(f"{shown}: string '{literals[n.value]}' must be compared with a text column (== or !=)")
+        if n.op == "name" and n.value in texts:
+            raise TsidError(f"{shown}: text column '{n.value}' must be compared with a quoted string (== or !=)")
