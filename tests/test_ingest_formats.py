@@ -235,3 +235,19 @@ def test_cli_summary_and_json(tmp_path):
     (f,) = doc["flights"]
     assert f["flight"] == "f_csv" and f["rows"] == N and f["t0"] == 0.0 and f["t1"] == pytest.approx(T[-1])
     assert f["parquet"] == "f_csv.parquet" and f["findings"] == []
+
+
+def test_spreadsheet_exports_bom_crlf_trailing_delimiter(tmp_path):
+    by_name = load_map(_write(tmp_path, "m.toml", '[channels.t]\nsource = "time"\nunit = "s"\n'
+                                                  '[channels.q]\nsource = "q"\nunit = "deg/s"\n'))
+    by_index = load_map(_write(tmp_path, "i.toml", '[map]\nheader = "none"\n[channels.t]\nsource = 1\nunit = "s"\n'
+                                                   '[channels.q]\nsource = 2\nunit = "deg/s"\n'))
+    cases = [
+        ("bom.csv", b"\xef\xbb\xbftime,q,\r\ns,deg/s,\r\n0,1,\r\n0.1,2,\r\n0.2,3,\r\n", by_name),
+        ("bom.asc", b"\xef\xbb\xbf0 1\n0.1 2\n0.2 3\n", by_index),
+        ("crlf.csv", b"0,1\r\n0.1,2\r\n0.2,3\r\n", by_index),
+    ]
+    for name, content, cmap in cases:
+        f = load(_write(tmp_path, name, content), cmap)
+        np.testing.assert_array_equal(f.columns["t"], [0.0, 0.1, 0.2], err_msg=name)
+        np.testing.assert_allclose(f.columns["q"], np.deg2rad([1.0, 2.0, 3.0]), rtol=1e-15, err_msg=name)

@@ -26,6 +26,7 @@ TEXT_EXT = {".csv": "csv", ".asc": "asc", ".txt": "asc", ".dat": "asc", ".mat": 
             ".parquet": "parquet", ".pq": "parquet"}
 NULLS = ["", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "-nan", "-NaN"]
 HEAD_BYTES = 1 << 16
+BOM = b"\xef\xbb\xbf"  # UTF-8 byte-order mark, as spreadsheet exports write it
 
 
 @dataclass
@@ -194,7 +195,7 @@ def _read_csv(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
     head = _head(path)
     _check_text(path, head, complete=len(head) < HEAD_BYTES)
     delim = cmap.delimiter
-    lines = [ln.rstrip(b"\r").decode("utf-8", "replace") for ln in _lines(head)]
+    lines = [ln.rstrip(b"\r").decode("utf-8", "replace") for ln in _lines(head.removeprefix(BOM))]
     lines = lines[cmap.skip_lines:]
     lines = [ln for ln in lines if ln != ""]
     if not lines:
@@ -203,11 +204,8 @@ def _read_csv(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
     names = units = None
     header_rows = 0
     if header != "none":
-        names = [c.strip() for c in lines[0].split(delim)]
+        names = [c.strip() or f"column {i + 1}" for i, c in enumerate(lines[0].split(delim))]
         header_rows = 1
-        for i, n in enumerate(names):
-            if not n:
-                raise TsidError(f"{path}: line {cmap.skip_lines + 1}: column {i + 1} of the header has no name")
         if all(_is_number(n) for n in names):
             raise TsidError(f"{path}: line {cmap.skip_lines + 1}: the header row is all numbers; "
                             f"set [map] header = \"none\" in {cmap.path} for a headerless file")
@@ -309,6 +307,8 @@ def _read_asc(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
     import pandas as pd
 
     data = _read_bytes(path)
+    if data.startswith(BOM):
+        data = b"   " + data[3:]
     _check_text(path, data, complete=True)
     buf = np.frombuffer(data, np.uint8)
     nl = np.flatnonzero(buf == 10)
