@@ -251,3 +251,10 @@ def test_spreadsheet_exports_bom_crlf_trailing_delimiter(tmp_path):
         f = load(_write(tmp_path, name, content), cmap)
         np.testing.assert_array_equal(f.columns["t"], [0.0, 0.1, 0.2], err_msg=name)
         np.testing.assert_allclose(f.columns["q"], np.deg2rad([1.0, 2.0, 3.0]), rtol=1e-15, err_msg=name)
+
+
+def test_derived_channel_division_by_zero_is_a_finding_not_a_warning_print(tmp_path, recwarn):
+    text = MAP_BY_NAME + '[channels.ratio]\nexpr = "q / (gear - gear)"\nrequired = false\n'
+    f = load(_write(tmp_path, "a.csv", _csv_text()), load_map(_write(tmp_path, "m.toml", text)))
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    assert [(x.check, x.severity) for x in f.findings if x.channel == "ratio"] == [("all_nonfinite", "warning")]

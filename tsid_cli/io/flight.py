@@ -133,7 +133,8 @@ def _convert(raw: RawLog, cmap: ChannelMap) -> tuple[dict[str, np.ndarray], dict
                     raise TsidError(f"{raw.path}: channel '{c.name}': needs '{absent[0]}', which this log lacks")
                 skipped.append({"channel": c.name, "source": c.expr, "reason": f"needs absent channel '{absent[0]}'"})
                 continue
-            value = np.asarray(evaluate(c.tree, columns), dtype=np.float64)
+            with np.errstate(all="ignore"):  # x/0 and the like become inf/NaN, reported by the checks
+                value = np.asarray(evaluate(c.tree, columns), dtype=np.float64)
             columns[c.name] = np.broadcast_to(value, (raw.nrows,)).copy() if value.ndim == 0 else value
             fields[c.name] = _field(c, f"expr: {c.expr}", c.unit.name)
             continue
