@@ -30,7 +30,7 @@ def integrate(rhs: Callable, x0: np.ndarray, n_steps: int, dt: float, method: st
     X = np.empty((n_steps + 1,) + x0.shape)
     X[0] = x0
     x = x0
-    h, h2, h6 = dt, 0.5 * dt, dt / 6.0
+    h, h2, h6, two = (np.array(c) for c in (dt, 0.5 * dt, dt / 6.0, 2.0))
     with np.errstate(all="ignore"):
         if method == "rk4":
             for k in range(n_steps):
@@ -39,7 +39,7 @@ def integrate(rhs: Callable, x0: np.ndarray, n_steps: int, dt: float, method: st
                 k3 = rhs(x + h2 * k2, k, 0.5)
                 k4 = rhs(x + h * k3, k, 1.0)
                 k2 += k3
-                k2 *= 2.0
+                k2 *= two
                 k1 += k2
                 k1 += k4
                 x = x + h6 * k1

@@ -296,10 +296,13 @@ def fold(node: Node) -> Node:
 # closures
 
 def build(node: Node, slot: dict[str, int], tables: dict[str, Table]) -> Callable:
-    """Closure f(v) evaluating the tree with variable `name` read from v[slot[name]]."""
+    """Closure f(v) evaluating the tree with variable `name` read from v[slot[name]].
+
+    Numbers are held as 0-d arrays: numpy combines those with arrays faster than Python floats.
+    """
     op = node.op
     if op == "num":
-        c = np.float64(node.value)
+        c = np.array(node.value)
         return lambda v: c
     if op == "name":
         i = slot[node.value]
@@ -323,10 +326,10 @@ def build(node: Node, slot: dict[str, int], tables: dict[str, Table]) -> Callabl
         u = UFUNC[op]
         a, b = node.args
         if b.op == "num":
-            cb = np.float64(b.value)
+            cb = np.array(b.value)
             return lambda v: u(fa(v), cb)
         if a.op == "num":
-            ca = np.float64(a.value)
+            ca = np.array(a.value)
             return lambda v: u(ca, fb(v))
         return lambda v: u(fa(v), fb(v))
     if op in COMPARE.values():

@@ -47,13 +47,12 @@ def build_statespace(spec: Spec) -> tuple[System, list[str]]:
         rest.add(s, b.build(node))
     deriv = Program()
     deriv.steps = delays.steps + defs.steps + rest.steps
-    out = Program()
-    out.steps = list(deriv.steps)
+    tail = Program()
     yslots = [b.add(f"_y_{k}") for k in spec.outputs]
     for s, node in zip(yslots, ynodes, strict=True):
-        out.add(s, b.build(node))
+        tail.add(s, b.build(node))
     extras = {"definitions": {k: b.slot[k] for k in spec.definitions}, "coefficients": {}}
-    system = System(b, deriv, out, dslots, yslots, extras, spec.options["method"],
+    system = System(b, deriv, tail, dslots, yslots, extras, spec.options["method"],
                     spec.options["input_hold"])
 
     def affine(theta: np.ndarray):

@@ -235,15 +235,17 @@ class SimResult:
 class System:
     """A compiled model ready to simulate; built by the kind modules via `Builder`."""
 
-    def __init__(self, b: Builder, deriv: Program, out: Program, dslots: list[int],
+    def __init__(self, b: Builder, deriv: Program, tail: Program, dslots: list[int],
                  yslots: list[int], extras: dict[str, dict[str, int]], method: str, hold: str,
-                 affine: Callable | None = None):
+                 affine: Callable | None = None, stacked: int | None = None):
         self.b = b
         self.slot = b.slot
         self.nslots = len(b.slot)
         self.static = b.static
         self.deriv = deriv
-        self.out = out
+        self.tail = tail                 # outputs (and derived values) after the derivatives
+        self.out = Program()
+        self.out.steps = deriv.steps + tail.steps
         self.dslots = dslots
         self.yslots = yslots
         self.extras = extras
@@ -255,6 +257,7 @@ class System:
         self.delays = b.delays
         self.data_delays = [d for d in b.delays if d.data]
         self.affine = affine
+        self.stacked = stacked           # slot receiving the whole state array [nx, ...]
         self._linear_ok: bool | None = None if affine is not None else False
 
     # -- set-up ------------------------------------------------------------------------------
@@ -282,6 +285,8 @@ class System:
             ctx.overrides = [(self.slot[k], val) for k, val in overrides.items()]
         for j, s in enumerate(self.state_slots):
             v[s] = x[j]
+        if self.stacked is not None:
+            v[self.stacked] = x
         for j, s in enumerate(self.exo_slots):
             v[s] = w[j]
         v[self.slot["t"]] = np.full(thetaM.shape[0], float(t))
@@ -322,25 +327,51 @@ class System:
         nx = len(sslots)
         deriv = self.deriv
         average = self.hold == "average"
+        stk = self.stacked
+        dtc = np.array(dt)
+        # with linear hold, stage 1 of step k is exactly sample k: outputs are taken from there
+        capture = not average
+        if capture:
+            Y = np.empty((N, len(self.yslots), M))
+            keep = self.extras if detail else {}
+            EX = {k: np.empty((N, M)) for group in keep.values() for k in group}
+            tail, yslots = self.tail, self.yslots
+            xslots = [(EX[k], s) for group in keep.values() for k, s in group.items()]
+
+            def grab(k):
+                tail.run(v)
+                for j, s in enumerate(yslots):
+                    Y[k, j] = v[s]
+                for arr, s in xslots:
+                    arr[k] = v[s]
 
         def rhs(x, k, c):
             for j, s in enumerate(sslots):
                 v[s] = x[j]
+            if stk is not None:
+                v[stk] = x
             w = Wmid[k] if (average or c == 0.5) else (W[k] if c == 0.0 else W[k + 1])
             for j, s in enumerate(wslots):
                 v[s] = w[j]
-            v[ts] = t0M + (k + c) * dt
+            v[ts] = t0M + (k + c) * dtc
             ctx.k = k
             ctx.c = c
             deriv.run(v)
             K = np.empty((nx, M))
             for j, s in enumerate(dslots):
                 K[j] = v[s]
+            if capture and c == 0.0:
+                grab(k)
             return K
 
         X = integrate(rhs, np.ascontiguousarray(x0.reshape(M, nx).T, dtype=float), N - 1, dt,
                       self.method)                               # [N, nx, M]
-        return self._finish(v, ctx, X, W, wslots, t0M, dt, n[seg], B, S, detail)
+        if not capture:
+            return self._finish(v, ctx, X, W, wslots, t0M, dt, n[seg], B, S, detail)
+        with np.errstate(all="ignore"):
+            rhs(X[N - 1], N - 1, 0.0)
+        return self._package(Y.transpose(2, 0, 1), X.transpose(2, 0, 1), n[seg], B, S, keep,
+                             {k: a.T for k, a in EX.items()}, False)
 
     def _data_delays(self, v, ctx, Et, t0M, dt, N, seg):
         if not self.data_delays:
@@ -380,6 +411,8 @@ class System:
                 ctx.post_k = kk
                 for j, s in enumerate(self.state_slots):
                     v[s] = X[k0:k1, j, :]
+                if self.stacked is not None:
+                    v[self.stacked] = X[k0:k1].transpose(1, 0, 2)
                 for j, s in enumerate(wslots):
                     v[s] = W[k0:k1, j, :]
                 v[ts] = t0M[None, :] + kk[:, None] * dt
