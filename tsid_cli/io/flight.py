@@ -11,6 +11,7 @@ description) and JSON-encoded schema metadata; `read_flight(path)` reads one bac
 from __future__ import annotations
 
 import json
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -125,6 +126,7 @@ def _convert(raw: RawLog, cmap: ChannelMap) -> tuple[dict[str, np.ndarray], dict
     columns: dict[str, np.ndarray] = {}
     fields: dict[str, dict[str, str]] = {}
     skipped: list[dict[str, str]] = []
+    uses = Counter(c.source for c in cmap.channels if c.source is not None)
     for c in cmap.channels:
         if c.expr is not None:
             absent = [n for n in c.needs if n not in columns]
@@ -145,9 +147,10 @@ def _convert(raw: RawLog, cmap: ChannelMap) -> tuple[dict[str, np.ndarray], dict
             continue
         unit = _unit(raw, c, cmap)
         x = raw.columns[c.source]
+        owned = x.flags.writeable and uses[c.source] == 1  # reader arrays are private to this load
         if c.calibration is not None:
-            x = np.polynomial.polynomial.polyval(x, c.calibration)
-        columns[c.name] = np.asarray(U.to_si(x, unit), dtype=np.float64)
+            x, owned = np.polynomial.polynomial.polyval(x, c.calibration), True
+        columns[c.name] = U.to_si(x, unit, inplace=owned)
         fields[c.name] = _field(c, raw.labels[c.source], unit.name)
     return columns, fields, skipped
 

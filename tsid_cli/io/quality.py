@@ -97,12 +97,12 @@ def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tupl
     `stuck_min_s` None skips the stuck check (configuration and on/off channels); `max_step`
     (s), the largest time step, lets the stuck check skip channels that cannot have a long run."""
     found = []
-    clean = np.abs(x) <= HUGE  # False for NaN, inf and corrupt values: one pass for the usual case
-    if clean.all():
-        finite, huge = clean, np.empty(0, int)
+    lo, hi = x.min(), x.max()  # NaN propagates: finite bounds within +-HUGE mean a clean channel
+    if -HUGE <= lo and hi <= HUGE:
+        finite, huge = np.ones(x.size, bool), np.empty(0, int)
     else:
         finite = np.isfinite(x)
-        huge = np.flatnonzero(finite & ~clean)
+        huge = np.flatnonzero(finite & (np.abs(x) > HUGE))
     if huge.size:
         i = int(huge[0])
         found.append(Finding("fatal", "huge_value", name, huge.size, float(t[i]), i,
@@ -143,6 +143,10 @@ def channel(name: str, x: np.ndarray, t: np.ndarray, required: bool, valid: tupl
 
 def stats(x: np.ndarray) -> dict[str, float | int | None]:
     """min, max, mean, std over the finite values of one channel, and its NaN/inf count."""
+    lo, hi = x.min(), x.max()  # NaN or inf anywhere shows in these: the usual case needs no mask
+    if np.isfinite(lo) and np.isfinite(hi):
+        return {"min": float(lo), "max": float(hi), "mean": float(x.mean()), "std": float(x.std()),
+                "nan_count": 0}
     finite = np.isfinite(x)
     bad = int(x.size - np.count_nonzero(finite))
     if bad == x.size:

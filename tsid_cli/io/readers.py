@@ -31,7 +31,8 @@ BOM = b"\xef\xbb\xbf"  # UTF-8 byte-order mark, as spreadsheet exports write it
 
 @dataclass
 class RawLog:
-    """Raw columns of one log. `columns[source]` is a float64 array in the log's own units."""
+    """Raw columns of one log. `columns[source]` is a float64 array in the log's own units,
+    private to this RawLog (the caller may overwrite writable ones)."""
 
     path: Path
     format: str

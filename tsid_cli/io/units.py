@@ -152,8 +152,14 @@ def known() -> list[str]:
     return list(_TABLE)
 
 
-def to_si(values, unit: Unit):
-    """Values (numpy array) in `unit` converted to SI; a no-op copy is avoided for SI units."""
+def to_si(values, unit: Unit, inplace: bool = False):
+    """Values (float numpy array) in `unit` converted to SI. SI values are returned as they are;
+    with `inplace` the conversion overwrites `values` (the caller owns the array)."""
     if unit.scale == 1.0 and unit.offset == 0.0:
         return values
-    return values * unit.scale + unit.offset
+    if not inplace:
+        return values * unit.scale + unit.offset
+    values *= unit.scale
+    if unit.offset:
+        values += unit.offset
+    return values
