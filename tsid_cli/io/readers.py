@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import TsidError
 from .channelmap import ChannelMap
 
-TEXT_EXT = {".csv": "csv", ".asc": "asc", ".txt": "asc", ".dat": "asc", ".mat": "mat",
+EXTENSIONS = {".csv": "csv", ".asc": "asc", ".txt": "asc", ".dat": "asc", ".mat": "mat",
             ".parquet": "parquet", ".pq": "parquet"}
 NULLS = ["", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "-nan", "-NaN"]
 HEAD_BYTES = 1 << 16
@@ -67,7 +67,7 @@ def flight_name(path: Path) -> str:
     if name.lower().endswith(".gz"):
         name = name[:-3]
     stem, dot, ext = name.rpartition(".")
-    return stem if dot and "." + ext.lower() in TEXT_EXT else name
+    return stem if dot and "." + ext.lower() in EXTENSIONS else name
 
 
 def detect_format(path: Path, cmap: ChannelMap) -> str:
@@ -77,9 +77,9 @@ def detect_format(path: Path, cmap: ChannelMap) -> str:
     if name.endswith(".gz"):
         name = name[:-3]
     ext = "." + name.rpartition(".")[2] if "." in name else ""
-    if ext not in TEXT_EXT:
+    if ext not in EXTENSIONS:
         raise TsidError(f"{path}: cannot tell the format from the extension '{ext}'; set [map] format in {cmap.path}")
-    return TEXT_EXT[ext]
+    return EXTENSIONS[ext]
 
 
 def read_log(path: Path, cmap: ChannelMap, sources: list[int | str]) -> RawLog:
