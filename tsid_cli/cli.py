@@ -121,6 +121,49 @@ def ingest(
 
 
 @app.command()
+def simulate(
+    campaign: Annotated[Path, typer.Argument(help="Campaign file (campaign.toml) or the folder holding it.")],
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for the logs and truth sidecars.")],
+    seed: Annotated[int | None, typer.Option("--seed", help="Random seed (default: the campaign's).")] = None,
+    only: Annotated[list[str] | None, typer.Option("--only", help="Test name or pattern (repeatable).")] = None,
+    withhold: Annotated[list[str] | None, typer.Option(
+        "--withhold", help="Effect switched off in the truth (repeatable), e.g. speedbrake_downwash.")] = None,
+    gzip: Annotated[bool, typer.Option("--gzip", help="Write .csv.gz logs.")] = False,
+    full: Annotated[bool, typer.Option("--full", help="The full basic grid instead of the default subset.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .simulate.run import simulate_campaign
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=err_console, disable=as_json) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, i: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=n)
+            bar.update(tasks[stage], completed=i)
+
+        summary = simulate_campaign(campaign, out_dir, seed=seed, only=only, withhold=withhold,
+                                    compress=gzip, full=full, progress=report)
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+        return
+    table = Table()
+    for col, just in (("test", "left"), ("kind", "left"), ("rows", "right"), ("seconds", "right"), ("log", "left")):
+        table.add_column(col, justify=just)
+    for t in summary["tests"]:
+        table.add_row(t["name"], t["kind"], str(t["rows"]), f"{t['duration_s']:.1f}", t["log"])
+    out.print(table)
+    withheld = ", ".join(summary["withheld"]) or "none"
+    out.print(f"{len(summary['tests'])} logs in {out_dir} (truth sidecars in {out_dir / 'truth'}); "
+              f"seed {summary['seed']}; withheld: {withheld}; {summary['simulated_s']:.0f} s simulated in "
+              f"{summary['wall_s']:.1f} s ({summary['sim_s_per_wall_s']} x real time)")
+
+
+@app.command()
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],
     work: WorkOpt = DEFAULT_WORK,
