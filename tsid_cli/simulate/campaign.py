@@ -515,7 +515,7 @@ def schedule(test: Test, trim: dict[str, float], t: np.ndarray, rng: np.random.G
     events: list[tuple[float, str]] = []
     for m in test.manoeuvres:
         jit = 1.0 + 0.05 * rng.standard_normal()
-        amp = m.amplitude * (1.0 if m.kind == "throttle_step" else scale) * jit
+        amp = m.amplitude * (1.0 if m.kind in ("throttle_step", "elevator_step") else scale) * jit
         if m.max_deg is not None:
             amp = math.copysign(min(abs(amp), m.max_deg), amp)
         if m.min_deg is not None:

@@ -233,22 +233,33 @@ def air_data(truth: dict, position_error) -> dict[str, np.ndarray]:
     }
 
 
+def shaft_power(thrust, V, rho):
+    """Shaft power (W) of one propeller giving `thrust` (N) at true airspeed V (m/s): momentum
+    theory P = T (V + v_i) / eta, v_i = (sqrt(V^2 + 2 T / (rho A)) - V) / 2."""
+    thrust = np.maximum(thrust, 0.0)
+    vi = 0.5 * (np.sqrt(V**2 + 2.0 * thrust / (rho * PROP_DISK_M2)) - V)
+    return thrust * (V + vi) / ETA_PROP
+
+
+def fuel_flow(power):
+    """Fuel flow (kg/s) of one engine at shaft power (W): 60 kg/h + 0.27 kg/kWh."""
+    return (60.0 + 0.27e-3 * power) / 3600.0
+
+
 def engines(truth: dict) -> dict[str, np.ndarray]:
-    """Engine instruments [B, N] SI from thrust, airspeed and density: shaft power from momentum
-    theory P = T (V + v_i) / eta with v_i = (sqrt(V^2 + 2T/(rho A)) - V) / 2, torque = P / P_ref,
-    fuel flow (60 kg/h + 0.27 kg/kWh), TGT, blade angle, governed rpm, oil temperature."""
+    """Engine instruments [B, N] SI from thrust, airspeed and density: torque = P / P_ref,
+    fuel flow, TGT, blade angle, governed rpm (small transient on torque changes), oil
+    temperature."""
     V, rho = truth["V"], truth["rho"]
     dt = np.diff(truth["t"][0, :2]).item() if truth["t"].shape[1] > 1 else 1.0
     out = {}
     for i in (1, 2):
-        T = np.maximum(truth[f"thrust_{i}"], 0.0)
-        vi = 0.5 * (np.sqrt(V**2 + 2.0 * T / (rho * PROP_DISK_M2)) - V)
-        power = T * (V + vi) / ETA_PROP
+        power = shaft_power(truth[f"thrust_{i}"], V, rho)
         tq = power / P_REF_W
-        rate = np.gradient(tq, dt, axis=-1)
+        rate = np.gradient(tq, dt, axis=-1) if tq.shape[-1] > 2 else 0.0 * tq
         out[f"torque_{i}"] = tq
         out[f"rpm_{i}"] = 1.0 + 0.002 * (tq - 0.5) + 0.01 * np.tanh(rate / 0.2)
-        out[f"fuel_flow_{i}"] = (60.0 + 0.27e-3 * power) / 3600.0
+        out[f"fuel_flow_{i}"] = fuel_flow(power)
         out[f"tgt_{i}"] = truth["T_air"] + 300.0 + 480.0 * tq
         out[f"blade_{i}"] = np.deg2rad(15.0 + 0.25 * V + 12.0 * tq)
         out[f"oil_temp_{i}"] = 273.15 + 72.0 + 6.0 * tq[:, :1] + 0.0 * tq

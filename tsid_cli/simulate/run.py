@@ -1,0 +1,291 @@
+"""`tsid simulate`: fly a campaign with the truth model and record it as the DAS would.
+
+`simulate_campaign(campaign, out, ...)`:
+1. read the campaign and the channel map, select tests (`only`: fnmatch patterns), load the truth
+   model and switch off the withheld effects (their parameters set as campaign.toml [effects]
+   says; `sensor_errors` records the measurands without any sensor error);
+2. trim every test in level flight (engine trim: alpha, elevator, power lever), build its inputs
+   (campaign.schedule), steady wind and optional Dryden gusts, and its initial state;
+3. integrate every test of the campaign in ONE batched engine call (RK4 at the log rate);
+4. per test: sensor measurands -> recorded channels (sensors.record), the raw CSV log
+   (das.write_log) and its truth sidecar (truth.write_truth); finally `campaign.json`.
+Deterministic for a seed: each test draws from its own generator seeded by (seed, test name).
+Outputs in `out`: `<test>.csv[.gz]`, `truth/<test>.parquet`, `truth/<test>.json`, `campaign.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import TsidError
+from ..workspace import sha256_file
+from . import campaign as C
+from . import sensors as SN
+from .das import write_log
+from .truth import write_truth
+from .turbulence import dryden, intensity, steady_wind_ned
+
+SENSOR_ERRORS = "sensor_errors"
+NO_LOAD_T = 1.0e6  # s, release time of a test without a load (never reached)
+# truth sidecar: engine output -> sidecar column (canonical names where they exist)
+SIDE_DEFINITIONS = ("alpha_H", "eps_H", "eta_H", "C_S", "CS_d", "alpha_d", "deps_dalpha", "CL_wb",
+                    "CLa_wb", "elev", "x_load", "m_on", "T_avail", "power_frac")
+INPUTS = ("de", "da", "dr", "sp_l", "sp_r", "pla", "dsb", "flap", "gear", "ramp", "event")
+
+Progress = Callable[[str, int, int], None]
+
+
+def apply_withheld(model, camp: C.Campaign, withhold: list[str]) -> np.ndarray:
+    """Truth parameter vector with the withheld effects switched off."""
+    theta = model.theta0.copy()
+    for eff in withhold:
+        if eff == SENSOR_ERRORS:
+            continue
+        if eff not in camp.effects:
+            known = ", ".join([*camp.effects, SENSOR_ERRORS])
+            raise TsidError(f"{camp.path}: --withhold '{eff}': unknown effect (known: {known})")
+        for name, value in camp.effects[eff].items():
+            if name not in model.param_names:
+                raise TsidError(f"{camp.path}: [effects.{eff}] sets '{name}', which is not a parameter of {camp.truth}")
+            theta[model.param_names.index(name)] = value
+    return theta
+
+
+def condition(test: C.Test, wind_ned: np.ndarray) -> dict[str, float]:
+    """Trim condition of a test: altitude, true airspeed, configuration and mass signals."""
+    v_tas, _ = SN.cas_to_tas(test.speed_kcas * C.KT, test.h_m)
+    loaded = test.load_kg > 0
+    return {
+        "h": test.h_m, "v_tas": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
+        "ramp": test.ramp, "dsb": 0.0, "da": 0.0, "dr": 0.0, "sp_l": 0.0, "sp_r": 0.0,
+        "m_plane0": test.mass_kg - test.load_kg,
+        "x_plane": test.aircraft_x_m if loaded else C.x_of_mac(test.cg_mac),
+        "m_load": test.load_kg, "x_load0": test.load_x0_m if loaded else 0.0,
+        "t_load0": test.load_release_s if loaded else NO_LOAD_T,
+        "t_load_out": test.t_load_out if loaded else NO_LOAD_T + test.load_travel_s,
+        "fuel_rate": 0.0, "wind_n": float(wind_ned[0]), "wind_e": float(wind_ned[1]),
+        "u_gust": 0.0, "v_gust": 0.0, "w_gust": 0.0,
+    }
+
+
+def initial_state(model, trim, cond: dict, heading: float, wind_ned: np.ndarray) -> np.ndarray:
+    """x0 of a trimmed test on `heading` (rad): air-relative velocity from the trim plus the wind
+    in body axes; position at the origin; extra states at their trim values."""
+    a, th = float(trim.alpha), float(trim.theta)
+    st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(heading), math.cos(heading)
+    wn, we, wd = wind_ned
+    wind_body = (ct * cp * wn + ct * sp * we - st * wd, -sp * wn + cp * we, st * cp * wn + st * sp * we + ct * wd)
+    V = cond["v_tas"]
+    vals = {"u": V * math.cos(a) + wind_body[0], "v": wind_body[1], "w": V * math.sin(a) + wind_body[2],
+            "p": 0.0, "q": 0.0, "r": 0.0, "phi": 0.0, "theta": th, "psi": heading, "h": cond["h"],
+            "x": 0.0, "y": 0.0, "eng": float(trim.thrust)}
+    missing = [s for s in model.states if s not in vals]
+    if missing:
+        raise TsidError(f"{model.spec.path}: simulate does not know the initial value of state '{missing[0]}'")
+    return np.array([vals[s] for s in model.states])
+
+
+def fuel_rate(v_tas: float, h: float, thrust_n: float) -> float:
+    """Total fuel flow (kg/s) of both engines at a thrust per engine (the engine instruments' model)."""
+    from ..model.atmosphere import isa
+
+    rho = float(isa(h)[2])
+    return 2.0 * float(SN.fuel_flow(SN.shaft_power(thrust_n, v_tas, rho)))
+
+
+def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = None,
+                      only: list[str] | None = None, withhold: list[str] | None = None,
+                      compress: bool = False, full: bool = False,
+                      progress: Progress | None = None) -> dict:
+    """Simulate and record a campaign; returns the summary written to `out`/campaign.json."""
+    from ..model import load_model
+
+    t_wall = time.perf_counter()
+    report = progress or (lambda stage, i, n: None)
+    camp = C.load_campaign(campaign, full=full)
+    withhold = list(dict.fromkeys(withhold or []))
+    tests = C.select(camp.tests, only, camp.path)
+    seed = camp.seed if seed is None else int(seed)
+    sensors = SN.load_sensors(camp.channels)
+    model = load_model(camp.truth)
+    theta = apply_withheld(model, camp, withhold)
+    dt = 1.0 / camp.rate_hz
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    prepared = []
+    for i, test in enumerate(tests):
+        report("trim", i, len(tests))
+        prepared.append(_prepare_test(model, theta, camp, test, seed, dt))
+    report("trim", len(tests), len(tests))
+
+    report("integrate", 0, 1)
+    data = model.prepare([p["segment"] for p in prepared])
+    x0 = np.stack([p["x0"] for p in prepared])[None]
+    res = model.simulate(theta[None, :], data, x0)
+    report("integrate", 1, 1)
+    bad = [tests[s].name for s in np.flatnonzero(res.diverged[0])]
+    if bad:
+        raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
+
+    summary_tests = []
+    for s, (test, prep) in enumerate(zip(tests, prepared, strict=True)):
+        report("record", s, len(tests))
+        n = int(data.n[s])
+        truth = _truth_arrays(model, res, prep["segment"], s, n)
+        info = {k: np.array([v]) for k, v in prep["info"].items()}
+        cols, noise = SN.record(sensors, truth, info, [prep["noise_rng"]], errors=SENSOR_ERRORS not in withhold)
+        log = write_log(out / test.name, truth["t"][0], {k: v[0] for k, v in cols.items()}, sensors, compress)
+        side_cols, describe = _sidecar_columns(model, res, truth, prep, s, n)
+        meta = _sidecar_meta(camp, model, theta, test, prep, withhold, seed, sensors, noise, log)
+        pq_path, js_path = write_truth(out / "truth" / test.name, side_cols, describe, meta)
+        summary_tests.append({
+            "name": test.name, "kind": test.kind, "log": log.name, "rows": n,
+            "duration_s": round((n - 1) * dt, 6), "log_sha256": sha256_file(log),
+            "truth": [str(pq_path.relative_to(out)), str(js_path.relative_to(out))],
+        })
+    report("record", len(tests), len(tests))
+    wall = time.perf_counter() - t_wall
+    simulated = sum(t["duration_s"] for t in summary_tests)
+    summary = {
+        "campaign": str(camp.path), "campaign_sha256": sha256_file(camp.path),
+        "truth_model": str(camp.truth), "truth_sha256": sha256_file(camp.truth),
+        "channels": str(camp.channels), "channels_sha256": sha256_file(camp.channels),
+        "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress,
+        "tsid_version": __version__, "tests": summary_tests, "simulated_s": simulated,
+        "wall_s": round(wall, 3), "sim_s_per_wall_s": round(simulated / wall, 2) if wall > 0 else None,
+    }
+    tmp = out / f".tmp-campaign.json.{os.getpid()}"
+    tmp.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, out / "campaign.json")
+    return summary
+
+
+def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: float) -> dict:
+    """Trim, inputs, gusts, initial state and per-test scalars of one test."""
+    ss_sched, ss_gust, ss_noise = C.test_seed(seed, test.name).spawn(3)
+    wind = steady_wind_ned(test.wind_kt, test.wind_from_deg)
+    cond = condition(test, wind)
+    try:
+        trim = model.trim(cond, theta)
+    except TsidError as err:
+        raise TsidError(f"{camp.path}: test '{test.name}': no trim ({err})") from None
+    thrust_each = float(trim.thrust) * _t_avail(cond)
+    cond["fuel_rate"] = fuel_rate(cond["v_tas"], cond["h"], thrust_each)
+    n = int(round(test.duration_s / dt)) + 1
+    t = np.arange(n) * dt
+    from ..model.atmosphere import isa
+
+    rho = float(isa(cond["h"])[2])
+    qbar = 0.5 * rho * cond["v_tas"] ** 2
+    sig, events = C.schedule(test, {"de": float(trim.elevator), "pla": float(trim.thrust),
+                                    "v_tas": cond["v_tas"], "qbar": qbar}, t, np.random.default_rng(ss_sched))
+    gust = dryden(np.array([cond["v_tas"]]), np.array([intensity(test.turbulence)]), n, dt,
+                  np.random.default_rng(ss_gust))[0]
+    seg = {"t": t, **sig}
+    for k in ("m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate", "wind_n", "wind_e"):
+        seg[k] = np.full(n, cond[k])
+    seg["u_gust"], seg["v_gust"], seg["w_gust"] = gust
+    heading = math.radians(test.heading_deg)
+    x0 = initial_state(model, trim, cond, heading, wind)
+    m_after = cond["m_plane0"]
+    info = {
+        "de_trim": float(trim.elevator), "t_load0": cond["t_load0"], "t_load_out": cond["t_load_out"],
+        "m_sheet": test.mass_kg, "m_load": test.load_kg, "xcg_mac_sheet": test.cg_mac,
+        "xcg_mac_after": (C.X_MAC_LE - cond["x_plane"]) / C.MAC_M if test.load_kg > 0 else test.cg_mac,
+        "fuel0": test.fuel_kg, "test_point": float(test.test_point),
+        "clock0": camp.clock_start_s + (test.test_point - 1) * camp.gap_s,
+        "lat0": math.radians(camp.site["lat_deg"]), "lon0": math.radians(camp.site["lon_deg"]),
+        "terrain_m": camp.site["terrain_ft"] * C.FT, "mag_var": math.radians(camp.site["mag_var_deg"]),
+        "alpha_warn": 0.21 - 0.033 * test.flap_deg * C.DEG,
+    }
+    return {"segment": seg, "x0": x0, "trim": trim, "cond": cond, "events": events, "info": info,
+            "noise_rng": np.random.default_rng(ss_noise), "m_after": m_after, "qbar": qbar}
+
+
+def _t_avail(cond: dict) -> float:
+    """Available thrust per engine (N) at the trim condition, as in the truth model's T_avail."""
+    from ..model.atmosphere import isa
+
+    rho = float(isa(cond["h"])[2])
+    return 70000.0 * (rho / 1.225) ** 0.75 / (1.0 + cond["v_tas"] / 123.0)
+
+
+def _truth_arrays(model, res, seg: dict, s: int, n: int) -> dict[str, np.ndarray]:
+    """The simulated flight of segment s as the sensors want it: [1, n] SI arrays (sensors.TRUTH),
+    outputs from the engine and inputs from the test's own input histories."""
+    y = {name: res.y[0, s, :n, j] for j, name in enumerate(model.outputs)}
+    rename = {"u": "u_gnd", "v": "v_gnd", "w": "w_gnd", "u_air": "u_rel", "v_air": "v_rel", "w_air": "w_rel",
+              "V": "v_tas", "x_n": "x_north", "y_e": "y_east", "ax_cg": "ax", "ay_cg": "ay", "az_cg": "az",
+              "x_cg": "xcg", "y_cg": "ycg", "z_cg": "zcg", "T_air": "t_air"}
+    out = {}
+    for key in SN.TRUTH:
+        src = rename.get(key, key)
+        if src in y:
+            out[key] = y[src]
+        elif key in seg:
+            out[key] = seg[key][:n]
+        elif key == "wind_d":
+            out[key] = np.zeros(n)
+        else:
+            raise TsidError(f"{model.spec.path}: the truth model gives no output '{src}' (needed by the sensors)")
+    return {k: np.asarray(v, float)[None, :] for k, v in out.items()}
+
+
+def _sidecar_columns(model, res, truth: dict, prep: dict, s: int, n: int) -> tuple[dict, dict]:
+    cols = {"t": truth["t"][0]}
+    for j, name in enumerate(model.outputs):
+        cols[name] = res.y[0, s, :n, j]
+    for k in INPUTS:
+        if k in truth:
+            cols[k] = truth[k][0]
+    cols["de_l"] = cols["de_r"] = truth["de"][0]
+    cols["da_r"], cols["da_l"] = truth["da"][0], -truth["da"][0]
+    info = prep["info"]
+    cols["load_release"] = (truth["t"][0] >= info["t_load0"]).astype(float)
+    cols["load_exit"] = (truth["t"][0] >= info["t_load_out"]).astype(float)
+    for k in ("wind_n", "wind_e", "u_gust", "v_gust", "w_gust"):
+        cols[k] = truth[k][0]
+    idx = model.states.index("eng") if "eng" in model.states else None
+    if idx is not None:
+        cols["eng"] = res.x[0, s, :n, idx]
+    describe = {}
+    for name in SIDE_DEFINITIONS:
+        if name in res.definitions:
+            cols[name] = res.definitions[name][0, s, :n]
+    for name, arr in res.coefficients.items():
+        cols[name] = arr[0, s, :n]
+        if "." in name:
+            describe[name] = f"term '{name.split('.', 1)[1]}' of {name.split('.', 1)[0]}"
+    return cols, describe
+
+
+def _sidecar_meta(camp, model, theta, test: C.Test, prep: dict, withhold, seed, sensors, noise, log: Path) -> dict:
+    from dataclasses import asdict
+
+    trim = prep["trim"]
+    spec = asdict(test)
+    spec["manoeuvres"] = [asdict(m) for m in test.manoeuvres]
+    return {
+        "test": spec,
+        "condition": prep["cond"],
+        "trim": {"alpha": float(trim.alpha), "theta": float(trim.theta), "de": float(trim.elevator),
+                 "pla": float(trim.thrust), "residual": float(np.max(np.abs(trim.residual)))},
+        "events": [{"t": round(float(t), 4), "event": e} for t, e in prep["events"]],
+        "info": prep["info"],
+        "parameters": dict(zip(model.param_names, map(float, theta), strict=True)),
+        "withheld": list(withhold), "seed": seed,
+        "sensors": [{**s.declared(), "noise_mean": float(np.mean(noise[s.source][0])),
+                     "noise_std": float(np.std(noise[s.source][0]))} for s in sensors],
+        "log": log.name, "log_sha256": sha256_file(log),
+        "truth_model": camp.truth.name, "truth_sha256": sha256_file(camp.truth),
+        "campaign_sha256": sha256_file(camp.path), "tsid_version": __version__,
+    }

@@ -1,0 +1,82 @@
+"""Truth sidecars: what really happened in each simulated test, for checking every later stage.
+
+Per log `<test>.csv[.gz]` the simulator writes `truth/<test>.parquet` and `truth/<test>.json`:
+- Parquet (one row per logged sample, float32 except `t`): true states and air data under their
+  canonical names (SI: rad, rad/s, m/s, m, Pa, kg, kg m^2, N), the true inputs and configuration,
+  wind and gusts, every aerodynamic coefficient and each of its terms as `<coef>.<term>` (e.g.
+  `CL.tail`, `Cm.speedbrake_downwash`, `Cn.ramp`), and the model's intermediate variables
+  (`alpha_H`, `eps_H`, `C_S`, `x_load`, ...). Field metadata: `unit` (SI) and `description`.
+- JSON: the test as flown (condition, schedule, events with times), the trim, the truth
+  parameters actually used (with withheld effects applied), the sensor error models used with
+  the realised noise mean/std per channel, seeds, file hashes and tsid version.
+`read_truth(path_without_suffix)` reads both back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+UNITS = {
+    "t": "s", "v_tas": "m/s", "alpha": "rad", "beta": "rad", "p": "rad/s", "q": "rad/s", "r": "rad/s",
+    "phi": "rad", "theta": "rad", "psi": "rad", "ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
+    "pdot": "rad/s^2", "qdot": "rad/s^2", "rdot": "rad/s^2", "h": "m", "qbar": "Pa", "mach": "1",
+    "rho": "kg/m^3", "t_air": "K", "p_air": "Pa", "de": "rad", "da": "rad", "dr": "rad", "dsb": "1",
+    "flap": "rad", "gear": "1", "ramp": "1", "load_release": "1", "load_exit": "1", "thrust": "N",
+    "thrust_1": "N", "thrust_2": "N", "mass": "kg", "xcg": "m", "ycg": "m", "zcg": "m", "xcg_mac": "1",
+    "ixx": "kg*m^2", "iyy": "kg*m^2", "izz": "kg*m^2", "ixz": "kg*m^2", "sp_l": "rad", "sp_r": "rad",
+    "de_l": "rad", "de_r": "rad", "da_l": "rad", "da_r": "rad", "pla": "1", "u_gnd": "m/s",
+    "v_gnd": "m/s", "w_gnd": "m/s", "u_rel": "m/s", "v_rel": "m/s", "w_rel": "m/s", "x_north": "m",
+    "y_east": "m", "wind_n": "m/s", "wind_e": "m/s", "u_gust": "m/s", "v_gust": "m/s", "w_gust": "m/s",
+    "alpha_H": "rad", "eps_H": "rad", "C_S": "1", "x_load": "m", "eta_H": "1", "eng": "1",
+}
+
+
+def write_truth(base: Path, columns: dict[str, np.ndarray], describe: dict[str, str], meta: dict) -> tuple[Path, Path]:
+    """Write `base`.parquet and `base`.json atomically; returns both paths."""
+    base.parent.mkdir(parents=True, exist_ok=True)
+    fields, arrays = [], []
+    for name, values in columns.items():
+        dtype = pa.float64() if name == "t" else pa.float32()
+        unit = UNITS.get(name) or ("1" if name.split(".")[0] in ("CL", "CD", "CY", "Cl", "Cm", "Cn") else "")
+        md = {"unit": unit}
+        if name in describe:
+            md["description"] = describe[name]
+        fields.append(pa.field(name, dtype, metadata=md))
+        arrays.append(pa.array(np.asarray(values, dtype=np.float64 if name == "t" else np.float32)))
+    schema = pa.schema(fields, metadata={"test": json.dumps(meta.get("test", {}).get("name", ""))})
+    table = pa.Table.from_arrays(arrays, schema=schema)
+    pq_path, js_path = base.with_suffix(".parquet"), base.with_suffix(".json")
+    tmp = pq_path.with_name(f".tmp-{pq_path.name}.{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd", compression_level=9, use_dictionary=False)
+    os.replace(tmp, pq_path)
+    tmp = js_path.with_name(f".tmp-{js_path.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(meta, indent=1, default=_jsonable) + "\n", encoding="utf-8")
+    os.replace(tmp, js_path)
+    return pq_path, js_path
+
+
+def read_truth(base: Path | str) -> tuple[dict[str, np.ndarray], dict]:
+    """(columns as float64 arrays, metadata dict) of a truth sidecar written by `write_truth`."""
+    base = Path(base)
+    if base.suffix in (".json", ".parquet"):
+        base = base.with_suffix("")
+    table = pq.read_table(base.with_suffix(".parquet"))
+    cols = {n: table.column(n).to_numpy().astype(np.float64) for n in table.column_names}
+    meta = json.loads(base.with_suffix(".json").read_text(encoding="utf-8"))
+    return cols, meta
+
+
+def _jsonable(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
