@@ -163,6 +163,47 @@ def simulate(
               f"{summary['wall_s']:.1f} s ({summary['sim_s_per_wall_s']} x real time)")
 
 
+@app.command("point-identify")
+def point_identify(
+    model: Annotated[Path, typer.Option("--model", "-m", help="Model file (TOML), see docs/models.md.")],
+    work: WorkOpt = DEFAULT_WORK,
+    where: Annotated[str | None, typer.Option(
+        "--where", help="Filter over the segment table, e.g. \"flight == 'fAttasElv1'\" or \"duration > 20\".")] = None,
+    dt: Annotated[float | None, typer.Option(
+        "--dt", help="Sample spacing in s to assume (records that join manoeuvres with time gaps).")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw PNG time histories.")] = True,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Output-error estimates of a model's parameters from the workspace's segments."""
+    from .stages import point_identify as stage
+    from .workspace import Workspace, run_stage
+
+    ws = Workspace(work)
+    config = {"model": str(model.resolve()), "where": where, "figures": figures, "dt": dt}
+    with ws.lock():
+        request = stage.plan(ws, config, Path.cwd())
+        outcome = run_stage(ws, request, stage.run, force=force)
+    summary = stage.summary(ws)
+    if as_json:
+        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
+               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        sys.stdout.write(json.dumps({"stages": [row], **summary}, indent=2, default=str) + "\n")
+        return
+    print_outcomes([outcome], False)
+    for fit in summary["fits"]:
+        table = Table(title=f"{fit['fit']}: {'converged' if fit['converged'] else 'NOT converged'} in "
+                            f"{fit['iterations']} iterations, det R {fit['det_r']:.5g}")
+        for col, just in (("parameter", "left"), ("estimate", "right"), ("sigma", "right"),
+                          ("sigma %", "right"), ("unit", "left"), ("flags", "left")):
+            table.add_column(col, justify=just)
+        for p in fit["estimates"]:
+            rel = "" if p["std"] is None else f"{100 * p['rel_std']:.2f}"
+            table.add_row(p["parameter"], f"{p['value']:.6g}", "" if p["std"] is None else f"{p['std']:.3g}",
+                          rel, p["unit"], f"[yellow]{p['flags']}[/]" if p["flags"] else "")
+        out.print(table)
+
+
 @app.command()
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],

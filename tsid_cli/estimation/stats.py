@@ -78,7 +78,8 @@ def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | Non
         taper = np.clip(1.0 - np.abs(k) / (half + 1.0), 0.0, None)
         spec = np.fft.fft(r * taper[:, None, None], axis=0)
         wf = np.fft.fft(ws, n=length, axis=0)
-        q += np.einsum("fap,fab,fbq->pq", np.conj(wf), spec, wf).real / length
+        sw = np.matmul(spec, wf)
+        q += np.matmul(np.conj(wf).reshape(-1, p).T, sw.reshape(-1, p)).real / length
     return q
 
 

@@ -1,0 +1,298 @@
+"""Bridge from a compiled model (tsid_cli.model) and prepared segments to the output-error
+estimator: the fit options of one fit, initial states (first sample, first segment, given,
+estimated), per-segment output biases, start values (given or equation error), and the result
+with names, units and excitation warnings.
+
+Input: `Model` (docs/models.md), `Prepared` data (t[S,N] s, u[S,N,nu], z[S,N,ny], mask[S,N], dt s)
+and a `FitOptions`. Output: `Fit` holding the `OemResult` (value, std, ... in each parameter's
+unit) and the labels needed to write tables and figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import TsidError
+from . import stats
+from .oem import OemResult, estimate
+
+INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
+START_MODES = ("given", "equation-error")
+FIT_KEYS = {
+    "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
+    "free", "x0_states",
+}
+
+
+@dataclass
+class FitOptions:
+    """One fit of a point-identify stage (a `[[point-identify.fits]]` entry; defaults from the
+    model file's `[options]` and `[estimation]` tables).
+
+    initial_state: 'first-sample' (each segment from its own first sample), 'first-segment'
+    (every segment from the initial state of the first one), 'given', or 'estimated' (initial
+    states of every segment added to the free parameters, started from the first sample);
+    biases: outputs with a per-segment bias; values: start-value overrides; fix / free:
+    parameter names to hold or release; x0_states: states whose initial value is estimated
+    (default all, with 'estimated')."""
+
+    name: str = "fit"
+    initial_state: str | None = None
+    biases: list[str] | None = None
+    start: str | None = None
+    tol: float = 1e-4
+    max_iter: int = 50
+    rel_step: float = 1e-6
+    values: dict[str, float] = field(default_factory=dict)
+    fix: list[str] = field(default_factory=list)
+    free: list[str] = field(default_factory=list)
+    x0_states: list[str] | None = None
+
+
+def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None = None) -> FitOptions:
+    """Validated FitOptions from a config table; errors name `where` and the key."""
+    merged = dict(defaults or {})
+    merged.update(raw)
+    for key in merged:
+        if key not in FIT_KEYS:
+            raise TsidError(f"{where}: unknown key '{key}' (allowed: {', '.join(sorted(FIT_KEYS))})")
+    opt = FitOptions()
+    if "name" in merged:
+        opt.name = _string(merged["name"], f"{where}: 'name'")
+    if "initial_state" in merged:
+        opt.initial_state = _choice(merged["initial_state"], INITIAL_MODES, f"{where}: 'initial_state'")
+    if "start" in merged:
+        opt.start = _choice(merged["start"], START_MODES, f"{where}: 'start'")
+    if "biases" in merged:
+        opt.biases = _names(merged["biases"], f"{where}: 'biases'")
+    for key in ("fix", "free"):
+        if key in merged:
+            setattr(opt, key, _names(merged[key], f"{where}: '{key}'"))
+    if "x0_states" in merged:
+        opt.x0_states = _names(merged["x0_states"], f"{where}: 'x0_states'")
+    if "values" in merged:
+        vals = merged["values"]
+        if not isinstance(vals, dict) or not all(_is_number(v) for v in vals.values()):
+            raise TsidError(f"{where}: 'values' must be a table of parameter = number")
+        opt.values = {str(k): float(v) for k, v in vals.items()}
+    for key, lo in (("tol", 0.0), ("rel_step", 0.0)):
+        if key in merged:
+            if not _is_number(merged[key]) or not float(merged[key]) > lo:
+                raise TsidError(f"{where}: '{key}' must be a positive number")
+            setattr(opt, key, float(merged[key]))
+    if "max_iter" in merged:
+        if not isinstance(merged["max_iter"], int) or isinstance(merged["max_iter"], bool) or merged["max_iter"] < 1:
+            raise TsidError(f"{where}: 'max_iter' must be a positive integer")
+        opt.max_iter = merged["max_iter"]
+    return opt
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _string(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not v.strip():
+        raise TsidError(f"{where} must be a non-empty string")
+    return v
+
+
+def _choice(v: Any, allowed: tuple[str, ...], where: str) -> str:
+    if v not in allowed:
+        raise TsidError(f"{where} must be one of {', '.join(allowed)} (got {v!r})")
+    return v
+
+
+def _names(v: Any, where: str) -> list[str]:
+    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+        raise TsidError(f"{where} must be a list of names")
+    return list(v)
+
+
+@dataclass
+class Fit:
+    """A finished fit: options, estimator result and the labels of its rows and columns."""
+
+    options: FitOptions
+    result: OemResult
+    kinds: list[str]          # per parameter: 'model', 'x0' or 'bias'
+    units: list[str]
+    descriptions: list[str]
+    start: np.ndarray
+    output_names: list[str]
+    segment_names: list[str]
+    input_names: list[str]
+    t: np.ndarray
+    u: np.ndarray
+    z: np.ndarray
+    mask: np.ndarray
+    initial_state: str
+    warnings: list[str] = field(default_factory=list)
+
+
+def _output_names(model) -> list[str]:
+    outs = model.outputs
+    return list(outs.keys()) if isinstance(outs, dict) else list(outs)
+
+
+def _state_names(model) -> list[str]:
+    st = model.states
+    return list(st.keys()) if isinstance(st, dict) else list(st)
+
+
+def _input_names(model) -> list[str]:
+    ins = model.inputs
+    return list(ins.keys()) if isinstance(ins, dict) else list(ins)
+
+
+def run_fit(model, data, options: FitOptions, segment_names: list[str], where: str = "fit") -> Fit:
+    """Estimate the model's free parameters from the prepared segments under `options`."""
+    mopts = dict(getattr(model, "options", {}) or {})
+    initial = options.initial_state or mopts.get("initial_state", "first-sample")
+    bias_outputs = options.biases if options.biases is not None else list(mopts.get("biases", []) or [])
+    start_mode = options.start or mopts.get("start", "given")
+    params = list(model.parameters)
+    pnames = [p.name for p in params]
+    outputs = _output_names(model)
+    states = _state_names(model)
+
+    for n in list(options.values) + options.fix + options.free:
+        if n not in pnames:
+            raise TsidError(f"{where}: unknown parameter '{n}' (model parameters: {', '.join(pnames)})")
+    for n in bias_outputs:
+        if n not in outputs:
+            raise TsidError(f"{where}: bias on unknown output '{n}' (outputs: {', '.join(outputs)})")
+    theta0 = np.array([options.values.get(p.name, p.value) for p in params], float)
+    free = np.array([(p.free or p.name in options.free) and p.name not in options.fix for p in params])
+    lower = np.array([p.lower for p in params], float)
+    upper = np.array([p.upper for p in params], float)
+    bad = (theta0 < lower) | (theta0 > upper)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise TsidError(f"{where}: start value {theta0[i]:g} of parameter '{pnames[i]}' lies outside "
+                        f"its bounds [{lower[i]:g}, {upper[i]:g}]")
+
+    z = np.asarray(data.z, float)
+    mask = np.asarray(data.mask, bool)
+    _check_measurements(z, mask, outputs, segment_names)
+    s_count = z.shape[0]
+
+    if start_mode == "equation-error":
+        from .equation_error import start_values
+
+        theta0 = start_values(model, data, theta0, free)
+
+    nx = len(states)
+    x0_fixed = None
+    x0_idx: list[tuple[int, int]] = []
+    if initial in ("first-segment", "estimated"):
+        first = model.simulate(theta0[None], data)
+        x_start = np.asarray(first.x)[0, :, 0, :]
+        if initial == "first-segment":
+            x0_fixed = np.broadcast_to(x_start[0], (s_count, nx)).copy()
+        else:
+            which = options.x0_states if options.x0_states is not None else states
+            for n in which:
+                if n not in states:
+                    raise TsidError(f"{where}: x0_states names unknown state '{n}' (states: {', '.join(states)})")
+            x0_idx = [(s, states.index(n)) for s in range(s_count) for n in which]
+            x0_fixed = x_start.copy()
+    elif initial != mopts.get("initial_state", "first-sample"):
+        raise TsidError(f"{where}: initial_state '{initial}' differs from the model file's "
+                        f"[options] initial_state = \"{mopts.get('initial_state', 'first-sample')}\"; "
+                        "change it there (a fit may choose 'first-segment' or 'estimated')")
+    p = len(params)
+    n_x0 = len(x0_idx)
+
+    def simulate(theta: np.ndarray):
+        b = theta.shape[0]
+        x0 = None
+        if x0_fixed is not None:
+            x0 = np.repeat(x0_fixed[None], b, axis=0)
+            if n_x0:
+                si = np.array([s for s, _ in x0_idx])
+                ki = np.array([k for _, k in x0_idx])
+                x0[:, si, ki] = theta[:, p:]
+        with np.errstate(all="ignore"):
+            res = model.simulate(theta[:, :p], data, x0=x0, detail=False)
+        return res.y, res.diverged
+
+    names = pnames + [f"{states[k]}0_{segment_names[s]}" for s, k in x0_idx]
+    theta_all = np.concatenate([theta0, [x0_fixed[s, k] for s, k in x0_idx]]) if n_x0 else theta0
+    free_all = np.concatenate([free, np.ones(n_x0, bool)])
+    lower_all = np.concatenate([lower, np.full(n_x0, -np.inf)])
+    upper_all = np.concatenate([upper, np.full(n_x0, np.inf)])
+    bias_mask = np.zeros((s_count, len(outputs)), bool)
+    for n in bias_outputs:
+        bias_mask[:, outputs.index(n)] = True
+
+    result = estimate(
+        simulate, z, mask, theta_all, names=names, free=free_all, lower=lower_all, upper=upper_all,
+        biases=bias_mask, output_names=outputs, segment_names=segment_names, tol=options.tol,
+        max_iter=options.max_iter, rel_step=options.rel_step,
+    )
+    nb = len(result.names) - len(names)
+    kinds = ["model"] * p + ["x0"] * n_x0 + ["bias"] * nb
+    state_units = _state_units(model, states)
+    out_units = _output_units(model, outputs)
+    biased = np.argwhere(bias_mask)
+    units = [pr.unit for pr in params] + [state_units[k] for _, k in x0_idx] + [out_units[k] for _, k in biased]
+    descr = ([pr.description for pr in params]
+             + [f"initial {states[k]}, segment {segment_names[s]}" for s, k in x0_idx]
+             + [f"bias of {outputs[k]}, segment {segment_names[s]}" for s, k in biased])
+    start = np.concatenate([theta_all, np.zeros(nb)])
+    u = np.asarray(data.u, float)
+    in_names = _input_names(model)
+    warnings = stats.excitation_warnings(u, mask, in_names) if u.size else []
+    return Fit(
+        options=options, result=result, kinds=kinds, units=units, descriptions=descr, start=start,
+        output_names=outputs, segment_names=list(segment_names), input_names=in_names,
+        t=np.asarray(data.t, float), u=u, z=z, mask=mask, initial_state=initial,
+        warnings=warnings + result.warnings,
+    )
+
+
+def _check_measurements(z: np.ndarray, mask: np.ndarray, outputs: list[str], segments: list[str]) -> None:
+    """Every output channel must be measured at every used sample of every segment."""
+    bad = mask[..., None] & ~np.isfinite(z)
+    if bad.any():
+        s, n, k = (int(i) for i in np.argwhere(bad)[0])
+        count = int(bad[s, :, k].sum())
+        what = "missing" if count == int(mask[s].sum()) else f"NaN or inf at {count} samples (first: sample {n})"
+        raise TsidError(f"segment {segments[s]}: output channel '{outputs[k]}' is {what}")
+
+
+ANGLE_STATES = {"alpha", "beta", "theta", "phi", "psi", "gamma"}
+RATE_STATES = {"p", "q", "r"}
+
+
+def _state_units(model, states: list[str]) -> list[str]:
+    return [_unit_of(n) for n in states]
+
+
+def _output_units(model, outputs: list[str]) -> list[str]:
+    return [_unit_of(n) for n in outputs]
+
+
+def _unit_of(name: str) -> str:
+    """SI unit of a canonical channel name (CONVENTIONS.md); '' when not canonical."""
+    if name in ANGLE_STATES or name in ("de", "da", "dr", "flap") or name.startswith(("de_", "da_", "dr_")):
+        return "rad"
+    if name in RATE_STATES:
+        return "rad/s"
+    if name in ("pdot", "qdot", "rdot"):
+        return "rad/s^2"
+    if name in ("ax", "ay", "az") or name.endswith(("_cg",)) and name[:2] in ("ax", "ay", "az"):
+        return "m/s^2"
+    if name in ("v_tas", "V", "u", "v", "w"):
+        return "m/s"
+    if name == "h":
+        return "m"
+    if name == "qbar":
+        return "Pa"
+    if name.startswith("thrust"):
+        return "N"
+    return ""

@@ -1,0 +1,1 @@
+"""Reports: figures and tables for people (PNG via matplotlib Agg)."""

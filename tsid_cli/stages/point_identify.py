@@ -1,0 +1,289 @@
+"""Stage `point-identify`: output-error estimates of a model's parameters from flight segments.
+
+Config (pipeline.toml `[point-identify]` or CLI): `model` (model file, relative to the pipeline
+folder), optional `segments = [{flight, t0, t1, name}]` (default: every ingested flight whole, or
+the trim stage's manoeuvre table when that stage has run), `where` (filter over the segment
+table, a safe expression), `fits = [{name, initial_state, biases, start, tol, max_iter, values,
+fix, free}]` (default one fit named 'fit'; keys at the top level are defaults for every fit),
+`figures` (default true), `dt` (s: treat samples as spaced by dt whatever `t` says, for records
+that join manoeuvres with time gaps, as the published ATTAS files do).
+Outputs in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value, std,
+std_corrected, rel_std, start, unit, free, flags, description), `fits.parquet` (fit, segment,
+output, n, rms, theil, r: per output and segment, plus segment 'all'), `residuals.parquet` (fit,
+segment, t s, output, measured, model, residual; output units), `correlation.parquet` (fit,
+parameter, other, corr), `segments.parquet` (the segments used), `summary.json` (per fit:
+convergence, iterations, det R, history, warnings) and `figures/<fit>_<segment>.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import TsidError
+from ..workspace import StageContext, StageRequest, Workspace
+
+STAGE = "point-identify"
+CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt"}
+SEGMENT_KEYS = {"flight", "t0", "t1", "name"}
+TIME_TOL = 1e-9
+
+
+def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
+    from ..estimation.problem import FIT_KEYS, fit_options
+
+    for key in config:
+        if key not in CONFIG_KEYS | FIT_KEYS - {"name"}:
+            raise TsidError(f"[{STAGE}] unknown key '{key}' (allowed: "
+                            f"{', '.join(sorted(CONFIG_KEYS | FIT_KEYS - {'name'}))})")
+    if not isinstance(config.get("model"), str):
+        raise TsidError(f"[{STAGE}] 'model' (the model file) is required")
+    model = (Path(base) / config["model"]).resolve()
+    if not model.is_file():
+        raise TsidError(f"{model}: model file not found")
+    defaults = {k: v for k, v in config.items() if k in FIT_KEYS}
+    fits = config.get("fits", [{}])
+    if not isinstance(fits, list) or not fits or not all(isinstance(f, dict) for f in fits):
+        raise TsidError(f"[{STAGE}] 'fits' must be a list of tables")
+    names = []
+    for i, f in enumerate(fits):
+        opt = fit_options(f, f"[{STAGE}] fits[{i}]", defaults)
+        if len(fits) > 1 and "name" not in f:
+            raise TsidError(f"[{STAGE}] fits[{i}]: 'name' is required when there are several fits")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", opt.name):
+            raise TsidError(f"[{STAGE}] fits[{i}]: name '{opt.name}' may hold only letters, digits, '_', '.', '-'")
+        names.append(opt.name)
+    if len(set(names)) != len(names):
+        raise TsidError(f"[{STAGE}] fit names must be unique (got {', '.join(names)})")
+    segments = config.get("segments", [])
+    if not isinstance(segments, list) or not all(isinstance(s, dict) for s in segments):
+        raise TsidError(f"[{STAGE}] 'segments' must be a list of tables {{flight, t0, t1}}")
+    for i, s in enumerate(segments):
+        for key in s:
+            if key not in SEGMENT_KEYS:
+                raise TsidError(f"[{STAGE}] segments[{i}]: unknown key '{key}' (allowed: flight, t0, t1, name)")
+        if not isinstance(s.get("flight"), str):
+            raise TsidError(f"[{STAGE}] segments[{i}]: 'flight' is required")
+        for key in ("t0", "t1"):
+            if key in s and (isinstance(s[key], bool) or not isinstance(s[key], int | float)):
+                raise TsidError(f"[{STAGE}] segments[{i}]: '{key}' must be a number (s)")
+    where = config.get("where")
+    if where is not None and not isinstance(where, str):
+        raise TsidError(f"[{STAGE}] 'where' must be a string expression")
+    figures = config.get("figures", True)
+    if not isinstance(figures, bool):
+        raise TsidError(f"[{STAGE}] 'figures' must be true or false")
+    dt = config.get("dt")
+    if dt is not None and (isinstance(dt, bool) or not isinstance(dt, int | float) or not dt > 0):
+        raise TsidError(f"[{STAGE}] 'dt' must be a positive number (s)")
+    inputs = list(work.outputs("ingest"))
+    if work.read_manifest("trim") is not None:
+        inputs += [p for p in work.outputs("trim") if p.name == "segments.parquet"]
+    params = {
+        "model": str(model), "fits": fits, "defaults": defaults, "segments": segments,
+        "where": where, "figures": figures, "dt": dt,
+    }
+    return StageRequest(STAGE, params=params, configs=[model], inputs=inputs)
+
+
+def segment_table(work: Workspace, inputs: list[Path], segments: list[dict]) -> Any:
+    """The candidate segments: flight, segment, t0, t1 (s), duration (s), parquet path (+ trim
+    columns when the trim stage's table is used)."""
+    import pandas as pd
+
+    ingest = work.stage_dir("ingest")
+    flights_json = ingest / "flights.json"
+    if not flights_json.is_file():
+        raise TsidError(f"{flights_json}: missing; run the ingest stage first")
+    flights = {f["flight"]: f for f in json.loads(flights_json.read_text(encoding="utf-8"))}
+    trim = [p for p in inputs if p.name == "segments.parquet" and p.parent.name == "trim"]
+    rows = []
+    if segments:
+        for i, s in enumerate(segments):
+            if s["flight"] not in flights:
+                raise TsidError(f"[{STAGE}] segments[{i}]: flight '{s['flight']}' is not in the workspace "
+                                f"(ingested: {', '.join(flights)})")
+            f = flights[s["flight"]]
+            t0 = float(s.get("t0", f["t0"]))
+            t1 = float(s.get("t1", f["t1"]))
+            if not t1 > t0:
+                raise TsidError(f"[{STAGE}] segments[{i}]: t1 = {t1:g} s must be after t0 = {t0:g} s")
+            name = s.get("name") or (s["flight"] if "t0" not in s and "t1" not in s else f"{s['flight']}@{t0:g}-{t1:g}")
+            rows.append({"segment": str(name), "flight": s["flight"], "t0": t0, "t1": t1})
+    elif trim:
+        table = pd.read_parquet(trim[0])
+        for col in ("flight", "t0", "t1"):
+            if col not in table.columns:
+                raise TsidError(f"{trim[0]}: column '{col}' missing")
+        if "segment" not in table.columns:
+            table["segment"] = [f"{f}@{a:g}-{b:g}" for f, a, b in zip(table.flight, table.t0, table.t1, strict=True)]
+        rows = table.to_dict("records")
+    else:
+        rows = [{"segment": n, "flight": n, "t0": float(f["t0"]), "t1": float(f["t1"])} for n, f in flights.items()]
+    table = pd.DataFrame(rows)
+    if table["segment"].duplicated().any():
+        dup = table["segment"][table["segment"].duplicated()].iloc[0]
+        raise TsidError(f"[{STAGE}] segment name '{dup}' appears twice; give each segment a distinct 'name'")
+    table["duration"] = table["t1"] - table["t0"]
+    table["parquet"] = [str(ingest / flights[f]["parquet"]) for f in table["flight"]]
+    return table
+
+
+def select(table, where: str | None) -> Any:
+    """Rows of the segment table for which `where` is true (the segment stage's safe filter:
+    the model engine's expression compiler over the table's columns, never eval)."""
+    if not where:
+        return table
+    from ..segment.select import where as mask_of
+
+    columns = {c: table[c].to_numpy() for c in table.columns if c != "parquet"}
+    return table[mask_of(columns, where)].reset_index(drop=True)
+
+
+def load_segments(table) -> list[dict[str, np.ndarray]]:
+    """Each segment's samples t0 <= t <= t1 as a dict of channel -> array (SI units)."""
+    import pandas as pd
+
+    cache: dict[str, Any] = {}
+    out = []
+    for row in table.itertuples(index=False):
+        if row.parquet not in cache:
+            cache[row.parquet] = pd.read_parquet(row.parquet)
+        df = cache[row.parquet]
+        t = df["t"].to_numpy()
+        keep = (t >= row.t0 - TIME_TOL) & (t <= row.t1 + TIME_TOL)
+        if keep.sum() < 3:
+            raise TsidError(f"segment {row.segment}: fewer than 3 samples between t0 = {row.t0:g} s and "
+                            f"t1 = {row.t1:g} s in flight {row.flight}")
+        out.append({c: df[c].to_numpy(dtype=float)[keep] for c in df.columns})
+    return out
+
+
+def run(ctx: StageContext) -> None:
+    import pandas as pd
+
+    from ..errors import FitFailed
+    from ..estimation.problem import fit_options, run_fit
+    from ..model import load_model
+
+    p = ctx.params
+    table = select(segment_table(ctx.work, ctx.request.inputs, p["segments"]), p["where"])
+    if table.empty:
+        raise TsidError(f"--where \"{p['where']}\" selects no segment")
+    model = load_model(p["model"])
+    seg_names = list(table["segment"])
+    data = model.prepare(load_segments(table), names=seg_names, dt=p["dt"])
+    est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
+    for i, raw in enumerate(p["fits"]):
+        opt = fit_options(raw, f"[{STAGE}] fits[{i}]", p["defaults"])
+        try:
+            fit = run_fit(model, data, opt, seg_names, where=f"fit '{opt.name}'")
+        except FitFailed as err:
+            raise FitFailed(f"fit '{opt.name}' ({Path(p['model']).name}): {err}") from None
+        r = fit.result
+        for w in fit.warnings:
+            ctx.warn(f"fit '{opt.name}': {w}")
+        for j, name in enumerate(r.names):
+            est_rows.append({
+                "fit": opt.name, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
+                "std": r.std[j], "std_corrected": r.std_corrected[j], "rel_std": r.rel_std[j],
+                "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
+                "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
+            })
+        n_seg = fit.mask.sum(axis=1)
+        for s, seg in enumerate(seg_names):
+            for k, out in enumerate(fit.output_names):
+                fit_rows.append({"fit": opt.name, "segment": seg, "output": out, "n": int(n_seg[s]),
+                                 "rms": r.rms[s, k], "theil": r.theil[s, k], "r": r.r[k]})
+        for k, out in enumerate(fit.output_names):
+            fit_rows.append({"fit": opt.name, "segment": "all", "output": out, "n": int(n_seg.sum()),
+                             "rms": r.rms_total[k], "theil": r.theil_total[k], "r": r.r[k]})
+        for s, seg in enumerate(seg_names):
+            m = fit.mask[s]
+            for k, out in enumerate(fit.output_names):
+                res_rows.append(pd.DataFrame({
+                    "fit": opt.name, "segment": seg, "t": fit.t[s, m], "output": out,
+                    "measured": fit.z[s, m, k], "model": r.y[s, m, k], "residual": r.residuals[s, m, k],
+                }))
+        free = np.flatnonzero(r.free)
+        for a in free:
+            for b in free:
+                corr_rows.append({"fit": opt.name, "parameter": r.names[a], "other": r.names[b],
+                                  "corr": r.corr[a, b]})
+        summary.append({
+            "fit": opt.name, "model": p["model"], "converged": r.converged, "iterations": r.iterations,
+            "det_r": r.det_r, "seconds": round(r.seconds, 4), "initial_state": fit.initial_state,
+            "segments": seg_names, "outputs": fit.output_names, "r": r.r.tolist(),
+            "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
+        })
+        if p["figures"]:
+            _figures(ctx, fit)
+    tables = {
+        "estimates.parquet": pd.DataFrame(est_rows),
+        "fits.parquet": pd.DataFrame(fit_rows),
+        "residuals.parquet": pd.concat(res_rows, ignore_index=True),
+        "correlation.parquet": pd.DataFrame(corr_rows, columns=["fit", "parameter", "other", "corr"]),
+        "segments.parquet": table.drop(columns=["parquet"]),
+    }
+    for name, df in tables.items():
+        _parquet(df, ctx.out(name))
+        ctx.rows(name, len(df))
+    ctx.out("summary.json").write_text(json.dumps({"fits": summary}, indent=2, default=_json_default) + "\n",
+                                       encoding="utf-8")
+    ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+UNITS = {"t": "s"}
+
+
+def _parquet(df, path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tbl = pa.Table.from_pandas(df, preserve_index=False)
+    fields = [f.with_metadata({"unit": UNITS[f.name]}) if f.name in UNITS else f for f in tbl.schema]
+    tbl = tbl.cast(pa.schema(fields, metadata=tbl.schema.metadata))
+    pq.write_table(tbl, path)
+
+
+def _figures(ctx: StageContext, fit) -> None:
+    from ..estimation.problem import _unit_of
+    from ..report.figures import time_histories
+
+    r = fit.result
+    for s, seg in enumerate(fit.segment_names):
+        m = fit.mask[s]
+        outs = [(o, _unit_of(o), fit.z[s, m, k], r.y[s, m, k]) for k, o in enumerate(fit.output_names)]
+        ins = [(n, _unit_of(n), fit.u[s, m, k]) for k, n in enumerate(fit.input_names)] if fit.u.size else []
+        safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{fit.options.name}_{seg}")
+        time_histories(ctx.out(f"figures/{safe}.png"), fit.t[s, m], outs, ins,
+                       title=f"{fit.options.name}: {seg}")
+
+
+def summary(work: Workspace) -> dict[str, Any]:
+    """The last run's fits with their estimates (for printing): summary.json plus estimates."""
+    import pandas as pd
+
+    folder = work.stage_dir(STAGE)
+    doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    est = pd.read_parquet(folder / "estimates.parquet")
+    for fit in doc["fits"]:
+        rows = est[est["fit"] == fit["fit"]]
+        fit["estimates"] = [
+            {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items() if k != "fit"}
+            for r in rows.to_dict("records")
+        ]
+        fit.pop("history", None)
+    return doc
