@@ -219,25 +219,32 @@ def _t_avail(cond: dict) -> float:
     return 70000.0 * (rho / 1.225) ** 0.75 / (1.0 + cond["v_tas"] / 123.0)
 
 
-def _truth_arrays(model, res, seg: dict, s: int, n: int) -> dict[str, np.ndarray]:
-    """The simulated flight of segment s as the sensors want it: [1, n] SI arrays (sensors.TRUTH),
-    outputs from the engine and inputs from the test's own input histories."""
-    y = {name: res.y[0, s, :n, j] for j, name in enumerate(model.outputs)}
-    rename = {"u": "u_gnd", "v": "v_gnd", "w": "w_gnd", "u_air": "u_rel", "v_air": "v_rel", "w_air": "w_rel",
-              "V": "v_tas", "x_n": "x_north", "y_e": "y_east", "ax_cg": "ax", "ay_cg": "ay", "az_cg": "az",
-              "x_cg": "xcg", "y_cg": "ycg", "z_cg": "zcg", "T_air": "t_air"}
+# sensors.TRUTH name -> truth-model output / sidecar column (inputs keep their names)
+SIDECAR_NAMES = {"u": "u_gnd", "v": "v_gnd", "w": "w_gnd", "u_air": "u_rel", "v_air": "v_rel",
+                 "w_air": "w_rel", "V": "v_tas", "x_n": "x_north", "y_e": "y_east", "ax_cg": "ax",
+                 "ay_cg": "ay", "az_cg": "az", "x_cg": "xcg", "y_cg": "ycg", "z_cg": "zcg", "T_air": "t_air"}
+
+
+def sensor_truth(columns: dict[str, np.ndarray], where: str = "truth") -> dict[str, np.ndarray]:
+    """The flight as `sensors` wants it ([1, N] SI arrays named as sensors.TRUTH) from truth
+    columns named like the sidecar (model outputs, inputs, wind and gusts)."""
     out = {}
     for key in SN.TRUTH:
-        src = rename.get(key, key)
-        if src in y:
-            out[key] = y[src]
-        elif key in seg:
-            out[key] = seg[key][:n]
+        src = SIDECAR_NAMES.get(key, key)
+        if src in columns:
+            out[key] = columns[src]
         elif key == "wind_d":
-            out[key] = np.zeros(n)
+            out[key] = np.zeros_like(columns["t"])
         else:
-            raise TsidError(f"{model.spec.path}: the truth model gives no output '{src}' (needed by the sensors)")
+            raise TsidError(f"{where}: no '{src}' (needed by the sensor models)")
     return {k: np.asarray(v, float)[None, :] for k, v in out.items()}
+
+
+def _truth_arrays(model, res, seg: dict, s: int, n: int) -> dict[str, np.ndarray]:
+    """Segment s: engine outputs and the test's own input histories, for the sensors."""
+    cols = {k: v[:n] for k, v in seg.items()}
+    cols.update({name: res.y[0, s, :n, j] for j, name in enumerate(model.outputs)})
+    return sensor_truth(cols, str(model.spec.path))
 
 
 def _sidecar_columns(model, res, truth: dict, prep: dict, s: int, n: int) -> tuple[dict, dict]:
