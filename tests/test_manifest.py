@@ -93,3 +93,13 @@ def test_lock_refuses_second_run_and_takes_over_stale(setup):
     lock.write_text(json.dumps({"pid": dead, "host": socket.gethostname(), "since": "x"}))
     with work.lock():
         assert json.loads(lock.read_text())["pid"] == os.getpid()
+
+
+def test_failed_first_run_leaves_nothing(tmp_path):
+    log = tmp_path / "log.txt"
+    log.write_text("FAIL\n")
+    work = Workspace(tmp_path / "work")
+    with pytest.raises(TsidError):
+        with work.lock():
+            run_stage(work, StageRequest("ingest", {}, inputs=[log]), copy_stage)
+    assert not work.root.exists()

@@ -174,6 +174,7 @@ class Workspace:
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Exclusive lock on the workspace; a stale lock (dead pid on this host) is taken over."""
+        created = not self.root.exists()
         self.root.mkdir(parents=True, exist_ok=True)
         path = self.root / LOCK
         me = {"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}
@@ -200,6 +201,9 @@ class Workspace:
         finally:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
+            if created:
+                with contextlib.suppress(OSError):
+                    self.root.rmdir()
 
 
 def _read_lock(path: Path) -> dict[str, Any] | None:
@@ -219,6 +223,15 @@ def _pid_alive(pid: Any) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def _remove_empty_dirs(root: Path) -> None:
+    """Remove `root` and its sub-folders if they hold no files (a failed first run leaves nothing)."""
+    for d in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):
+            d.rmdir()
+    with contextlib.suppress(OSError):
+        root.rmdir()
 
 
 def _now() -> str:
@@ -294,6 +307,7 @@ def run_stage(
     configs = _file_entries(request.configs)
     inputs = _file_entries(request.inputs)
     ctx = StageContext(work, request)
+    created = not ctx.dir.exists()
     ctx.dir.mkdir(parents=True, exist_ok=True)
     try:
         fn(ctx)
@@ -301,6 +315,8 @@ def run_stage(
         outputs = ctx._commit()
     except BaseException:
         ctx._discard()
+        if created:
+            _remove_empty_dirs(ctx.dir)
         raise
     kept = {o["path"] for o in outputs}
     for o in (previous or {}).get("outputs", []):
