@@ -90,6 +90,7 @@ def test_lock_refuses_second_run_and_takes_over_stale(setup):
             dead += 1
     import socket
 
+    work.root.mkdir(parents=True, exist_ok=True)
     lock.write_text(json.dumps({"pid": dead, "host": socket.gethostname(), "since": "x"}))
     with work.lock():
         assert json.loads(lock.read_text())["pid"] == os.getpid()
