@@ -277,8 +277,9 @@ class System:
         return v, ctx
 
     def point(self, thetaM: np.ndarray, x: np.ndarray, w: np.ndarray, t: float = 0.0,
-              overrides: dict[str, float] | None = None) -> list:
-        """All slot values at one point (steady history for delays): x [nx, M], w [nw, M]."""
+              overrides: dict[str, float] | None = None, outputs: bool = False) -> list:
+        """Slot values at one point (steady history for delays): x [nx, M], w [nw, M]; the
+        derivatives, and with `outputs` also the outputs."""
         v, ctx = self.fresh(thetaM)
         ctx.mode = "point"
         if overrides:
@@ -293,7 +294,7 @@ class System:
         with np.errstate(all="ignore"):
             for d in self.data_delays:
                 v[d.slot] = d.fn(v)
-            self.out.run(v)
+            (self.out if outputs else self.deriv).run(v)
         return v
 
     # -- simulation ----------------------------------------------------------------------------
