@@ -125,3 +125,24 @@ def test_tc11_published_estimates_are_stationary_with_linear_hold():
         out[hold] = cost_gradient(m, data, x0)
     assert np.max(np.abs(out["linear"])) < 5e-3
     assert np.max(np.abs(out["average"])) > 5e-2
+
+
+def test_hfb320_docs_model_reproduces_published_output_error_cost():
+    """The HFB-320 example of docs/models.md at the published tight output-error estimates gives
+    the published det(R) = 3.0161391e-24 (an independent check of definitions, qdot outputs and
+    the integration convention on a nonlinear model); the start values are far worse."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "models.md").read_text()
+    i = text.index('kind = "state-space"\nname = "hfb320-long"')
+    m = model_from_text(text[i:text.index("```", i)], "hfb320.toml")
+    a = np.loadtxt(DATA / "hfb320_1_10.asc")
+    cols = {"t": 0, "de": 1, "thrust": 3, "v_tas": 4, "alpha": 5, "theta": 6, "q": 7, "qdot": 8,
+            "ax": 9, "az": 10}
+    data = m.prepare([{k: a[:, j] for k, j in cols.items()}])
+    tight = [0.117776, -0.0517727, 0.234952, -0.204502, 0.363411, 3.21170, 0.134395, -0.0138968,
+             -1.00232, -27.0630, -1.43719]
+    res = m.simulate(np.array([tight, m.theta0]), data)
+    assert not res.linear
+    r = res.y - data.z[None]
+    det = np.prod(np.mean(r[:, 0] ** 2, axis=1), axis=1)
+    assert det[0] == pytest.approx(3.0161391e-24, rel=2e-4)
+    assert det[1] > 100 * det[0]
