@@ -1,9 +1,12 @@
 """Benchmark: member-steps per second of the batched 6-DoF aircraft engine against a plain
 per-member Python loop of the same equations (scalar math, RK4, same inputs), in one run.
 
-Prints, for batch sizes 1, 64, 256, 1024: engine seconds, member-steps/s, microseconds per
-member-step, and the ratio of the loop's cost per member-step to the engine's. Target: ratio >= 50
-at batch >= 256. The loop is checked to reproduce the engine's trajectory before it is timed.
+Two loops of the same equations are timed: one in plain Python float math (the fastest a
+per-member Python loop gets) and one with numpy vectors per member (3-vectors, np.cross, a
+linear solve for the rotational equations). Both are checked to reproduce the engine's trajectory
+before they are timed. Prints, for batch sizes 1, 64, 256, 1024: engine seconds, member-steps/s,
+microseconds per member-step, and the ratio of each loop's cost per member-step to the engine's.
+Target: ratio >= 50 at batch >= 256.
 Run: .venv/bin/python benchmarks/engine.py [--steps N]
 """
 
@@ -173,6 +176,59 @@ def rhs_scalar(x, w, P):
             p + qs * sth / cth, q * cphi - r * sphi, qs / cth, u * sth - v * sphi * cth - wv * cphi * cth]
 
 
+def rhs_numpy(x, w, P):
+    """The same equations written with numpy vectors per member (3-vectors, DCM, np.cross)."""
+    uvw, pqr, att, h = x[0:3], x[3:6], x[6:9], x[9]
+    de, da, dr, T1, T2 = w
+    S, b, c, m = 160.0, 40.0, 4.2, 42000.0
+    cg = np.array([0.05, 0.0, 0.3])
+    inertia = np.array([[1.3e6, 0.0, -1.0e5], [0.0, 2.2e6, 0.0], [-1.0e5, 0.0, 3.3e6]])
+    V = np.linalg.norm(uvw)
+    alpha = np.arctan2(uvw[2], uvw[0])
+    beta = np.arcsin(uvw[1] / V)
+    rho, a = isa(h)
+    qbar = 0.5 * rho * V * V
+    hat = pqr * np.array([b, c, b]) / (2 * V)
+    CL = P["CL0"] + P["CL_alpha"] * alpha + P["CL_q"] * hat[1] + P["CL_de"] * de
+    CD = P["CD0"] + P["k_CD"] * (P["CL0"] + P["CL_alpha"] * alpha) ** 2
+    CY = P["CY_beta"] * beta + P["CY_dr"] * dr
+    Cl = P["Cl_beta"] * beta + P["Cl_p"] * hat[0] + P["Cl_r"] * hat[2] + P["Cl_da"] * da
+    Cm = P["Cm0"] + P["Cm_alpha"] * alpha + P["Cm_q"] * hat[1] + P["Cm_de"] * de
+    Cn = P["Cn_beta"] * beta + P["Cn_r"] * hat[2] + P["Cn_p"] * hat[0] + P["Cn_dr"] * dr
+    sa, ca = np.sin(alpha), np.cos(alpha)
+    F = qbar * S * np.array([CL * sa - CD * ca, CY, -CL * ca - CD * sa])
+    Mom = qbar * S * np.array([b * Cl, c * Cm, b * Cn]) + np.cross(-cg, F)
+    e = np.array([np.cos(0.03), 0.0, -np.sin(0.03)])
+    for T, pos in ((T1, np.array([3.0, -5.0, -0.5])), (T2, np.array([3.0, 5.0, -0.5]))):
+        F = F + T * e
+        Mom = Mom + np.cross(pos - cg, T * e)
+    phi, th, _ = att
+    sphi, cphi, sth, cth = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th)
+    g = 9.80665 * np.array([-sth, cth * sphi, cth * cphi])
+    duvw = np.cross(uvw, pqr) + F / m + g
+    dpqr = np.linalg.solve(inertia, Mom - np.cross(pqr, inertia @ pqr))
+    p, q, r = pqr
+    datt = np.array([p + (q * sphi + r * cphi) * sth / cth, q * cphi - r * sphi, (q * sphi + r * cphi) / cth])
+    dh = uvw[0] * sth - uvw[1] * sphi * cth - uvw[2] * cphi * cth
+    return np.concatenate([duvw, dpqr, datt, [dh]])
+
+
+def loop_member_numpy(x0, W, P, dt):
+    """RK4, linear input hold, one member, numpy vectors."""
+    x = np.array(x0, dtype=float)
+    W = np.asarray(W)
+    out = [x]
+    for k in range(len(W) - 1):
+        wm = 0.5 * (W[k] + W[k + 1])
+        k1 = rhs_numpy(x, W[k], P)
+        k2 = rhs_numpy(x + 0.5 * dt * k1, wm, P)
+        k3 = rhs_numpy(x + 0.5 * dt * k2, wm, P)
+        k4 = rhs_numpy(x + dt * k3, W[k + 1], P)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(x)
+    return np.array(out)
+
+
 def loop_member(x0, W, P, dt):
     """RK4 with linear input hold (u_k, u_mid, u_mid, u_k+1), one member, plain Python."""
     x = list(x0)
@@ -205,15 +261,25 @@ def main() -> None:
     err = np.max(np.abs(eng - ref) / (np.abs(ref).max(axis=0) + 1e-9))
     assert err < 1e-9, f"loop and engine disagree ({err:.2e}): not the same equations"
 
+    ref_np = loop_member_numpy(x0, W, P, dt)
+    err_np = np.max(np.abs(eng - ref_np) / (np.abs(ref_np).max(axis=0) + 1e-9))
+    assert err_np < 1e-9, f"numpy loop and engine disagree ({err_np:.2e})"
+
     members = 8
     t0 = time.perf_counter()
     for _ in range(members):
         loop_member(x0, W, P, dt)
     loop_cost = (time.perf_counter() - t0) / (members * (n - 1))
+    t0 = time.perf_counter()
+    for _ in range(2):
+        loop_member_numpy(x0, W, P, dt)
+    np_cost = (time.perf_counter() - t0) / (2 * (n - 1))
 
-    print(f"6-DoF aircraft model, RK4, {n - 1} steps; plain Python loop: {loop_cost * 1e6:.1f} us/member-step "
-          f"({1 / loop_cost:,.0f} member-steps/s); loop == engine to {err:.1e}")
-    print(f"{'batch':>6} {'seconds':>9} {'member-steps/s':>15} {'us/member-step':>15} {'loop/engine':>12}")
+    print(f"6-DoF aircraft model, RK4, {n - 1} steps, same equations checked to {max(err, err_np):.1e}")
+    print(f"plain Python loop, float math:   {loop_cost * 1e6:8.1f} us/member-step ({1 / loop_cost:,.0f}/s)")
+    print(f"plain Python loop, numpy vectors: {np_cost * 1e6:8.1f} us/member-step ({1 / np_cost:,.0f}/s)")
+    print(f"{'batch':>6} {'seconds':>9} {'member-steps/s':>15} {'us/member-step':>15} "
+          f"{'float-loop/engine':>18} {'numpy-loop/engine':>18}")
     rng = np.random.default_rng(0)
     for B in (1, 64, 256, 1024):
         theta = m.theta0 * (1 + 0.05 * rng.standard_normal((B, len(m.theta0))))
@@ -224,7 +290,8 @@ def main() -> None:
             m.simulate(theta, data, detail=False)
         sec = (time.perf_counter() - t0) / reps
         per = sec / (B * (n - 1))
-        print(f"{B:>6} {sec:>9.3f} {1 / per:>15,.0f} {per * 1e6:>15.2f} {loop_cost / per:>12.1f}")
+        print(f"{B:>6} {sec:>9.3f} {1 / per:>15,.0f} {per * 1e6:>15.2f} {loop_cost / per:>18.1f} "
+              f"{np_cost / per:>18.1f}")
 
 
 if __name__ == "__main__":
