@@ -126,8 +126,9 @@ class _Problem:
         r = np.maximum((e * e).sum(axis=(0, 1)) / self.n, 1e-300)
         return _Eval(theta, y, e, r, float(np.log(r).sum()))
 
-    def sensitivities(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """dy/dtheta[S,N,ny,n_free] for the free parameters, and y at theta."""
+    def sensitivities(self, theta: np.ndarray, strict: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+        """dy/dtheta[S,N,ny,n_free] for the free parameters, and y at theta (None when the
+        simulation at theta itself diverges and not strict)."""
         idx = self.idx_model
         d = self.rel_step * np.abs(theta[idx])
         d[d == 0] = self.rel_step
@@ -136,6 +137,8 @@ class _Problem:
         batch[1 + np.arange(len(idx)), idx] += d
         y, bad = self.outputs(batch)
         if bad[0].any():
+            if not strict:
+                return None
             raise FitFailed(f"simulation diverges in segment(s) {_segments(bad[0])} at the current estimate")
         if bad[1:].any():
             again = np.flatnonzero(bad[1:].any(axis=1))
@@ -238,7 +241,9 @@ def estimate(
     prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step)
 
     theta = np.clip(np.concatenate([theta0, b0[bias_at[:, 0], bias_at[:, 1]] if nb else []]), lo, hi)
+    t_a = time.perf_counter()
     ev = prob.evaluate(theta)
+    t_one = time.perf_counter() - t_a
     if ev is None:
         _, bad = prob.outputs(theta[None])
         raise FitFailed(
@@ -249,24 +254,35 @@ def estimate(
     lam = 0.0
     converged = False
     warnings: list[str] = []
+    t_a = time.perf_counter()
+    sens, y0 = prob.sensitivities(theta)
+    t_batch = time.perf_counter() - t_a
+    # when a batch costs about as much as one member (per-step interpreter overhead dominates),
+    # each trial point is simulated with its perturbations: an accepted step brings its own
+    # sensitivities and the next iteration needs no further call
+    speculative = t_batch < 2.0 * max(t_one, 1e-9) and len(prob.idx_model) > 0
+    ev = prob.evaluate(theta, y0)
     iteration = 0
     for iteration in range(1, max_iter + 1):
-        sens, y0 = prob.sensitivities(theta)
-        ev = prob.evaluate(theta, y0)
         info, grad, _ = prob.normal(sens, ev)
-        new, halvings, alpha, optimum = None, 0, 1.0, False
+        new, new_sens, halvings, alpha, optimum = None, None, 0, 1.0, False
         for _ in range(MAX_TRIES):
             delta = prob.step(info, grad, lam, theta)
             if not np.any(delta):
                 optimum = True
                 break
-            trial = prob.evaluate(np.clip(theta + alpha * delta, lo, hi))
+            point = np.clip(theta + alpha * delta, lo, hi)
+            if speculative:
+                got = prob.sensitivities(point, strict=False)
+                trial = None if got is None else prob.evaluate(point, got[1])
+            else:
+                got, trial = None, prob.evaluate(point)
             if trial is None:
                 alpha *= 0.5
                 halvings += 1
                 continue
             if trial.log_det <= ev.log_det:
-                new = trial
+                new, new_sens = trial, got
                 break
             if np.expm1(trial.log_det - ev.log_det) < tol * 1e-2:
                 optimum = True
@@ -287,16 +303,19 @@ def estimate(
         history.append(Iteration(iteration, float(np.exp(new.log_det)), new.log_det, rel, lam, halvings,
                                  new.r.tolist()))
         lam_used = lam
-        theta = new.theta
+        theta, ev = new.theta, new
+        sens = None if new_sens is None else new_sens[0]
         lam = lam / 10.0 if lam > 1e-6 else 0.0
-        if rel < tol and lam_used <= LAMBDA_START and halvings == 0:
+        done = rel < tol and lam_used <= LAMBDA_START and halvings == 0
+        if sens is None:
+            sens, y0 = prob.sensitivities(theta)
+            ev = prob.evaluate(theta, y0)
+        if done:
             converged = True
             break
     else:
         warnings.append(f"not converged after {max_iter} iterations (det R change {history[-1].rel_change:.2e})")
 
-    sens, y0 = prob.sensitivities(theta)
-    ev = prob.evaluate(theta, y0)
     info, _, w = prob.normal(sens, ev)
     cov_f, null_f = stats.crb_covariance(info)
     ccov_f = stats.colored_covariance(cov_f, w, ev.e, mask)

@@ -1,0 +1,184 @@
+"""Real flight data: the point-identify pipelines reproduce the published output-error estimates
+(../shared/data/flight/README.md) and the stage behaves as a stage (outputs, figures, manifest,
+up-to-date rerun, --where, warnings, clear failures)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tsid_cli.pipeline import load_pipeline, run_pipeline
+from tsid_cli.workspace import Workspace
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data" / "flight"
+PIPES = ROOT / "pipelines"
+
+TC3 = {"Lp": -2.06748, "Lr": 1.02929, "Lda": -6.30585, "Ldr": 1.1452, "Lbeta": -3.84437, "L0": 0.0103848,
+       "Np": -0.18385, "Nr": -0.48560, "Nda": -0.39121, "Ndr": -1.7609, "Nbeta": 3.03138, "N0": 0.034585}
+TC11 = {"Z0": -8.98779e-3, "Za": -0.483362, "Zq": 0.104198, "Zde": 0.676322, "M0": 0.475234, "Ma": -4.92651,
+        "Mq": -2.00573, "Mde": -7.20806}
+# each segment from its own first sample: an independent implementation converged tightly
+TC11_OWN = {"Z0": -8.88294e-3, "Za": -0.483003, "Zq": 0.102702, "Zde": 0.675918, "M0": 0.476369,
+            "Ma": -4.93515, "Mq": -2.01211, "Mde": -7.22655}
+HFB_NAMES = ["CD0", "CDV", "CDa", "CL0", "CLV", "CLa", "Cm0", "CmV", "Cma", "Cmq", "Cmde"]
+HFB_ROW1 = [0.117758, -0.0517459, 0.234846, -0.204710, 0.363549, 3.21232, 0.134413, -0.0139045, -1.00241,
+            -27.0570, -1.43707]
+HFB_ROW2 = [0.117776, -0.0517727, 0.234952, -0.204502, 0.363411, 3.21170, 0.134395, -0.0138968, -1.00232,
+            -27.0630, -1.43719]
+
+
+def run(name: str, work: Path):
+    assert (DATA / "README.md").is_file(), f"real flight data missing at {DATA}"
+    return run_pipeline(load_pipeline(PIPES / name), Workspace(work))
+
+
+def estimates(work: Path, fit: str) -> dict[str, pd.Series]:
+    est = pd.read_parquet(work / "point-identify" / "estimates.parquet")
+    return {r.parameter: r for r in est[est["fit"] == fit].itertuples(index=False)}
+
+
+def assert_close(got: dict, ref: dict, rel: float):
+    dev = {k: abs(got[k].value / v - 1) for k, v in ref.items()}
+    assert max(dev.values()) < rel, {k: f"{d:.1e}" for k, d in dev.items()}
+
+
+@pytest.fixture(scope="module")
+def tc3(tmp_path_factory):
+    work = tmp_path_factory.mktemp("tc3")
+    run("attas-tc3", work)
+    return work
+
+
+def test_tc3_reproduces_published_estimates(tc3):
+    est = estimates(tc3, "fit")
+    assert_close(est, TC3, 1e-4)
+    assert est["Lp"].std == pytest.approx(4e-3, rel=0.25)
+    assert est["Lda"].std == pytest.approx(1e-2, rel=0.25)
+    assert est["Nbeta"].std == pytest.approx(1e-2, rel=0.25)
+    assert all(r.std_corrected > r.std for r in est.values())  # real residuals are colored
+    summary = json.loads((tc3 / "point-identify" / "summary.json").read_text())
+    fit = summary["fits"][0]
+    assert fit["converged"] and fit["segments"] == ["fAttasAilRud1", "fAttasAilRud2"]
+    assert [h["iteration"] for h in fit["history"]] == list(range(1, fit["iterations"] + 1))
+
+
+def test_tc3_stage_outputs_figures_and_rerun(tc3):
+    stage = tc3 / "point-identify"
+    fits = pd.read_parquet(stage / "fits.parquet")
+    assert set(fits["segment"]) == {"fAttasAilRud1", "fAttasAilRud2", "all"}
+    assert set(fits["output"]) == {"p", "r"}
+    assert (fits["theil"] < 0.15).all() and (fits["rms"] > 0).all()
+    res = pd.read_parquet(stage / "residuals.parquet")
+    assert len(res) == 2 * 2 * 1502
+    np.testing.assert_allclose(res["measured"] - res["model"], res["residual"], atol=1e-15)
+    corr = pd.read_parquet(stage / "correlation.parquet")
+    assert len(corr) == 144 and np.allclose(corr[corr.parameter == corr.other]["corr"], 1.0)
+    for seg in ("fAttasAilRud1", "fAttasAilRud2"):
+        png = stage / "figures" / f"fit_{seg}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
+    manifest = json.loads((stage / "manifest.json").read_text())
+    assert manifest["outcome"] in ("ok", "ok with warnings")
+    assert {o["path"] for o in manifest["outputs"]} >= {"estimates.parquet", "fits.parquet", "residuals.parquet",
+                                                        "correlation.parquet", "summary.json"}
+    again = run("attas-tc3", tc3)
+    assert [o.status for o in again] == ["up to date", "up to date"]
+
+
+def test_tc11_both_initial_state_variants(tmp_path):
+    run("attas-tc11", tmp_path)
+    assert_close(estimates(tmp_path, "published"), TC11, 1e-4)
+    own = estimates(tmp_path, "own-start")
+    assert_close(own, TC11_OWN, 1e-4)
+    assert own["Mde"].value == pytest.approx(-7.2265, abs=2e-4)
+
+
+def test_hfb320_output_error_from_readme_start_values(tmp_path):
+    run("hfb320", tmp_path)
+    oem = estimates(tmp_path, "oem")
+    tight = estimates(tmp_path, "tight")
+    assert_close(oem, dict(zip(HFB_NAMES, HFB_ROW1, strict=True)), 1e-3)
+    assert_close(tight, dict(zip(HFB_NAMES, HFB_ROW2, strict=True)), 1e-4)
+    summary = {f["fit"]: f for f in json.loads((tmp_path / "point-identify" / "summary.json").read_text())["fits"]}
+    assert summary["oem"]["iterations"] == 5
+    assert summary["oem"]["det_r"] == pytest.approx(3.0161e-24, rel=1e-4)
+    assert summary["tight"]["det_r"] == pytest.approx(3.0161391e-24, rel=1e-7)
+    assert tight["Cmq"].std == pytest.approx(0.68, rel=0.05)
+    corr = pd.read_parquet(tmp_path / "point-identify" / "correlation.parquet")
+    c = corr[(corr.fit == "tight") & (corr.parameter != corr.other)]
+    top = c.loc[c["corr"].abs().idxmax()]
+    assert {top.parameter, top.other} == {"Cm0", "CmV"} and abs(top["corr"]) == pytest.approx(0.985, abs=0.003)
+    assert "corr" in tight["Cm0"].flags
+
+
+TSID = Path(sys.executable).with_name("tsid")
+
+
+def tsid(*args, cwd=ROOT):
+    return subprocess.run([str(TSID), *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def elv(tmp_path_factory):
+    """A workspace with the two elevator records ingested."""
+    work = tmp_path_factory.mktemp("elv")
+    run_pipeline(load_pipeline(PIPES / "attas-tc11"), Workspace(work), only="ingest")
+    return work
+
+
+def test_cli_where_selects_segments_and_json_summary(elv):
+    r = tsid("point-identify", "--work", elv, "--model", PIPES / "attas-tc11" / "model.toml", "--dt", "0.04",
+             "--where", "flight == 'fAttasElv2' and duration > 20", "--no-figures", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    fit = doc["fits"][0]
+    assert fit["segments"] == ["fAttasElv2"] and fit["converged"]
+    assert {e["parameter"] for e in fit["estimates"]} == set(TC11)
+    r = tsid("point-identify", "--work", elv, "--model", PIPES / "attas-tc11" / "model.toml", "--where",
+             "duration > 1000", "--no-figures")
+    assert r.returncode == 2 and "selects no segment" in r.stderr and "Traceback" not in r.stderr
+    r = tsid("point-identify", "--work", elv, "--model", PIPES / "attas-tc11" / "model.toml", "--where",
+             "durration > 1", "--no-figures")
+    assert r.returncode == 2 and "unknown column 'durration'" in r.stderr
+
+
+def test_cli_divergent_start_is_exit_4(elv, tmp_path):
+    text = (PIPES / "attas-tc11" / "model.toml").read_text()
+    bad = tmp_path / "unstable.toml"
+    bad.write_text(text.replace('Ma  = { value = -3.0', 'Ma  = { value = 300.0'))
+    before = (elv / "ingest" / "manifest.json").read_bytes()
+    r = tsid("point-identify", "--work", elv, "--model", bad, "--dt", "0.04", "--no-figures")
+    assert r.returncode == 4, r.stderr
+    assert "diverges from the start values" in r.stderr and "Traceback" not in r.stderr
+    assert (elv / "ingest" / "manifest.json").read_bytes() == before
+
+
+def test_unexcited_input_and_unidentifiable_parameter_are_warned(elv, tmp_path):
+    """Two terms these records cannot resolve: a gear increment (the gear stays up: no
+    sensitivity at all) and a stabiliser-trim derivative (ih_trim barely moves, so it cannot be
+    told apart from the bias M0). The user is told about both."""
+    text = (PIPES / "attas-tc11" / "model.toml").read_text()
+    text = text.replace('de = "de"', 'de = "de"\nih = "ih_trim"\ngear = "gear"')
+    text = text.replace('q = "M0 + Ma*alpha + Mq*q + Mde*de"',
+                        'q = "M0 + Ma*alpha + Mq*q + Mde*de + Mih*ih + dM_gear*gear"')
+    text += 'Mih = { value = -1.0, unit = "1/s^2", description = "stabiliser trim" }\n'
+    text += 'dM_gear = { value = 0.01, unit = "rad/s^2", description = "gear-down pitch increment" }\n'
+    model = tmp_path / "with_ih.toml"
+    model.write_text(text)
+    r = tsid("point-identify", "--work", elv, "--model", model, "--dt", "0.04", "--no-figures", "--json")
+    assert r.returncode == 0, r.stderr
+    fit = json.loads(r.stdout)["fits"][0]
+    warns = "\n".join(fit["warnings"])
+    assert "input gear: no excitation" in warns
+    assert "parameter dM_gear: no sensitivity in this data (not identifiable)" in warns
+    assert "parameters M0 and Mih: correlation" in warns
+    est = {e["parameter"]: e for e in fit["estimates"]}
+    assert "unidentifiable" in est["dM_gear"]["flags"] and est["dM_gear"]["value"] == 0.01
+    assert "corr" in est["Mih"]["flags"] and "corr" in est["M0"]["flags"]
+    # the resolvable parameters still come out: Ma, Mq within a few sigma of the published fit
+    for k in ("Za", "Ma", "Mq"):
+        assert abs(est[k]["value"] - TC11_OWN[k]) < 5 * est[k]["std"], k
