@@ -281,7 +281,7 @@ def _inertia_step(sl, known):
     def step(v):
         Ixx, Iyy, Izz = v[ixx], v[iyy], v[izz]
         if xz_zero:
-            c = ((Iyy - Izz) / Ixx, None, 1.0 / Ixx, None, (Izz - Ixx) / Iyy, None, 1.0 / Iyy,
+            c = ((Iyy - Izz) / Ixx, 0.0, 1.0 / Ixx, 0.0, (Izz - Ixx) / Iyy, 0.0, 1.0 / Iyy,
                  (Ixx - Iyy) / Izz, 1.0 / Izz)
         else:
             Ixz = v[ixz]
@@ -290,7 +290,7 @@ def _inertia_step(sl, known):
                  Ixz / gam, (Izz - Ixx) / Iyy, Ixz / Iyy, 1.0 / Iyy,
                  (Ixx * (Ixx - Iyy) + Ixz * Ixz) / gam, Ixx / gam)
         for s, x in zip(out, c, strict=True):
-            v[s] = None if x is None else np.asarray(x, dtype=float)
+            v[s] = np.asarray(x, dtype=float)
     return step
 
 
@@ -321,131 +321,158 @@ def _mass_step(sl, ac, known):
 def _thrust_step(sl, ac, known):
     """Total thrust force (N) and moment about the c.g. (N m), body axes."""
     ts = [sl[f"_T{i}"] for i in range(len(ac.engines))]
-    dirs = [(np.cos(e.incline) * np.cos(e.toe), np.cos(e.incline) * np.sin(e.toe), -np.sin(e.incline))
-            for e in ac.engines]
-    same = all(np.allclose(d, dirs[0], rtol=0, atol=0) for d in dirs)
-    kvec = [np.cross(e.position, d) for e, d in zip(ac.engines, dirs, strict=True)]
-    kk = [[None if abs(k[j]) == 0.0 else _k(k[j]) for k in kvec] for j in range(3)]
-    dd = [[None if d[j] == 0.0 else _k(d[j]) for d in dirs] for j in range(3)]
+    dirs = np.array([(np.cos(e.incline) * np.cos(e.toe), np.cos(e.incline) * np.sin(e.toe),
+                      -np.sin(e.incline)) for e in ac.engines]).reshape(-1, 3)
+    pos = np.array([e.position for e in ac.engines]).reshape(-1, 3)
+    same = bool(len(ts)) and np.all(dirs == dirs[0])
+    cg_known = [known.get(k) for k in ("x_cg", "y_cg", "z_cg")]
+    fixed_cg = all(c is not None for c in cg_known)
+    # moment arms about the c.g. when it is fixed in the file, else about the datum
+    arm = pos - (np.array(cg_known, dtype=float) if fixed_cg else 0.0)
+    kvec = np.cross(arm, dirs)                        # moment per newton of each engine
+    fcoef = [[_k(d[j]) for d in dirs] if np.any(dirs[:, j] != 0) else None for j in range(3)]
+    mcoef = [[(i, _k(kvec[i, j])) for i in range(len(ts)) if kvec[i, j] != 0] for j in range(3)]
     icg = (sl["x_cg"], sl["y_cg"], sl["z_cg"])
-    cg_zero = [known.get(k) == 0.0 for k in ("x_cg", "y_cg", "z_cg")]
-    out = [sl[n] for n in THRUST]
+    ixyz = [sl[n] for n in THRUST]
     itot = sl["thrust_total"]
+    zero = _k(0.0)
 
     def step(v):
         T = [v[s] for s in ts]
         if not T:
-            for s in out:
-                v[s] = None
-            v[itot] = 0.0
+            for s in ixyz:
+                v[s] = zero
+            v[itot] = zero
             return
         tot = T[0]
         for x in T[1:]:
             tot = tot + x
-        if same:
-            F = [_mul(tot, dd[j][0]) for j in range(3)]
-        else:
-            F = []
-            for j in range(3):
-                acc = None
-                for Ti, c in zip(T, dd[j], strict=True):
-                    acc = _add(acc, _mul(Ti, c))
+        F = []
+        for j in range(3):
+            if fcoef[j] is None:
+                F.append(zero)
+            elif same:
+                F.append(tot * fcoef[j][0])
+            else:
+                acc = T[0] * fcoef[j][0]
+                for Ti, c in zip(T[1:], fcoef[j][1:], strict=True):
+                    acc = acc + Ti * c
                 F.append(acc)
         Mv = []
         for j in range(3):
-            acc = None
-            for Ti, c in zip(T, kk[j], strict=True):
-                acc = _add(acc, _mul(Ti, c))
+            acc = zero
+            for i, c in mcoef[j]:
+                acc = T[i] * c if acc is zero else acc + T[i] * c
             Mv.append(acc)
-        cg = [None if cg_zero[i] else v[icg[i]] for i in range(3)]
-        # M_cg = M_datum - r_cg x F
-        Mv[0] = _sub(Mv[0], _sub(_mul(cg[1], F[2]), _mul(cg[2], F[1])))
-        Mv[1] = _sub(Mv[1], _sub(_mul(cg[2], F[0]), _mul(cg[0], F[2])))
-        Mv[2] = _sub(Mv[2], _sub(_mul(cg[0], F[1]), _mul(cg[1], F[0])))
-        for s, x in zip(out, F + Mv, strict=True):
-            v[s] = x
+        if not fixed_cg:                              # M_cg = M_datum - r_cg x F
+            xc, yc, zc = v[icg[0]], v[icg[1]], v[icg[2]]
+            Mv[0] = Mv[0] - (yc * F[2] - zc * F[1])
+            Mv[1] = Mv[1] - (zc * F[0] - xc * F[2])
+            Mv[2] = Mv[2] - (xc * F[1] - yc * F[0])
+        v[ixyz[0]], v[ixyz[1]], v[ixyz[2]] = F
+        v[ixyz[3]], v[ixyz[4]], v[ixyz[5]] = Mv
         v[itot] = tot
     return step
 
 
 def _eom_step(sl, ac, position: bool, known, engines: bool):
-    """Coefficients -> forces and moments about the c.g. -> state derivatives (body axes)."""
-    terms = {c: [sl[f"{c}.{t}"] for t in ts] for c, ts in ac.aero.items()}
+    """Coefficients -> forces and moments about the c.g. -> state derivatives (body axes).
+
+    Terms known to vanish at build time (no side force, c.g. on a reference axis, Ixz = 0, no
+    side thrust) are left out, so the common cases cost fewer array operations."""
+    terms = {c: [sl[f"{c}.{t}"] for t in ts] for c, ts in ac.aero.items() if ts}
     wind_axes = ac.axes == "wind"
-    S, bS, cS = _k(ac.S), _k(ac.S * ac.b), _k(ac.S * ac.c)
-    g, one = _k(G), _k(1.0)
-    ix = {k: sl[k] for k in ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn", "X", "Y", "Z", "ax_cg",
-                             "ay_cg", "az_cg", "udot", "vdot", "wdot", "pdot", "qdot", "rdot",
-                             "phidot", "thetadot", "psidot", "hdot", "_sa", "_ca", "qbar", "m_ac",
-                             "_X", "_sphi", "_cphi", "_sth", "_cth", "_dx", "_dy", "_dz")}
-    ithr = [sl[n] for n in THRUST]
+    S, b, c = _k(ac.S), _k(ac.b), _k(ac.c)
+    g, one, zero = _k(G), _k(1.0), _k(0.0)
+    I = {k: sl[k] for k in sl}
+    iC = [sl[k] for k in ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")]
     ic = [sl[n] for n in INERTIA]
-    ispsi, icpsi = sl["_spsi"], sl["_cpsi"]
+    fixed = [known.get(k) for k in ("x_cg", "y_cg", "z_cg")]
+    arm_zero = [f is not None and ac.mrp[i] - f == 0.0 for i, f in enumerate(fixed)]
+    has_side = "CY" in terms
+    toe = any(e.toe != 0.0 for e in ac.engines)
+    xz = known.get("I_xz") != 0.0
+    ix_, iy_, iz_ = I["_dx"], I["_dy"], I["_dz"]
+    iFx, iFy, iFz, iMx, iMy, iMz = (sl[n] for n in THRUST)
+    outs = [I[k] for k in ("X", "Y", "Z", "ax_cg", "ay_cg", "az_cg", "udot", "vdot", "wdot",
+                           "pdot", "qdot", "rdot", "phidot", "thetadot", "psidot", "hdot")]
+    iX, isa_, ica_, iq, im = I["_X"], I["_sa"], I["_ca"], I["qbar"], I["m_ac"]
+    isphi, icphi, isth, icth = I["_sphi"], I["_cphi"], I["_sth"], I["_cth"]
+    ispsi, icpsi = I["_spsi"], I["_cpsi"]
     ixd, iyd = (sl["_xdot"], sl["_ydot"]) if position else (None, None)
 
     def total(v, name):
         ss = terms.get(name)
-        if not ss:
-            return None
+        if ss is None:
+            return zero
         out = v[ss[0]]
         for s in ss[1:]:
             out = out + v[s]
         return out
 
     def step(v):
-        sa, ca = v[ix["_sa"]], v[ix["_ca"]]
+        sa, ca = v[isa_], v[ica_]
         if wind_axes:
             CL, CD = total(v, "CL"), total(v, "CD")
-            CX = _sub(_mul(CL, sa), _mul(CD, ca))
-            CZ = _sub(_mul(-CL if CL is not None else None, ca), _mul(CD, sa))
+            CX = CL * sa - CD * ca
+            CZ = -(CL * ca + CD * sa)
         else:
             CX, CZ = total(v, "CX"), total(v, "CZ")
-            CL = _sub(_mul(CX, sa), _mul(CZ, ca))
-            CD = _sub(_mul(-CX if CX is not None else None, ca), _mul(CZ, sa))
+            CL = CX * sa - CZ * ca
+            CD = -(CX * ca + CZ * sa)
         CY, Cl, Cm, Cn = total(v, "CY"), total(v, "Cl"), total(v, "Cm"), total(v, "Cn")
-        zero = 0.0
-        for k, val in (("CL", CL), ("CD", CD), ("CY", CY), ("CX", CX), ("CZ", CZ), ("Cl", Cl),
-                       ("Cm", Cm), ("Cn", Cn)):
-            v[ix[k]] = zero if val is None else val
-        qbar = v[ix["qbar"]]
-        qS = qbar * S
-        Xa, Ya, Za = _mul(qS, CX), _mul(qS, CY), _mul(qS, CZ)
-        dx, dy, dz = v[ix["_dx"]], v[ix["_dy"]], v[ix["_dz"]]
-        L = _add(_mul(qbar * bS, Cl) if Cl is not None else None, _sub(_mul(dy, Za), _mul(dz, Ya)))
-        M = _add(_mul(qbar * cS, Cm) if Cm is not None else None, _sub(_mul(dz, Xa), _mul(dx, Za)))
-        N = _add(_mul(qbar * bS, Cn) if Cn is not None else None, _sub(_mul(dx, Ya), _mul(dy, Xa)))
+        for s, val in zip(iC, (CL, CD, CY, CX, CZ, Cl, Cm, Cn), strict=True):
+            v[s] = val
+        qS = v[iq] * S
+        Xa, Za = qS * CX, qS * CZ
+        Ya = qS * CY if has_side else zero
+        qSb = qS * b
+        L, M, N = qSb * Cl, qS * c * Cm, qSb * Cn
+        if not arm_zero[0]:
+            dx = v[ix_]
+            M = M - dx * Za
+            if has_side:
+                N = N + dx * Ya
+        if not arm_zero[1]:
+            dy = v[iy_]
+            L = L + dy * Za
+            N = N - dy * Xa
+        if not arm_zero[2]:
+            dz = v[iz_]
+            M = M + dz * Xa
+            if has_side:
+                L = L - dz * Ya
         X, Y, Z = Xa, Ya, Za
         if engines:
-            FTx, FTy, FTz, MTx, MTy, MTz = (v[s] for s in ithr)
-            X, Y, Z = _add(X, FTx), _add(Y, FTy), _add(Z, FTz)
-            L, M, N = _add(L, MTx), _add(M, MTy), _add(N, MTz)
-        inv_m = one / v[ix["m_ac"]]
-        ax, ay, az = _mul(X, inv_m), _mul(Y, inv_m), _mul(Z, inv_m)
-        x = v[ix["_X"]]
+            X, Z = X + v[iFx], Z + v[iFz]
+            if toe:
+                Y = Y + v[iFy]
+            L, M, N = L + v[iMx], M + v[iMy], N + v[iMz]
+        inv_m = one / v[im]
+        ax, ay, az = X * inv_m, Y * inv_m, Z * inv_m
+        x = v[iX]
         u, vv, w, p, q, r = x[0], x[1], x[2], x[3], x[4], x[5]
-        sphi, cphi, sth, cth = v[ix["_sphi"]], v[ix["_cphi"]], v[ix["_sth"]], v[ix["_cth"]]
+        sphi, cphi, sth, cth = v[isphi], v[icphi], v[isth], v[icth]
         gcth = g * cth
-        udot = _add(r * vv - q * w, ax) - g * sth
-        vdot = _add(p * w - r * u, ay) + gcth * sphi
-        wdot = _add(q * u - p * vv, az) + gcth * cphi
+        udot = r * vv - q * w + ax - g * sth
+        vdot = p * w - r * u + ay + gcth * sphi
+        wdot = q * u - p * vv + az + gcth * cphi
         c1, c2, c3, c4, c5, c6, c7, c8, c9 = (v[s] for s in ic)
-        if c2 is None:
-            pdot = _add(c1 * r * q, _mul(c3, L))
-            qdot = _add(c5 * p * r, _mul(c7, M))
-            rdot = _add(c8 * p * q, _mul(c9, N))
+        qr, pq = q * r, p * q
+        if xz:
+            pdot = c1 * qr + c2 * pq + c3 * L + c4 * N
+            qdot = c5 * p * r - c6 * (p * p - r * r) + c7 * M
+            rdot = c8 * pq - c2 * qr + c4 * L + c9 * N
         else:
-            pdot = _add(_add((c1 * r + c2 * p) * q, _mul(c3, L)), _mul(c4, N))
-            qdot = _add(c5 * p * r - c6 * (p * p - r * r), _mul(c7, M))
-            rdot = _add(_add((c8 * p - c2 * r) * q, _mul(c4, L)), _mul(c9, N))
+            pdot = c1 * qr + c3 * L
+            qdot = c5 * p * r + c7 * M
+            rdot = c8 * pq + c9 * N
         qs_rc = q * sphi + r * cphi
         inv_cth = one / cth
-        vals = ((ix["X"], X), (ix["Y"], Y), (ix["Z"], Z), (ix["ax_cg"], ax), (ix["ay_cg"], ay),
-                (ix["az_cg"], az), (ix["udot"], udot), (ix["vdot"], vdot), (ix["wdot"], wdot),
-                (ix["pdot"], pdot), (ix["qdot"], qdot), (ix["rdot"], rdot),
-                (ix["phidot"], p + qs_rc * sth * inv_cth), (ix["thetadot"], q * cphi - r * sphi),
-                (ix["psidot"], qs_rc * inv_cth), (ix["hdot"], u * sth - (vv * sphi + w * cphi) * cth))
-        for s, val in vals:
-            v[s] = zero if val is None else val
+        vals = (X, Y, Z, ax, ay, az, udot, vdot, wdot, pdot, qdot, rdot, p + qs_rc * sth * inv_cth,
+                q * cphi - r * sphi, qs_rc * inv_cth, u * sth - (vv * sphi + w * cphi) * cth)
+        for s, val in zip(outs, vals, strict=True):
+            v[s] = val
         if position:
             spsi, cpsi = v[ispsi], v[icpsi]
             v[ixd] = (cth * cpsi * u + (sphi * sth * cpsi - cphi * spsi) * vv

@@ -606,7 +606,8 @@ class _Resolver:
         for i, e in enumerate(ac.engines):
             self.check(f"[[engines]] #{i + 1} thrust", e.thrust, forbidden=after_mass)
         for k, node in ac.wind.items():
-            self.check(f"[wind] {k}", node, forbidden=late | set(AC_AIR) - {"S", "b", "c", "g"})
+            self.check(f"[wind] {k}", node,
+                       forbidden=late | set(AC_AIR) - {"S", "b", "c", "g"} | {"u", "v", "w", "p", "q", "r"})
         for coef, terms in ac.aero.items():
             for term, node in terms.items():
                 self.check(f"[aero.{coef}] {term}", node, forbidden=after_mass - {"thrust_total"})
