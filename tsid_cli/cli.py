@@ -138,7 +138,8 @@ def simulate(
     from .simulate.run import simulate_campaign
 
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=err_console, disable=as_json) as bar:
+                  TimeElapsedColumn(), console=err_console, transient=True,
+                  disable=as_json or not err_console.is_terminal) as bar:
         tasks: dict[str, int] = {}
 
         def report(stage: str, i: int, n: int) -> None:

@@ -4,8 +4,9 @@
 1. read the campaign and the channel map, select tests (`only`: fnmatch patterns), load the truth
    model and switch off the withheld effects (their parameters set as campaign.toml [effects]
    says; `sensor_errors` records the measurands without any sensor error);
-2. trim every test in level flight (engine trim: alpha, elevator, power lever), build its inputs
-   (campaign.schedule), steady wind and optional Dryden gusts, and its initial state;
+2. trim every test in level flight on its heading in its steady wind (engine trim: alpha,
+   elevator, power lever, engine state), build its inputs (campaign.schedule) and optional
+   Dryden gusts; the trim state is the initial state;
 3. integrate every test of the campaign in ONE batched engine call (RK4 at the log rate);
 4. per test: sensor measurands -> recorded channels (sensors.record), the raw CSV log
    (das.write_log) and its truth sidecar (truth.write_truth); finally `campaign.json`.
@@ -74,23 +75,6 @@ def condition(test: C.Test, wind_ned: np.ndarray) -> dict[str, float]:
         "fuel_rate": 0.0, "wind_n": float(wind_ned[0]), "wind_e": float(wind_ned[1]),
         "u_gust": 0.0, "v_gust": 0.0, "w_gust": 0.0,
     }
-
-
-def initial_state(model, trim, cond: dict, heading: float, wind_ned: np.ndarray) -> np.ndarray:
-    """x0 of a trimmed test on `heading` (rad): air-relative velocity from the trim plus the wind
-    in body axes; position at the origin; extra states at their trim values."""
-    a, th = float(trim.alpha), float(trim.theta)
-    st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(heading), math.cos(heading)
-    wn, we, wd = wind_ned
-    wind_body = (ct * cp * wn + ct * sp * we - st * wd, -sp * wn + cp * we, st * cp * wn + st * sp * we + ct * wd)
-    V = cond["v_tas"]
-    vals = {"u": V * math.cos(a) + wind_body[0], "v": wind_body[1], "w": V * math.sin(a) + wind_body[2],
-            "p": 0.0, "q": 0.0, "r": 0.0, "phi": 0.0, "theta": th, "psi": heading, "h": cond["h"],
-            "x": 0.0, "y": 0.0, "eng": float(trim.thrust)}
-    missing = [s for s in model.states if s not in vals]
-    if missing:
-        raise TsidError(f"{model.spec.path}: simulate does not know the initial value of state '{missing[0]}'")
-    return np.array([vals[s] for s in model.states])
 
 
 def fuel_rate(v_tas: float, h: float, thrust_n: float) -> float:
@@ -174,6 +158,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     ss_sched, ss_gust, ss_noise = C.test_seed(seed, test.name).spawn(3)
     wind = steady_wind_ned(test.wind_kt, test.wind_from_deg)
     cond = condition(test, wind)
+    cond["psi"] = math.radians(test.heading_deg)
     try:
         trim = model.trim(cond, theta)
     except TsidError as err:
@@ -194,8 +179,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     for k in ("m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate", "wind_n", "wind_e"):
         seg[k] = np.full(n, cond[k])
     seg["u_gust"], seg["v_gust"], seg["w_gust"] = gust
-    heading = math.radians(test.heading_deg)
-    x0 = initial_state(model, trim, cond, heading, wind)
+    x0 = np.asarray(trim.x0, float)
     m_after = cond["m_plane0"]
     info = {
         "de_trim": float(trim.elevator), "t_load0": cond["t_load0"], "t_load_out": cond["t_load_out"],
