@@ -79,3 +79,14 @@ def test_trim_with_delays_and_mass_schedule():
     res = m.simulate(m.theta0, m.prepare([tr.segment(15.0, 0.02)]))
     x = res.x[0, 0]
     assert np.abs(x - x[0]).max() < 1e-6
+
+
+def test_condition_cg_and_mass_equal_a_file_with_those_values():
+    m = aircraft()
+    over = m.trim({"h": 2400.0, "v_tas": 80.0, "xcg_mac": 35.0, "mass": 45000.0})
+    x = 1.2 - 0.35 * 4.2
+    text = AIRCRAFT.format(position="false").replace("xcg = 0.05", f"xcg = {x!r}")
+    text = text.replace("mass = 42000.0", "mass = 45000.0")
+    ref = model_from_text(text, "test-c160.toml").trim({"h": 2400.0, "v_tas": 80.0})
+    for k in ("alpha", "elevator", "thrust"):
+        assert getattr(over, k) == pytest.approx(getattr(ref, k), rel=1e-9, abs=1e-12)

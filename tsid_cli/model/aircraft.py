@@ -126,20 +126,30 @@ def build_aircraft(spec: Spec) -> tuple[System, list[str], AircraftInfo]:
     b.definitions(defs)
     mass = Program()
     known: dict[str, float | None] = {}        # mass property -> number when fixed in the file
-    static_mass = True
+    kinds = []
     for k, e in ac.mass.items():
         node = b.prep(e, f"{spec.path}: [mass] {k}")
         known[k] = node.value if node.op == "num" else None
-        static_mass &= b.is_static(node)
-        fn = b.build(node)
-        (b.static if b.is_static(node) else mass).add(sl[k], fn)
+        kinds.append(_place(b, mass, k, node))
+    b.static.add(None, b.override_hook())
+    b.exo_prog.add(None, b.override_hook())
     inertia = _inertia_step(sl, known)
-    (b.static if static_mass else mass).add(None, inertia)
+    if all(x == "static" for x in kinds):
+        b.static.add(None, inertia)
+    elif all(x in ("static", "exo") for x in kinds):
+        b.add_exo(None, inertia, outputs=INERTIA)
+    else:
+        mass.add(None, inertia)
     mass.add(None, _mass_step(sl, ac, known))
     engines = Program()
-    for i, e in enumerate(ac.engines):
-        engines.add(b.add(f"_T{i}"), b.closure(e.thrust, f"{spec.path}: [[engines]] #{i + 1} thrust"))
-    engines.add(None, _thrust_step(sl, ac, known))
+    tkinds = [_place(b, engines, f"_T{i}", b.prep(e.thrust, f"{spec.path}: [[engines]] #{i + 1} thrust"))
+              for i, e in enumerate(ac.engines)]
+    cg_kinds = [x for k, x in zip(ac.mass, kinds, strict=True) if k in ("x_cg", "y_cg", "z_cg")]
+    thrust = _thrust_step(sl, ac, known)
+    if all(x in ("static", "exo") for x in tkinds + cg_kinds):
+        b.add_exo(None, thrust, outputs=THRUST + ["thrust_total"])
+    else:
+        engines.add(None, thrust)
     aero = Program()
     for coef, terms in ac.aero.items():
         for t, e in terms.items():
@@ -182,6 +192,21 @@ def build_aircraft(spec: Spec) -> tuple[System, list[str], AircraftInfo]:
 
 
 INERTIA = ["_c1", "_c2", "_c3", "_c4", "_c5", "_c6", "_c7", "_c8", "_c9"]
+
+
+def _place(b: Builder, prog: Program, name: str, node: Node) -> str:
+    """Compute slot `name` from `node` once per simulation (static), once for all samples before
+    the loop (exo: data-only), or at every stage (dynamic: added to prog)."""
+    fn = b.build(node)
+    if b.is_static(node):
+        b.static.add(b.add(name), fn)
+        b.static_names.add(name)
+        return "static"
+    if b.is_exo(node):
+        b.add_exo(name, fn, node=node)
+        return "exo"
+    prog.add(b.add(name), fn)
+    return "dynamic"
 
 
 def _k(x: float) -> np.ndarray:
@@ -333,8 +358,10 @@ def _thrust_step(sl, ac, known):
     fcoef = [[_k(d[j]) for d in dirs] if np.any(dirs[:, j] != 0) else None for j in range(3)]
     mcoef = [[(i, _k(kvec[i, j])) for i in range(len(ts)) if kvec[i, j] != 0] for j in range(3)]
     icg = (sl["x_cg"], sl["y_cg"], sl["z_cg"])
+    base = [_k(c if fixed_cg else 0.0) for c in cg_known]
     ixyz = [sl[n] for n in THRUST]
     itot = sl["thrust_total"]
+    ictx = sl["_ctx"]
     zero = _k(0.0)
 
     def step(v):
@@ -364,8 +391,8 @@ def _thrust_step(sl, ac, known):
             for i, c in mcoef[j]:
                 acc = T[i] * c if acc is zero else acc + T[i] * c
             Mv.append(acc)
-        if not fixed_cg:                              # M_cg = M_datum - r_cg x F
-            xc, yc, zc = v[icg[0]], v[icg[1]], v[icg[2]]
+        if not fixed_cg or v[ictx].overrides:         # M_cg = M_ref - (r_cg - r_ref) x F
+            xc, yc, zc = (v[icg[i]] - base[i] for i in range(3))
             Mv[0] = Mv[0] - (yc * F[2] - zc * F[1])
             Mv[1] = Mv[1] - (zc * F[0] - xc * F[2])
             Mv[2] = Mv[2] - (xc * F[1] - yc * F[0])

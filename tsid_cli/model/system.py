@@ -23,6 +23,7 @@ from .expr import Node, build, fold, name, names, num, substitute, walk
 from .spec import Spec
 
 DIVERGED = 1e10
+EXO_BUDGET = 256e6       # bytes for precomputed data-only values
 CHUNK = 1 << 17          # elements per output-phase chunk
 
 
@@ -86,6 +87,13 @@ class Builder:
         self.static_names = set(self.params)
         self.state_like = set(self.states) | set(dynamic_builtins)
         self.static = Program()
+        # exogenous: depends on data (inputs, signals, data delays), t and parameters only;
+        # such values can be computed for all samples before the integration loop
+        self.exo_set = set(self.exo) | {"t"}
+        self.exo_prog = Program()
+        self.exo_outputs: list[int] = []
+        self.exo_nodes: dict[str, Node] = {}
+        self.n_exo = 0
         self.delays: list[Delay] = []
         self.raw_defs = {k: substitute(e, self.const_sub) for k, e in spec.definitions.items()}
         self.dyn_defs: set[str] = set()
@@ -107,7 +115,7 @@ class Builder:
         node = substitute(node, self.const_sub)
         node = substitute(node, lambda n: self.delay(n, where) if n.op == "delay" else None)
         node = fold(node)
-        return self.hoist(node)
+        return self.hoist_exo(self.hoist(node))
 
     def is_static(self, node: Node) -> bool:
         return all(m in self.static_names for m in names(node)) and not any(
@@ -123,6 +131,46 @@ class Builder:
             self.static_names.add(s)
             return name(s)
         return Node(node.op, tuple(self.hoist(a) for a in node.args), node.value)
+
+    def is_exo(self, node: Node) -> bool:
+        return all(m in self.exo_set or m in self.static_names for m in names(node)) and not any(
+            n.op == "delay" for n in walk(node))
+
+    def hoist_exo(self, node: Node) -> Node:
+        """Maximal data-only subexpressions -> exogenous slots (precomputed over all samples)."""
+        if node.op in ("num", "name"):
+            return node
+        if self.is_exo(node) and not self.is_static(node):
+            s = f"_e{self.n_exo}"
+            self.n_exo += 1
+            self.add_exo(s, build(node, self.slot, self.spec.tables), node=node)
+            return name(s)
+        return Node(node.op, tuple(self.hoist_exo(a) for a in node.args), node.value)
+
+    def add_exo(self, n: str | None, fn: Callable, outputs: list[str] | None = None,
+                node: Node | None = None) -> None:
+        """An exogenous step: fn(v) -> value of slot n, or (n None) a step writing `outputs`;
+        `node` (the expression) lets the affine analysis look through the slot."""
+        if n is None:
+            self.exo_prog.add(None, fn)
+            for o in outputs:
+                self.exo_outputs.append(self.add(o))
+                self.exo_set.add(o)
+            return
+        self.exo_prog.add(self.add(n), fn)
+        self.exo_outputs.append(self.slot[n])
+        self.exo_set.add(n)
+        if node is not None:
+            self.exo_nodes[n] = node
+
+    def override_hook(self) -> Callable:
+        """A step re-applying the context's overrides (trim conditions) after values are computed."""
+        ctx_slot = self.slot["_ctx"]
+
+        def hook(v):
+            for s, val in v[ctx_slot].overrides:
+                v[s] = val
+        return hook
 
     def inline(self, node: Node, depth: int = 0) -> Node:
         if depth > 50:
@@ -146,6 +194,8 @@ class Builder:
         ts = self.add(f"_tau{len(self.delays)}")
         self.static.add(ts, build(tau_node, self.slot, self.spec.tables))
         slot = self.add(f"_d{len(self.delays)}")
+        if data:
+            self.exo_set.add(f"_d{len(self.delays)}")
         d = Delay(key, arg, ts, slot, data)
         d.fn = build(self.hoist(arg), self.slot, self.spec.tables)
         self.delays.append(d)
@@ -166,6 +216,8 @@ class Builder:
             if self.is_static(node):
                 self.static.add(s, build(node, self.slot, self.spec.tables))
                 self.static_names.add(k)
+            elif self.is_exo(node):
+                self.add_exo(k, build(node, self.slot, self.spec.tables), node=node)
             else:
                 prog.add(s, build(node, self.slot, self.spec.tables))
                 self.dyn_defs.add(k)
@@ -244,8 +296,12 @@ class System:
         self.static = b.static
         self.deriv = deriv
         self.tail = tail                 # outputs (and derived values) after the derivatives
+        self.exo_prog = b.exo_prog       # data-only values, precomputed when memory allows
+        self.exo_outputs = b.exo_outputs
+        self.deriv_full = Program()
+        self.deriv_full.steps = b.exo_prog.steps + deriv.steps
         self.out = Program()
-        self.out.steps = deriv.steps + tail.steps
+        self.out.steps = self.deriv_full.steps + tail.steps
         self.dslots = dslots
         self.yslots = yslots
         self.extras = extras
@@ -261,10 +317,13 @@ class System:
         self._linear_ok: bool | None = None if affine is not None else False
 
     # -- set-up ------------------------------------------------------------------------------
-    def fresh(self, thetaM: np.ndarray) -> tuple[list, Ctx]:
-        """Slot list with parameters [M] and static values set; thetaM is [M, P]."""
+    def fresh(self, thetaM: np.ndarray, overrides: dict[str, float] | None = None) -> tuple[list, Ctx]:
+        """Slot list with parameters [M] and static values set; thetaM is [M, P]. `overrides`
+        (slot name -> value, e.g. mass at a trim condition) replace computed values."""
         v: list = [None] * self.nslots
         ctx = Ctx()
+        if overrides:
+            ctx.overrides = [(self.slot[k], val) for k, val in overrides.items()]
         v[self.slot["_ctx"]] = ctx
         cols = np.ascontiguousarray(thetaM.T)
         for j, s in enumerate(self.param_slots):
@@ -280,10 +339,8 @@ class System:
               overrides: dict[str, float] | None = None, outputs: bool = False) -> list:
         """Slot values at one point (steady history for delays): x [nx, M], w [nw, M]; the
         derivatives, and with `outputs` also the outputs."""
-        v, ctx = self.fresh(thetaM)
+        v, ctx = self.fresh(thetaM, overrides)
         ctx.mode = "point"
-        if overrides:
-            ctx.overrides = [(self.slot[k], val) for k, val in overrides.items()]
         for j, s in enumerate(self.state_slots):
             v[s] = x[j]
         if self.stacked is not None:
@@ -294,7 +351,7 @@ class System:
         with np.errstate(all="ignore"):
             for d in self.data_delays:
                 v[d.slot] = d.fn(v)
-            (self.out if outputs else self.deriv).run(v)
+            (self.out if outputs else self.deriv_full).run(v)
         return v
 
     # -- simulation ----------------------------------------------------------------------------
@@ -326,8 +383,21 @@ class System:
         sslots = self.state_slots
         dslots = self.dslots
         nx = len(sslots)
-        deriv = self.deriv
         average = self.hold == "average"
+        eslots = self.exo_outputs
+        pre = bool(eslots) and len(eslots) * N * M * 8 * 3 <= EXO_BUDGET
+        if pre:
+            kk = np.arange(N)[:, None] * dt
+            ser = lambda Wx, tt: self._exo_series(v, wslots, Wx, tt)  # noqa: E731
+            if average:
+                S0 = ser(Wmid, t0M + kk[:-1])
+                Sm = ser(Wmid, t0M + kk[:-1] + 0.5 * dt)
+                S1 = ser(Wmid, t0M + kk[1:])
+            else:
+                S0 = ser(W, t0M + kk)
+                Sm = ser(Wmid, t0M + kk[:-1] + 0.5 * dt)
+                S1 = S0[1:]
+        deriv = self.deriv if pre else self.deriv_full
         stk = self.stacked
         dtc = np.array(dt)
         # with linear hold, stage 1 of step k is exactly sample k: outputs are taken from there
@@ -355,6 +425,10 @@ class System:
             for j, s in enumerate(wslots):
                 v[s] = w[j]
             v[ts] = t0M + (k + c) * dtc
+            if pre:
+                ev = S0[k] if c == 0.0 else (Sm[k] if c == 0.5 else S1[k])
+                for j, s in enumerate(eslots):
+                    v[s] = ev[j]
             ctx.k = k
             ctx.c = c
             deriv.run(v)
@@ -373,6 +447,19 @@ class System:
             rhs(X[N - 1], N - 1, 0.0)
         return self._package(Y.transpose(2, 0, 1), X.transpose(2, 0, 1), n[seg], B, S, keep,
                              {k: a.T for k, a in EX.items()}, False)
+
+    def _exo_series(self, v, wslots, Wx, tt) -> np.ndarray:
+        """Exogenous values at K points: Wx [K, nw, M] data, tt [K, M] times -> [K, n_exo, M]."""
+        vv = list(v)
+        for j, s in enumerate(wslots):
+            vv[s] = Wx[:, j, :]
+        vv[self.slot["t"]] = tt
+        with np.errstate(all="ignore"):
+            self.exo_prog.run(vv)
+        out = np.empty((Wx.shape[0], len(self.exo_outputs), Wx.shape[2]))
+        for j, s in enumerate(self.exo_outputs):
+            out[:, j, :] = vv[s]
+        return out
 
     def _data_delays(self, v, ctx, Et, t0M, dt, N, seg):
         if not self.data_delays:
@@ -501,6 +588,9 @@ def affine_forms(b: Builder, v: list, dyn_exprs: list[tuple[str, Node]], targets
             if n in var:
                 return 0.0, {n: 1.0}
             if n in forms:
+                return forms[n]
+            if n in b.exo_nodes:
+                forms[n] = form(b.exo_nodes[n])
                 return forms[n]
             if n in b.static_names:
                 return v[b.slot[n]], {}
