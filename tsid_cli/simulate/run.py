@@ -105,17 +105,23 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
+    phases = {}
+    t_phase = time.perf_counter()
     prepared = []
     for i, test in enumerate(tests):
         report("trim", i, len(tests))
         prepared.append(_prepare_test(model, theta, camp, test, seed, dt))
     report("trim", len(tests), len(tests))
+    phases["trim_and_inputs_s"] = time.perf_counter() - t_phase
 
+    t_phase = time.perf_counter()
     report("integrate", 0, 1)
     data = model.prepare([p["segment"] for p in prepared])
     x0 = np.stack([p["x0"] for p in prepared])[None]
     res = model.simulate(theta[None, :], data, x0)
     report("integrate", 1, 1)
+    phases["integrate_s"] = time.perf_counter() - t_phase
+    t_phase = time.perf_counter()
     bad = [tests[s].name for s in np.flatnonzero(res.diverged[0])]
     if bad:
         raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
@@ -137,6 +143,7 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
             "truth": [str(pq_path.relative_to(out)), str(js_path.relative_to(out))],
         })
     report("record", len(tests), len(tests))
+    phases["record_and_write_s"] = time.perf_counter() - t_phase
     wall = time.perf_counter() - t_wall
     simulated = sum(t["duration_s"] for t in summary_tests)
     summary = {
@@ -146,6 +153,7 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
         "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress,
         "tsid_version": __version__, "tests": summary_tests, "simulated_s": simulated,
         "wall_s": round(wall, 3), "sim_s_per_wall_s": round(simulated / wall, 2) if wall > 0 else None,
+        "phases_s": {k: round(v, 3) for k, v in phases.items()},
     }
     tmp = out / f".tmp-campaign.json.{os.getpid()}"
     tmp.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")

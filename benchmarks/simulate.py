@@ -1,0 +1,61 @@
+"""Benchmark of `tsid simulate`: simulated seconds per wall second for the default campaign.
+
+Flies pipelines/transall/campaign.toml (default subset: every test type, ~4900 s of flight) into a
+temporary folder and prints the wall time per phase and simulated seconds per wall second. Baseline
+in the same run: the same tests integrated one engine call per test (the first `--baseline N`,
+default 6) against the one batched call, as integration seconds per simulated second.
+
+    .venv/bin/python benchmarks/simulate.py [--baseline N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tsid_cli.model import load_model  # noqa: E402
+from tsid_cli.simulate import campaign as C  # noqa: E402
+from tsid_cli.simulate.run import _prepare_test, simulate_campaign  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", type=int, default=6, help="tests integrated one by one for the baseline")
+    args = ap.parse_args()
+    campaign = ROOT / "pipelines" / "transall" / "campaign.toml"
+    with tempfile.TemporaryDirectory() as tmp:
+        s = simulate_campaign(campaign, Path(tmp) / "out")
+    print(f"default campaign: {len(s['tests'])} tests, {s['simulated_s']:.0f} s simulated at 50 Hz")
+    for k, v in s["phases_s"].items():
+        print(f"  {k:22s} {v:8.2f} s")
+    print(f"  {'total wall':22s} {s['wall_s']:8.2f} s")
+    print(f"simulated s per wall s (whole pipeline, incl. CSV and sidecars): {s['sim_s_per_wall_s']:.1f}")
+    batched = s["phases_s"]["integrate_s"] / s["simulated_s"]
+    print(f"batched integration: {1 / batched:.1f} simulated s per wall s ({len(s['tests'])} tests in one call)")
+
+    camp = C.load_campaign(campaign)
+    model = load_model(camp.truth)
+    theta = model.theta0
+    tests = [t for t in camp.tests if t.kind == "sysid"][: args.baseline]
+    prep = [_prepare_test(model, theta, camp, t, camp.seed, 1.0 / camp.rate_hz) for t in tests]
+    t0 = time.perf_counter()
+    sim = 0.0
+    for p in prep:
+        data = model.prepare([p["segment"]])
+        model.simulate(theta[None, :], data, p["x0"][None, None, :])
+        sim += p["segment"]["t"][-1]
+    one_by_one = (time.perf_counter() - t0) / sim
+    print(f"baseline, one engine call per test ({len(tests)} tests): {1 / one_by_one:.1f} simulated s per wall s")
+    print(f"batched / one-by-one speed ratio: {one_by_one / batched:.1f}")
+    ok = s["wall_s"] < 180.0
+    print(f"target: default campaign in a few minutes on 2 cores -> {s['wall_s']:.0f} s ({'met' if ok else 'MISSED'})")
+
+
+if __name__ == "__main__":
+    main()
