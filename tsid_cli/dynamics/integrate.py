@@ -94,15 +94,15 @@ def discretize(A: np.ndarray, Bw: np.ndarray, c: np.ndarray, dt: float, method: 
 
 
 def recur(Phi: np.ndarray, F: np.ndarray, x0: np.ndarray) -> np.ndarray:
-    """x_{k+1} = Phi x_k + F_k for all members: Phi [B, nx, nx], F [N-1, B, nx, S], x0 [B, nx, S]
-    -> X [N, B, nx, S]."""
+    """x_{k+1} = x_k Phi^T + F_k for all members: Phi [B, nx, nx], F [N-1, B, S, nx] (rows are
+    states), x0 [B, S, nx] -> X [N, B, S, nx]."""
     n = F.shape[0] + 1
     X = np.empty((n,) + x0.shape)
     X[0] = x0
-    x = x0
+    PhiT = np.ascontiguousarray(Phi.transpose(0, 2, 1))
     with np.errstate(all="ignore"):
         for k in range(n - 1):
-            x = Phi @ x
-            x += F[k]
-            X[k + 1] = x
+            xk = X[k + 1]
+            np.matmul(X[k], PhiT, out=xk)
+            xk += F[k]
     return X

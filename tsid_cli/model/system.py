@@ -396,7 +396,7 @@ class System:
             else:
                 S0 = ser(W, t0M + kk)
                 Sm = ser(Wmid, t0M + kk[:-1] + 0.5 * dt)
-                S1 = S0[1:]
+                S1 = [a[1:] for a in S0]
         deriv = self.deriv if pre else self.deriv_full
         stk = self.stacked
         dtc = np.array(dt)
@@ -426,9 +426,9 @@ class System:
                 v[s] = w[j]
             v[ts] = t0M + (k + c) * dtc
             if pre:
-                ev = S0[k] if c == 0.0 else (Sm[k] if c == 0.5 else S1[k])
+                ev = S0 if c == 0.0 else (Sm if c == 0.5 else S1)
                 for j, s in enumerate(eslots):
-                    v[s] = ev[j]
+                    v[s] = ev[j][k]
             ctx.k = k
             ctx.c = c
             deriv.run(v)
@@ -456,10 +456,8 @@ class System:
         vv[self.slot["t"]] = tt
         with np.errstate(all="ignore"):
             self.exo_prog.run(vv)
-        out = np.empty((Wx.shape[0], len(self.exo_outputs), Wx.shape[2]))
-        for j, s in enumerate(self.exo_outputs):
-            out[:, j, :] = vv[s]
-        return out
+        shape = (Wx.shape[0], Wx.shape[2])
+        return [np.broadcast_to(vv[s], shape) for s in self.exo_outputs]
 
     def _data_delays(self, v, ctx, Et, t0M, dt, N, seg):
         if not self.data_delays:
@@ -526,11 +524,12 @@ class System:
         first = np.where(diverged, bad.argmax(axis=1), N)
         after = np.arange(N)[None, :] >= first[:, None]
         dead = after | ~inside
-        y = np.where(dead[:, :, None], np.nan, y)
-        x = np.where(after[:, :, None], np.nan, x)
+        any_dead, any_after = bool(dead.any()), bool(diverged.any())
+        y = np.ascontiguousarray(np.where(dead[:, :, None], np.nan, y) if any_dead else y)
+        x = np.ascontiguousarray(np.where(after[:, :, None], np.nan, x) if any_after else x)
         shape = (B, S, N)
-        groups = {g: {k: np.where(dead, np.nan, EX[k]).reshape(shape) for k in names_}
-                  for g, names_ in keep.items()}
+        groups = {g: {k: (np.where(dead, np.nan, EX[k]) if any_dead else EX[k]).reshape(shape)
+                      for k in names_} for g, names_ in keep.items()}
         return SimResult(
             y=y.reshape(B, S, N, -1), x=x.reshape(B, S, N, -1), diverged=diverged.reshape(B, S),
             coefficients=groups.get("coefficients", {}), definitions=groups.get("definitions", {}),
@@ -547,13 +546,16 @@ class System:
         B = theta.shape[0]
         S, N, _ = E.shape
         Phi, G0, G1, g = discretize(A, Bw, c, dt, self.method, self.hold)
-        F = (np.einsum("bij,snj->nbis", G0, E[:, :-1]) + np.einsum("bij,snj->nbis", G1, E[:, 1:])
-             + g[None, :, :, None])
-        X = recur(Phi, F, np.ascontiguousarray(x0.transpose(0, 2, 1), dtype=float))  # [N, B, nx, S]
-        x = X.transpose(1, 3, 0, 2)                                                  # [B, S, N, nx]
+        Ef = E.reshape(1, S * N, -1)
+        f0 = (Ef @ G0.transpose(0, 2, 1)).reshape(B, S, N, -1)              # G0 u_k, all k
+        f1 = (Ef @ G1.transpose(0, 2, 1)).reshape(B, S, N, -1)
+        F = f0[:, :, :-1] + f1[:, :, 1:] + g[:, None, None, :]              # [B, S, N-1, nx]
+        F = np.ascontiguousarray(F.transpose(2, 0, 1, 3))
+        X = recur(Phi, F, np.asarray(x0, dtype=float))                       # [N, B, S, nx]
+        x = X.transpose(1, 2, 0, 3)                                          # [B, S, N, nx]
         with np.errstate(all="ignore"):
-            y = (np.einsum("bij,bsnj->bsni", C, x) + np.einsum("bij,snj->bsni", D, E)
-                 + e[:, None, None, :])
+            y = (x @ C.transpose(0, 2, 1)[:, None]
+                 + (Ef @ D.transpose(0, 2, 1)).reshape(B, S, N, -1) + e[:, None, None, :])
         M = B * S
         seg = np.tile(np.arange(S), B)
         if detail and any(self.extras.values()):
