@@ -322,16 +322,7 @@ def build(node: Node, slot: dict[str, int], tables: dict[str, Table]) -> Callabl
             return lambda v: np.sqrt(f(v))
         return f
     if op in ("add", "sub", "mul", "div", "pow"):
-        fa, fb = args
-        u = UFUNC[op]
-        a, b = node.args
-        if b.op == "num":
-            cb = np.array(b.value)
-            return lambda v: u(fa(v), cb)
-        if a.op == "num":
-            ca = np.array(a.value)
-            return lambda v: u(ca, fb(v))
-        return lambda v: u(fa(v), fb(v))
+        return _binary(UFUNC[op], node.args, args, slot)
     if op in COMPARE.values():
         fa, fb = args
         u = UFUNC[op]
@@ -363,9 +354,39 @@ def build(node: Node, slot: dict[str, int], tables: dict[str, Table]) -> Callabl
     fn = FUNCTIONS[op][2]
     if len(args) == 1:
         (f,) = args
+        if node.args[0].op == "name":
+            i = slot[node.args[0].value]
+            return lambda v: fn(v[i])
         return lambda v: fn(f(v))
-    fa, fb = args
-    return lambda v: fn(fa(v), fb(v))
+    return _binary(fn, node.args, args, slot)
+
+
+def _binary(u: Callable, nodes: tuple[Node, ...], fns: list[Callable], slot: dict[str, int]) -> Callable:
+    """u(a, b) with slot reads and numbers inlined (one Python call less per plain operand)."""
+    a, b = nodes
+    fa, fb = fns
+    if a.op == "name" and b.op == "name":
+        ia, ib = slot[a.value], slot[b.value]
+        return lambda v: u(v[ia], v[ib])
+    if a.op == "name" and b.op == "num":
+        ia, cb = slot[a.value], np.array(b.value)
+        return lambda v: u(v[ia], cb)
+    if a.op == "num" and b.op == "name":
+        ca, ib = np.array(a.value), slot[b.value]
+        return lambda v: u(ca, v[ib])
+    if a.op == "name":
+        ia = slot[a.value]
+        return lambda v: u(v[ia], fb(v))
+    if b.op == "name":
+        ib = slot[b.value]
+        return lambda v: u(fa(v), v[ib])
+    if b.op == "num":
+        cb = np.array(b.value)
+        return lambda v: u(fa(v), cb)
+    if a.op == "num":
+        ca = np.array(a.value)
+        return lambda v: u(ca, fb(v))
+    return lambda v: u(fa(v), fb(v))
 
 
 def _sq(x):
