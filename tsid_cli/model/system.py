@@ -1,10 +1,11 @@
 """Compiled model: slots, programs and the batched simulation shared by both model kinds.
 
-A `System` holds one slot per named variable and three programs of compiled closures:
-`static` (parameter-only subexpressions, run once per simulation), `deriv` (state derivatives at
-one integration stage) and `out` (outputs, definitions and coefficients at the samples). Values in
-slots are numpy arrays over the batch members (time-major [N, M] in the output phase), so one
-program run evaluates every member. `System.simulate(theta [B, P], prepared, x0)` integrates all
+A `System` holds one slot per named variable and programs of compiled closures: `static`
+(parameter-only subexpressions, run once per simulation), `exo_prog` (data-only subexpressions:
+inputs, signals, t and parameters; computed for all samples before the loop when memory allows),
+`deriv` (state derivatives at one integration stage) and `tail` (outputs and derived values).
+Values in slots are numpy arrays over the batch members ([M], or time-major [N, M] when whole
+histories are evaluated), so one program run evaluates every member. `System.simulate(theta [B, P], prepared, x0)` integrates all
 B x S members (parameter vectors x segments) at once, with the exact linear recurrence when the
 model is affine, delay buffers for `delay(...)`, and per-member divergence detection.
 Kind-specific parts (state-space equations, the 6-DoF aircraft) add steps through `Builder`.
