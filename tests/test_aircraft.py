@@ -330,3 +330,22 @@ def test_aircraft_file_errors(change, fragment):
         model_from_text(text.replace(old, new, 1), "test-c160.toml")
     assert fragment in str(err.value), str(err.value)
     assert str(err.value).startswith("test-c160.toml: ")
+
+
+def test_body_axes_coefficients_equal_wind_axes():
+    wind = aircraft()
+    text = AIRCRAFT.format(position="false")
+    body = text.replace('axes = "wind"', 'axes = "body"').replace(
+        '[aero.CL]\nbasic = "CL0 + CL_alpha*alpha"\nq = "CL_q*q_hat"\nde = "CL_de*de"\n'
+        '[aero.CD]\nbasic = "CD0 + k_CD*(CL0 + CL_alpha*alpha)**2"\n',
+        '[definitions]\nCLw = "CL0 + CL_alpha*alpha + CL_q*q_hat + CL_de*de"\n'
+        'CDw = "CD0 + k_CD*(CL0 + CL_alpha*alpha)**2"\n'
+        '[aero.CX]\nall = "CLw*sin(alpha) - CDw*cos(alpha)"\n[aero.CZ]\nall = "-CLw*cos(alpha) - CDw*sin(alpha)"\n')
+    assert body != text
+    mb = model_from_text(body, "body.toml")
+    tr, seg = manoeuvre(wind, duration=6.0, dt=0.02)
+    a = wind.simulate(wind.theta0, wind.prepare([seg]))
+    b = mb.simulate(mb.theta0, mb.prepare([seg]))
+    assert np.allclose(a.x, b.x, rtol=1e-11, atol=1e-11)
+    assert np.allclose(a.coefficients["CL"], b.coefficients["CL"], rtol=1e-10, atol=1e-12)
+    assert np.allclose(a.coefficients["CD"], b.coefficients["CD"], rtol=1e-10, atol=1e-12)

@@ -208,3 +208,32 @@ def test_model_file_errors_name_file_table_key_and_token(change, fragment):
     old, new = change
     assert old in BASE
     bad(BASE.replace(old, new, 1), fragment)
+
+
+def test_tables_in_a_model_file():
+    m = model_from_text("""
+kind = "state-space"
+inputs = ["u", "w"]
+[options]
+initial_state = "given"
+[initial]
+x = 0.0
+[tables.one]
+x = [0.0, 1.0, 2.0]
+y = [0.0, 10.0, 40.0]
+[tables.two]
+x = [0.0, 1.0]
+y = [0.0, 2.0]
+z = [[0.0, 2.0], [10.0, 12.0]]
+[states]
+x = "0"
+[outputs]
+a = "table('one', u)"
+b = "table('two', u, w)"
+""")
+    u = np.linspace(-0.5, 2.5, 13)
+    w = np.linspace(0.0, 2.0, 13)
+    res = m.simulate(np.zeros((1, 0)), m.prepare([{"t": np.arange(13) * 0.1, "u": u, "w": w}]))
+    assert np.allclose(res.y[0, 0, :, 0], np.interp(u, [0, 1, 2], [0, 10, 40]))
+    uc, wc = np.clip(u, 0, 1), np.clip(w, 0, 2)
+    assert np.allclose(res.y[0, 0, :, 1], 10 * uc + wc)
