@@ -381,3 +381,28 @@ def test_cli_simulate_and_bad_input(flown, tmp_path):
     missing = subprocess.run([*tsid, "simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "q")],
                              capture_output=True, text=True)
     assert missing.returncode == 2 and "campaign file not found" in missing.stderr
+
+
+def test_sample_logs_ingest_and_match_the_truth_model(tmp_path):
+    """The committed campaign: every test type, within ~20 MB, from the current truth model, and
+    ingest reads every log without a fatal finding."""
+    from tsid_cli.stages import ingest as stage
+    from tsid_cli.workspace import Workspace, run_stage, sha256_file
+
+    folder = ROOT / "sample_logs"
+    index = json.loads((folder / "campaign.json").read_text())
+    assert index["truth_sha256"] == sha256_file(TRANSALL / "truth.toml"), "regenerate sample_logs (README)"
+    assert {t["kind"] for t in index["tests"]} == {"sysid", "speedbrake", "gear", "ramp", "loaddrop"}
+    logs = [folder / t["log"] for t in index["tests"]]
+    for t, log in zip(index["tests"], logs, strict=True):
+        assert sha256_file(log) == t["log_sha256"]
+        assert all((folder / p).is_file() for p in t["truth"])
+    size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    assert size < 21e6
+    ws = Workspace(tmp_path / "work")
+    request = stage.plan(ws, {"logs": [str(p) for p in logs], "channels": str(TRANSALL / "channels.toml")}, ROOT)
+    assert run_stage(ws, request, stage.run).status == "ran"
+    quality = json.loads((ws.stage_dir("ingest") / "quality.json").read_text())["flights"]
+    assert len(quality) == len(logs)
+    for flight, q in quality.items():
+        assert not [f for f in q["findings"] if f["severity"] != "warning"], flight

@@ -146,10 +146,11 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     phases["record_and_write_s"] = time.perf_counter() - t_phase
     wall = time.perf_counter() - t_wall
     simulated = sum(t["duration_s"] for t in summary_tests)
+    rel = lambda p: os.path.relpath(p, out.resolve())  # noqa: E731 - paths as seen from `out`
     summary = {
-        "campaign": str(camp.path), "campaign_sha256": sha256_file(camp.path),
-        "truth_model": str(camp.truth), "truth_sha256": sha256_file(camp.truth),
-        "channels": str(camp.channels), "channels_sha256": sha256_file(camp.channels),
+        "campaign": rel(camp.path.resolve()), "campaign_sha256": sha256_file(camp.path),
+        "truth_model": rel(camp.truth), "truth_sha256": sha256_file(camp.truth),
+        "channels": rel(camp.channels), "channels_sha256": sha256_file(camp.channels),
         "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress,
         "tsid_version": __version__, "tests": summary_tests, "simulated_s": simulated,
         "wall_s": round(wall, 3), "sim_s_per_wall_s": round(simulated / wall, 2) if wall > 0 else None,

@@ -53,7 +53,8 @@ def write_truth(base: Path, columns: dict[str, np.ndarray], describe: dict[str, 
     table = pa.Table.from_arrays(arrays, schema=schema)
     pq_path, js_path = base.with_suffix(".parquet"), base.with_suffix(".json")
     tmp = pq_path.with_name(f".tmp-{pq_path.name}.{os.getpid()}")
-    pq.write_table(table, tmp, compression="zstd", compression_level=9, use_dictionary=False)
+    pq.write_table(table, tmp, compression="zstd", compression_level=9, use_dictionary=False,
+                   use_byte_stream_split=True)
     os.replace(tmp, pq_path)
     tmp = js_path.with_name(f".tmp-{js_path.name}.{os.getpid()}")
     tmp.write_text(json.dumps(meta, indent=1, default=_jsonable) + "\n", encoding="utf-8")
