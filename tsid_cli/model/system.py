@@ -25,6 +25,7 @@ from .spec import Spec
 
 DIVERGED = 1e10
 EXO_BUDGET = 256e6       # bytes for precomputed data-only values
+EXO_MAX_MEMBERS = 256    # batch members up to which data-only values are precomputed
 CHUNK = 1 << 17          # elements per output-phase chunk
 
 
@@ -386,7 +387,9 @@ class System:
         nx = len(sslots)
         average = self.hold == "average"
         eslots = self.exo_outputs
-        pre = bool(eslots) and len(eslots) * N * M * 8 * 3 <= EXO_BUDGET
+        # precomputing pays when the per-stage cost is Python overhead (small batches); for large
+        # batches the whole-history arrays fall out of cache and evaluating per stage is faster
+        pre = bool(eslots) and M <= EXO_MAX_MEMBERS and len(eslots) * N * M * 8 * 3 <= EXO_BUDGET
         if pre:
             kk = np.arange(N)[:, None] * dt
             ser = lambda Wx, tt: self._exo_series(v, wslots, Wx, tt)  # noqa: E731
