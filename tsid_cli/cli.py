@@ -158,6 +158,8 @@ def simulate(
     for t in summary["tests"]:
         table.add_row(t["name"], t["kind"], str(t["rows"]), f"{t['duration_s']:.1f}", t["log"])
     out.print(table)
+    for skip in summary["skipped"]:
+        err_console.print(f"[yellow]warning[/] simulate: skipped {skip['name']}: {skip['reason']}")
     withheld = ", ".join(summary["withheld"]) or "none"
     out.print(f"{len(summary['tests'])} logs in {out_dir} (truth sidecars in {out_dir / 'truth'}); "
               f"seed {summary['seed']}; withheld: {withheld}; {summary['simulated_s']:.0f} s simulated in "
