@@ -19,7 +19,7 @@ import fnmatch
 import math
 import tomllib
 import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -98,7 +98,6 @@ class Test:
     pilot_noise_pla: float = 0.002
     amplitude_qbar_pa: float = 4000.0
     test_point: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def h_m(self) -> float:
@@ -480,7 +479,7 @@ def band_noise(n: int, dt: float, sigma: float, tau: float, rng: np.random.Gener
     return lfilter([sigma * math.sqrt(1.0 - a * a)], [1.0, -a], rng.standard_normal(n))
 
 
-def travel(t: np.ndarray, start: float, moves, rate: float | None = None) -> np.ndarray:
+def travel(t: np.ndarray, start: float, moves) -> np.ndarray:
     """Position 0..1 of a door/gear/brake moving between targets: moves = (t_start, target,
     travel_s) with a smooth profile over travel_s."""
     out = np.full_like(t, start)

@@ -6,7 +6,8 @@
    says; `sensor_errors` records the measurands without any sensor error);
 2. trim every test in level flight on its heading in its steady wind (engine trim: alpha,
    elevator, power lever, engine state), build its inputs (campaign.schedule) and optional
-   Dryden gusts; the trim state is the initial state;
+   Dryden gusts; the trim state is the initial state (with `full`, grid points without a
+   level-flight trim, e.g. flaps at 26,000 ft, are skipped and listed in the summary);
 3. integrate every test of the campaign in ONE batched engine call (RK4 at the log rate);
 4. per test: sensor measurands -> recorded channels (sensors.record), the raw CSV log
    (das.write_log) and its truth sidecar (truth.write_truth); finally `campaign.json`.
@@ -107,11 +108,20 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
 
     phases = {}
     t_phase = time.perf_counter()
-    prepared = []
+    prepared, kept, skipped = [], [], []
     for i, test in enumerate(tests):
         report("trim", i, len(tests))
-        prepared.append(_prepare_test(model, theta, camp, test, seed, dt))
+        try:
+            prepared.append(_prepare_test(model, theta, camp, test, seed, dt))
+            kept.append(test)
+        except TsidError as err:
+            if not (full and test.kind == "sysid"):
+                raise
+            skipped.append({"name": test.name, "reason": str(err).split("no trim (", 1)[-1].rstrip(")")})
     report("trim", len(tests), len(tests))
+    tests = kept
+    if not tests:
+        raise TsidError(f"{camp.path}: no test could be trimmed")
     phases["trim_and_inputs_s"] = time.perf_counter() - t_phase
 
     t_phase = time.perf_counter()
@@ -151,7 +161,7 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
         "campaign": rel(camp.path.resolve()), "campaign_sha256": sha256_file(camp.path),
         "truth_model": rel(camp.truth), "truth_sha256": sha256_file(camp.truth),
         "channels": rel(camp.channels), "channels_sha256": sha256_file(camp.channels),
-        "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress,
+        "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress, "skipped": skipped,
         "tsid_version": __version__, "tests": summary_tests, "simulated_s": simulated,
         "wall_s": round(wall, 3), "sim_s_per_wall_s": round(simulated / wall, 2) if wall > 0 else None,
         "phases_s": {k: round(v, 3) for k, v in phases.items()},
@@ -189,7 +199,6 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
         seg[k] = np.full(n, cond[k])
     seg["u_gust"], seg["v_gust"], seg["w_gust"] = gust
     x0 = np.asarray(trim.x0, float)
-    m_after = cond["m_plane0"]
     info = {
         "de_trim": float(trim.elevator), "t_load0": cond["t_load0"], "t_load_out": cond["t_load_out"],
         "m_sheet": test.mass_kg, "m_load": test.load_kg, "xcg_mac_sheet": test.cg_mac,
@@ -201,7 +210,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
         "alpha_warn": 0.21 - 0.033 * test.flap_deg * C.DEG,
     }
     return {"segment": seg, "x0": x0, "trim": trim, "cond": cond, "events": events, "info": info,
-            "noise_rng": np.random.default_rng(ss_noise), "m_after": m_after, "qbar": qbar}
+            "noise_rng": np.random.default_rng(ss_noise)}
 
 
 def _t_avail(cond: dict) -> float:
