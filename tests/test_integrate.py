@@ -303,3 +303,15 @@ def test_prepare_errors_name_segment_and_channel():
         m.prepare([seg], names=["run 3"])
     with pytest.raises(TsidError, match="differs from the other segments"):
         m.prepare([segment(50, 0.02, 1), segment(50, 0.04, 1)])
+
+
+def test_model_is_copied_as_its_text():
+    """__reduce__ (used by process pools to ship a model) rebuilds the model from its file text."""
+    import copy
+
+    m = lin_model()
+    data = m.prepare([segment(100, 0.02, 1)])
+    m2 = copy.deepcopy(m)
+    assert m2.system is not m.system
+    assert m2.param_names == m.param_names and m2.path == m.path
+    assert np.array_equal(m2.simulate(m.theta0, data).y, m.simulate(m.theta0, data).y)

@@ -96,6 +96,10 @@ class Model:
             return num(self.spec.constants[node.value])
         return None
 
+    def __reduce__(self):
+        """Pickled (for process pools) as the file's text: the worker recompiles it."""
+        return (model_from_text, (self.spec.source, self.spec.path))
+
     def __repr__(self) -> str:
         return (f"Model({self.name!r}, kind={self.kind!r}, states={self.states}, "
                 f"outputs={self.outputs}, parameters={len(self.parameters)})")

@@ -128,6 +128,7 @@ class Spec:
     declared_signals: list[str]
     aircraft: Aircraft | None = None
     extra: dict = field(default_factory=dict)
+    source: str = ""                      # the file's text (to rebuild the model in a worker)
 
 
 def load_spec(path: str | Path) -> Spec:
@@ -143,7 +144,9 @@ def load_spec(path: str | Path) -> Spec:
         raise TsidError(f"{label}: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as err:
         raise TsidError(f"{label}: TOML syntax error: {err}") from None
-    return _Loader(label, doc).spec()
+    spec = _Loader(label, doc).spec()
+    spec.source = raw.decode("utf-8")
+    return spec
 
 
 def spec_from_text(text: str, label: str = "model.toml") -> Spec:
@@ -152,7 +155,9 @@ def spec_from_text(text: str, label: str = "model.toml") -> Spec:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise TsidError(f"{label}: TOML syntax error: {err}") from None
-    return _Loader(label, doc).spec()
+    spec = _Loader(label, doc).spec()
+    spec.source = text
+    return spec
 
 
 class _Loader:

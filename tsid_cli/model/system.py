@@ -5,9 +5,10 @@ A `System` holds one slot per named variable and programs of compiled closures: 
 inputs, signals, t and parameters; computed for all samples before the loop when memory allows),
 `deriv` (state derivatives at one integration stage) and `tail` (outputs and derived values).
 Values in slots are numpy arrays over the batch members ([M], or time-major [N, M] when whole
-histories are evaluated), so one program run evaluates every member. `System.simulate(theta [B, P], prepared, x0)` integrates all
-B x S members (parameter vectors x segments) at once, with the exact linear recurrence when the
-model is affine, delay buffers for `delay(...)`, and per-member divergence detection.
+histories are evaluated), so one program run evaluates every member.
+`System.simulate(theta [B, P], E, t0, dt, n, x0)` integrates all B x S members (parameter vectors
+x segments) at once, with the exact linear recurrence when the model is affine, delay buffers for
+`delay(...)`, and per-member divergence detection.
 Kind-specific parts (state-space equations, the 6-DoF aircraft) add steps through `Builder`.
 """
 
