@@ -349,3 +349,47 @@ def test_body_axes_coefficients_equal_wind_axes():
     assert np.allclose(a.x, b.x, rtol=1e-11, atol=1e-11)
     assert np.allclose(a.coefficients["CL"], b.coefficients["CL"], rtol=1e-10, atol=1e-12)
     assert np.allclose(a.coefficients["CD"], b.coefficients["CD"], rtol=1e-10, atol=1e-12)
+
+
+def test_torque_free_rotation_conserves_energy_and_angular_momentum():
+    """No aerodynamic or thrust moments: rotational kinetic energy and |I omega| are invariants
+    of Euler's equations, including the Ixz products of inertia."""
+    m = model_from_text("""
+kind = "aircraft"
+[options]
+initial_state = "given"
+[initial]
+u = 100.0
+v = 0.0
+w = 5.0
+p = 0.6
+q = -0.4
+r = 0.9
+phi = 0.1
+theta = 0.05
+psi = 0.0
+h = 3000.0
+[geometry]
+S = 100.0
+b = 30.0
+c = 3.0
+[mass]
+mass = 30000.0
+ixx = 1.0e6
+iyy = 2.0e6
+izz = 2.6e6
+ixz = 2.0e5
+[aero]
+axes = "wind"
+[outputs]
+p = "p"
+""", "free.toml")
+    res = m.simulate(np.zeros((1, 0)), m.prepare([{"t": 0.01 * np.arange(1001)}]))
+    w = res.x[0, 0, :, 3:6]
+    inertia = np.array([[1.0e6, 0, -2.0e5], [0, 2.0e6, 0], [-2.0e5, 0, 2.6e6]])
+    Hb = w @ inertia
+    energy = 0.5 * np.einsum("ni,ni->n", w, Hb)
+    H = np.linalg.norm(Hb, axis=1)
+    assert np.ptp(w[:, 0]) > 0.1                      # the rates really change
+    assert np.ptp(energy) / energy[0] < 1e-9
+    assert np.ptp(H) / H[0] < 1e-9
