@@ -57,7 +57,10 @@ class FprData:
 
     t [S, N] s; u [S, N, 6] measured INPUTS (accelerations already at the c.g.); z [S, N, ny]
     measured outputs (psi unwrapped); mask [S, N]; arms: sensor (pitot, alpha, beta) ->
-    lever arm [S, N, 3] m; outputs: the output channel names of z.
+    lever arm [S, N, 3] m; outputs: the output channel names of z; rates [S, N, 3] (rad/s,
+    optional): low-passed measured rates for the lever-arm terms of the outputs, so that the rate
+    noise does not enter the predicted flow angles sample by sample (it would make the fit prefer
+    time skews that average neighbouring samples).
     """
 
     t: np.ndarray
@@ -68,6 +71,7 @@ class FprData:
     outputs: tuple[str, ...]
     arms: dict[str, np.ndarray]
     names: list[str] = field(default_factory=list)
+    rates: np.ndarray | None = None
 
     @property
     def segments(self) -> int:
@@ -180,7 +184,12 @@ class Reconstruction:
         """Measured-output model [M, N, ny] from states x [N, 7, M] and true inputs u [N, 6, M]."""
         d = self.data
         ix = self.index
-        omega = u[:, 3:6]
+        if d.rates is None:
+            omega = u[:, 3:6]
+        else:
+            bias = np.stack([par[:, ix[f"bias_{ch}"]] for ch in ("p", "q", "r")])
+            scale = np.stack([par[:, ix[f"scale_{ch}"]] for ch in ("p", "q", "r")])
+            omega = (np.moveaxis(d.rates[seg], 0, -1) - bias[None]) / scale[None]
         vel = x[:, 0:3]
         pe = "pe_k0" in ix
         if pe:
@@ -236,15 +245,19 @@ def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def shift(y: np.ndarray, lag: np.ndarray) -> np.ndarray:
-    """y [M, N] delayed by lag [M] samples (fractional), y_out[k] = y[k - lag], linear
-    interpolation, held at the ends."""
+    """y [M, N] delayed by lag [M] samples (fractional): y_out[k] = y(k - lag), cubic (Catmull-Rom)
+    interpolation, held at the ends. Cubic rather than linear interpolation keeps the fit's cost
+    smooth in the lag (linear interpolation smooths more between samples and makes local minima)."""
     n = y.shape[-1]
     pos = np.clip(np.arange(n)[None, :] - np.asarray(lag, float)[:, None], 0.0, n - 1.0)
-    i0 = np.minimum(np.floor(pos).astype(int), n - 2)
-    f = pos - i0
-    a = np.take_along_axis(y, i0, axis=1)
-    b = np.take_along_axis(y, i0 + 1, axis=1)
-    return a + f * (b - a)
+    i1 = np.minimum(np.floor(pos).astype(int), n - 2)
+    f = pos - i1
+
+    def at(i):
+        return np.take_along_axis(y, np.clip(i, 0, n - 1), axis=1)
+
+    p0, p1, p2, p3 = at(i1 - 1), at(i1), at(i1 + 1), at(i1 + 2)
+    return p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0)))
 
 
 def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -357,6 +370,33 @@ class Compatibility:
 
 def _num(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+def concat(parts: list[FprData], prefixes: list[str]) -> FprData:
+    """Segments of several flights in one FprData (padded to the longest), for one fit of sensor
+    errors shared by every flight; segment names become '<prefix>/<name>'."""
+    n = max(p.t.shape[1] for p in parts)
+
+    def pad(x, fill_last=True):
+        extra = n - x.shape[1]
+        if extra == 0:
+            return x
+        tail = np.repeat(x[:, -1:], extra, axis=1)
+        return np.concatenate([x, tail], axis=1)
+
+    dts = {round(p.dt, 9) for p in parts}
+    if len(dts) > 1:
+        raise ValueError(f"flights with different sample steps {sorted(dts)} cannot share one fit")
+    mask = np.concatenate([np.pad(p.mask, ((0, 0), (0, n - p.mask.shape[1]))) for p in parts])
+    rates = None if any(p.rates is None for p in parts) else np.concatenate([pad(p.rates) for p in parts])
+    return FprData(
+        t=np.concatenate([np.concatenate([p.t, p.t[:, -1:] + p.dt * np.arange(1, n - p.t.shape[1] + 1)], axis=1)
+                          for p in parts]),
+        u=np.concatenate([pad(p.u) for p in parts]), z=np.concatenate([pad(p.z) for p in parts]), mask=mask,
+        dt=parts[0].dt, outputs=parts[0].outputs,
+        arms={k: np.concatenate([pad(p.arms[k]) for p in parts]) for k in parts[0].arms},
+        names=[f"{pre}/{nm}" for p, pre in zip(parts, prefixes, strict=True) for nm in p.names], rates=rates,
+    )
 
 
 def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int = 30) -> Compatibility:

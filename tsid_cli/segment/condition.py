@@ -44,7 +44,7 @@ def condition(cols: dict[str, np.ndarray], window: np.ndarray, whole: np.ndarray
         flap = float(min(detents_deg, key=lambda d: abs(d - flap)))
     else:
         flap = float(np.round(flap))
-    out["flap_deg"] = flap
+    out["flap_deg"] = flap + 0.0
     out["flap"] = float(np.deg2rad(flap))
     for name in ("dsb", "gear", "ramp"):
         x = cols.get(name)

@@ -81,11 +81,13 @@ def runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def pulses(t: np.ndarray, dev: np.ndarray, high: float, low: float, min_s: float = 0.2,
-           bridge_s: float = 0.3) -> list[Pulse]:
+           bridge_s: float = 0.3, amp_ratio: float = 2.0, events: np.ndarray | None = None) -> list[Pulse]:
     """Pulses of a deviation signal by hysteresis: runs of one sign beyond `low` reaching `high`.
 
-    Same-sign runs closer than `bridge_s` are joined (noise dips inside one step); pulses
-    shorter than `min_s` are dropped."""
+    Same-sign runs closer than `bridge_s` are joined (noise dips inside one step) unless their
+    peaks differ by more than `amp_ratio` or a pilot event mark (times in s) lies between them;
+    pulses shorter than `min_s` are dropped."""
+    events = np.array([]) if events is None else events
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     out: list[Pulse] = []
     for sign in (1, -1):
@@ -96,8 +98,10 @@ def pulses(t: np.ndarray, dev: np.ndarray, high: float, low: float, min_s: float
     out.sort(key=lambda p: p.i0)
     joined: list[Pulse] = []
     for p in out:
-        if joined and joined[-1].sign == p.sign and p.t0 - joined[-1].t1 <= bridge_s:
-            q = joined[-1]
+        q = joined[-1] if joined else None
+        if q is not None and q.sign == p.sign and p.t0 - q.t1 <= bridge_s \
+                and max(abs(p.peak), abs(q.peak)) <= amp_ratio * min(abs(p.peak), abs(q.peak)) \
+                and not np.any((events > q.t1 - 0.1) & (events <= p.t0 + 0.3)):
             peak = q.peak if abs(q.peak) >= abs(p.peak) else p.peak
             joined[-1] = Pulse(q.i0, p.i1, q.t0, p.t1, q.sign, peak)
         else:
@@ -151,6 +155,31 @@ def moves(t: np.ndarray, x: np.ndarray, channel: str, rate: float = 0.02, min_ch
         j0 = int(near0[-1]) if near0.size else i0
         j1 = i1 - 1 + int(near1[0]) if near1.size else i1 - 1
         out.append(Activity(channel, float(t[j0]), float(t[j1]), change=after - before, before=before, after=after))
+    return out
+
+
+def steps(t: np.ndarray, x: np.ndarray, channel: str, high: float, hold_s: float = 10.0,
+          rate: float = 0.02) -> list[Activity]:
+    """Step inputs of a control: an isolated fast level change (smoothed |dx/dt| > rate, SI/s) of
+    at least `high`, with no other change of the control within `hold_s` before or after it."""
+    found = moves(t, x, channel, rate=rate, min_change=high)
+    out = []
+    for i, m in enumerate(found):
+        prev = found[i - 1].t1 if i > 0 else -np.inf
+        nxt = found[i + 1].t0 if i + 1 < len(found) else np.inf
+        if m.t0 - prev >= hold_s and nxt - m.t1 >= hold_s:
+            out.append(m)
+    return out
+
+
+def piecewise_baseline(x: np.ndarray, t: np.ndarray, cuts: list[Activity], window_s: float) -> np.ndarray:
+    """`baseline` computed separately between step inputs (so a step does not leak into it)."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    out = np.empty_like(x, dtype=float)
+    bounds = [0] + [int(np.searchsorted(t, c.t1)) for c in cuts] + [x.size]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b > a:
+            out[a:b] = baseline(x[a:b], dt, window_s) if b - a > 2 else x[a:b]
     return out
 
 

@@ -71,7 +71,6 @@ def channel_for(cols: dict, cfg: Config, role: str) -> str | None:
 
 def activities(t: np.ndarray, cols: dict[str, np.ndarray], cfg: Config) -> tuple[list[cut.Activity], np.ndarray]:
     """Every manoeuvre's input activity (classified) and a per-sample 'input active' mask."""
-    dt = float(np.median(np.diff(t)))
     ev = channel_for(cols, cfg, "event")
     events = cut.edges(t, cols[ev]) if ev else np.array([])
     found: list[cut.Activity] = []
@@ -82,15 +81,22 @@ def activities(t: np.ndarray, cols: dict[str, np.ndarray], cfg: Config) -> tuple
         if ch is None:
             continue
         x = cols[ch]
-        dev = x - cut.baseline(x, dt, cfg.baseline_s)
         if role == "thrust":
             ref = max(float(np.median(np.abs(x))), 1e-9)
             high, low = cfg.thrust_high * ref, cfg.thrust_low * ref
+            stepped = []
         else:
             high, low = cfg.surface_high, cfg.surface_low
+            stepped = cut.steps(t, x, ch, 2.0 * high, 2.0 * cfg.pulse_max_s)
+        dev = x - cut.piecewise_baseline(x, t, stepped, cfg.baseline_s)
+        for m in stepped:
+            m.kind = "other"
+            dev[(t >= m.t0 - 0.5) & (t <= m.t1 + 0.5)] = 0.0
+            active[(t >= m.t0) & (t <= m.t1)] = True
+        found += stepped
         sigma = cut.noise_level(dev, high)
         high, low = max(high, cfg.noise_high * sigma), max(low, cfg.noise_low * sigma)
-        ps = cut.pulses(t, dev, high, low, cfg.min_pulse_s)
+        ps = cut.pulses(t, dev, high, low, cfg.min_pulse_s, amp_ratio=cfg.amp_ratio, events=events)
         for p in ps:
             active[p.i0:p.i1] = True
             if role == "aileron":

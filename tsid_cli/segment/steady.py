@@ -18,10 +18,10 @@ from .cut import runs, smooth
 
 @dataclass
 class Thresholds:
-    rate_max: float = np.deg2rad(0.5)      # rad/s, |p|, |q|, |r|
-    phi_max: float = np.deg2rad(5.0)       # rad, wings level
-    hdot_max: float = 1.5                  # m/s, level
-    vdot_max: float = 0.15                 # m/s^2, steady speed
+    rate_max: float = np.deg2rad(0.3)      # rad/s, |p|, |q|, |r|
+    phi_max: float = np.deg2rad(3.0)       # rad, wings level
+    hdot_max: float = 0.5                  # m/s, level (about 100 ft/min)
+    vdot_max: float = 0.05                 # m/s^2, steady speed
     min_s: float = 3.0                     # s, minimum duration
     smooth_s: float = 1.0                  # s, smoothing window of the signals
     guard_s: float = 0.3                   # s, kept clear of an input

@@ -1,0 +1,329 @@
+"""Stage `calibrate`: data compatibility and corrected channels for every ingested flight.
+
+Config (pipeline.toml [calibrate] or `tsid calibrate --config FILE`, every key optional; defaults
+and units in docs/calibrate.md): channels, outputs, estimate, skews, position_error, pool,
+fit_flights, excitation_deg_s, segment_s, sensors, cg, breaks, break_s, stuck_s, max_rms,
+figures. Reads WORK/ingest/<flight>.parquet. Checks every flight has the reconstruction's
+channels and that no vane or gyro is stuck; fits the flight-path reconstruction (pooled over
+the excited flights, or per flight); checks every flight's residuals against `max_rms`.
+Outputs in WORK/calibrate/: <flight>.parquet (the ingest columns with corrections applied, plus
+new channels, and `<name>_meas` copies of the changed ones), compatibility.json and
+figures/<flight>.png. Errors name the flight and the channel.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import TsidError
+from ..workspace import StageContext, StageRequest, Workspace
+
+STAGE = "calibrate"
+OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
+DEFAULTS: dict[str, Any] = {
+    "channels": {},
+    "outputs": list(OUTPUTS),
+    "estimate": ["bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",
+                 "scale_alpha", "bias_alpha", "scale_beta", "bias_beta"],
+    "skews": [],
+    "position_error": False,
+    "pool": False,
+    "fit_flights": [],
+    "excitation_deg_s": [1.0, 0.2, 0.3],
+    "segment_s": 35.0,
+    "sensors": {},
+    "cg": [0.0, 0.0, 0.0],
+    "breaks": ["load_release"],
+    "break_s": [0.5, 5.0],
+    "stuck_s": 3.0,
+    "max_rms": {"v_tas": 0.5, "alpha": 0.15, "beta": 0.15, "phi": 0.1, "theta": 0.1, "psi": 0.15, "h": 2.0},
+    "figures": True,
+}
+ANGLES = {"alpha", "beta", "phi", "theta", "psi"}
+SENSOR_ROLES = ("alpha", "beta", "pitot", "accel")
+
+
+def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
+    cfg = options(config)
+    inputs = sorted(p for p in work.outputs("ingest") if p.suffix == ".parquet")
+    if not inputs:
+        raise TsidError(f"{work.root}: the ingest stage wrote no flight; run it first")
+    return StageRequest(STAGE, params=cfg, inputs=inputs)
+
+
+def options(config: dict[str, Any]) -> dict[str, Any]:
+    """The stage config with defaults filled in, checked once (errors name the key)."""
+    from ..calibrate.compat import INPUTS
+
+    unknown = sorted(set(config) - set(DEFAULTS))
+    if unknown:
+        raise TsidError(f"[{STAGE}] unknown key '{unknown[0]}' (allowed: {', '.join(sorted(DEFAULTS))})")
+    cfg = {**DEFAULTS, **config}
+    outs = cfg["outputs"]
+    if not isinstance(outs, list) or not outs or any(o not in OUTPUTS for o in outs):
+        raise TsidError(f"[{STAGE}] 'outputs' must be a non-empty list of {', '.join(OUTPUTS)}")
+    cfg["outputs"] = [o for o in OUTPUTS if o in outs]
+    chans = cfg["channels"]
+    if not isinstance(chans, dict) or any(k not in OUTPUTS or not isinstance(v, str) for k, v in chans.items()):
+        raise TsidError(f"[{STAGE}] 'channels' maps reconstruction outputs ({', '.join(OUTPUTS)}) "
+                        "to data channel names")
+    for key in ("skews",):
+        if not isinstance(cfg[key], list) or any(s not in (*INPUTS, *OUTPUTS) for s in cfg[key]):
+            raise TsidError(f"[{STAGE}] '{key}' must list channels of {', '.join((*INPUTS, *OUTPUTS))}")
+    known = {f"{k}_{c}" for k in ("bias", "scale") for c in (*INPUTS, *cfg["outputs"])}
+    known |= {f"skew_{c}" for c in cfg["skews"]} | ({"pe_k0", "pe_kalpha"} if cfg["position_error"] else set())
+    if not isinstance(cfg["estimate"], list) or any(e not in known for e in cfg["estimate"]):
+        bad = next((e for e in cfg["estimate"] if e not in known), cfg["estimate"]) if isinstance(
+            cfg["estimate"], list) else cfg["estimate"]
+        raise TsidError(f"[{STAGE}] 'estimate': unknown sensor error {bad!r} (known: {', '.join(sorted(known))}; "
+                        "skews need 'skews', pe_* needs position_error = true)")
+    for key in ("position_error", "pool", "figures"):
+        if not isinstance(cfg[key], bool):
+            raise TsidError(f"[{STAGE}] '{key}' must be true or false")
+    for key in ("segment_s", "stuck_s"):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int | float) or not cfg[key] > 0:
+            raise TsidError(f"[{STAGE}] '{key}' must be a positive number (s)")
+    _numbers(cfg, "excitation_deg_s", 3)
+    _numbers(cfg, "break_s", 2)
+    _numbers(cfg, "cg", 3)
+    if not isinstance(cfg["fit_flights"], list) or not all(isinstance(x, str) for x in cfg["fit_flights"]):
+        raise TsidError(f"[{STAGE}] 'fit_flights' must be a list of flight names or patterns")
+    if not isinstance(cfg["breaks"], list) or not all(isinstance(x, str) for x in cfg["breaks"]):
+        raise TsidError(f"[{STAGE}] 'breaks' must be a list of discrete channel names")
+    sensors = cfg["sensors"]
+    if not isinstance(sensors, dict) or any(k not in SENSOR_ROLES for k in sensors):
+        raise TsidError(f"[{STAGE}] 'sensors' keys are {', '.join(SENSOR_ROLES)} (values [x, y, z] m)")
+    for k in sensors:
+        _numbers(sensors, k, 3, f"sensors.{k}")
+    lim = {**DEFAULTS["max_rms"], **cfg["max_rms"]} if isinstance(cfg["max_rms"], dict) else None
+    if lim is None or any(k not in OUTPUTS for k in lim):
+        raise TsidError(f"[{STAGE}] 'max_rms' maps outputs ({', '.join(OUTPUTS)}) to RMS limits (deg, m/s, m)")
+    _numbers({"max_rms": list(lim.values())}, "max_rms", len(lim))
+    cfg["max_rms"] = lim
+    return cfg
+
+
+def _numbers(table: dict, key: str, n: int, name: str | None = None) -> None:
+    v = table[key]
+    if not (isinstance(v, list) and len(v) == n and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+        raise TsidError(f"[{STAGE}] '{name or key}' must be a list of {n} numbers")
+
+
+def run(ctx: StageContext) -> None:
+    from ..calibrate import compat
+    from ..io import read_flight
+
+    cfg = ctx.params
+    flights = []
+    for path in ctx.request.inputs:
+        cols, meta, fields = read_flight(path)
+        flights.append((meta.get("flight", Path(path).stem), cols, meta, fields))
+    setups = {name: setup_for(name, cols, meta, cfg, ctx) for name, cols, meta, _ in flights}
+    for name, cols, _, _ in flights:
+        check_stuck(name, cols, setups[name], cfg["stuck_s"])
+    datas = {name: fpr_data(name, cols, setups[name], cfg) for name, cols, _, _ in flights}
+    skews = tuple(cfg["skews"])
+    free = set(cfg["estimate"])
+    report: dict[str, Any] = {"mode": "pooled" if cfg["pool"] else "per flight", "flights": {}}
+    values: dict[str, dict[str, float]] = {}
+    entries: dict[str, list[dict]] = {}
+    if cfg["pool"]:
+        chosen = fit_flights(flights, cfg)
+        shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
+        res = compat.fit(compat.concat([datas[n] for n in chosen], chosen), shared)
+        report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
+                      warnings=res.warnings, input_noise=res.input_noise, errors=res.errors())
+        for w in res.warnings:
+            if "x0_" not in w:
+                ctx.warn(f"pooled fit: {w}")
+        for name, *_ in flights:
+            values[name] = res.sensor_values()
+            entries[name] = res.errors()
+    fits = {}
+    for name, *_ in flights:
+        if cfg["pool"]:
+            fixed = compat.catalog(tuple(cfg["outputs"]), set(), values=values[name], skews=skews,
+                                   position_error=cfg["position_error"])
+            res = compat.fit(datas[name], fixed)
+        else:
+            shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
+            res = compat.fit(datas[name], shared)
+            values[name], entries[name] = res.sensor_values(), res.errors()
+            for w in res.warnings:
+                if "x0_" not in w:
+                    ctx.warn(f"{name}: {w}")
+        fits[name] = res
+    limits = {o: cfg["max_rms"][o] * (math.pi / 180.0 if o in ANGLES else 1.0) for o in cfg["outputs"]}
+    failures = []
+    for name, *_ in flights:
+        res, data = fits[name], datas[name]
+        verdict = {o: res.rms[o] <= limits[o] for o in data.outputs}
+        report["flights"][name] = {
+            "source": "pooled" if cfg["pool"] else "this flight", "errors": entries[name],
+            "residual_rms": res.rms, "max_rms": {o: limits[o] for o in data.outputs},
+            "pass": all(verdict.values()), "channels_failed": [setups[name].channels[o] for o, ok in verdict.items()
+                                                                if not ok],
+            "segments": [[float(data.t[s][data.mask[s]][0]), float(data.t[s][data.mask[s]][-1])]
+                         for s in range(data.segments)],
+            "iterations": res.iterations, "converged": res.converged, "input_noise": res.input_noise,
+        }
+        worst = max(data.outputs, key=lambda o: res.rms[o] / limits[o])
+        if res.rms[worst] > limits[worst]:
+            f, unit = (180.0 / math.pi, "deg") if worst in ANGLES else (1.0, "m" if worst == "h" else "m/s")
+            failures.append(f"flight {name}: channel '{setups[name].channels[worst]}' does not fit the flight-path "
+                            f"reconstruction (residual RMS {f * res.rms[worst]:.3g} {unit} > {cfg['max_rms'][worst]:g} "
+                            f"{unit}): a sensor fault, a wrong lever arm or an unmodelled sensor error")
+    if failures:
+        raise TsidError(failures[0] + (f" (and {len(failures) - 1} more flight(s))" if len(failures) > 1 else ""))
+    for name, cols, meta, fields in flights:
+        write_flight(ctx, name, cols, meta, fields, setups[name], values[name])
+        if cfg["figures"]:
+            from ..calibrate.plots import residual_figure
+
+            res, data = fits[name], datas[name]
+            out = ctx.out(f"figures/{name}.png")
+            residual_figure(out, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
+                            data.t, data.z, res.y, data.mask, data.outputs, res.rms, limits)
+    out = ctx.out("compatibility.json")
+    out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
+    ctx.rows("compatibility.json", len(flights))
+
+
+def _jsonable(x):
+    if isinstance(x, np.floating | np.integer):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x).__name__)
+
+
+def setup_for(name: str, cols: dict, meta: dict, cfg: dict, ctx: StageContext):
+    """Reconstruction setup of one flight; a missing channel is an error naming flight and channel."""
+    from ..calibrate.apply import Setup, sensor_positions
+    from ..calibrate.compat import INPUTS
+
+    chans = {}
+    for o in cfg["outputs"]:
+        ch = cfg["channels"].get(o) or (f"{o}_vane" if f"{o}_vane" in cols else o)
+        if ch not in cols:
+            what = "air-data" if o in ("v_tas", "alpha", "beta", "h") else "attitude"
+            raise TsidError(f"flight {name}: {what} channel '{ch}' is missing; the flight-path reconstruction needs it "
+                            f"(drop '{o}' from [calibrate] outputs to calibrate without it)")
+        chans[o] = ch
+    for ch in INPUTS:
+        if ch not in cols:
+            raise TsidError(f"flight {name}: inertial channel '{ch}' is missing; the flight-path reconstruction is "
+                            "driven by ax ay az p q r")
+    located = sensor_positions(meta.get("channel_map"))
+    pos = {}
+    for role, ch in (("alpha", chans.get("alpha")), ("beta", chans.get("beta")), ("pitot", chans.get("v_tas")),
+                     ("accel", "ax")):
+        if role in cfg["sensors"]:
+            pos[role] = tuple(cfg["sensors"][role])
+        elif ch in located:
+            pos[role] = located[ch]
+        else:
+            pos[role] = None
+    if cfg["position_error"]:
+        pos["pitot"] = None
+    for role in ("alpha", "beta"):
+        if role in chans and pos[role] is None and chans[role].endswith("_vane"):
+            ctx.warn(f"flight {name}: no position for '{chans[role]}' (channel map location_m or [calibrate] "
+                     "sensors); the vane is taken to be at the c.g.")
+    return Setup(channels=chans, positions=pos, cg=tuple(cfg["cg"]))
+
+
+def check_stuck(name: str, cols: dict, setup, stuck_s: float) -> None:
+    """A reconstruction channel holding one value for stuck_s or longer is an error."""
+    from ..calibrate.compat import INPUTS
+    from ..segment.cut import runs
+
+    t = cols["t"]
+    dt = float(np.median(np.diff(t)))
+    for ch in (*setup.channels.values(), *INPUTS):
+        x = cols[ch]
+        same = np.concatenate([[False], np.diff(x) == 0.0])
+        for i0, i1 in runs(same):
+            if (i1 - i0 + 1) * dt >= stuck_s:
+                shown = np.rad2deg(x[i0]) if ch.startswith(("alpha", "beta")) else x[i0]
+                unit = " deg" if ch.startswith(("alpha", "beta")) else ""
+                raise TsidError(f"flight {name}: channel '{ch}' is stuck at {shown:.4g}{unit} from "
+                                f"t = {t[i0 - 1]:.2f} s to {t[i1 - 1]:.2f} s ({(i1 - i0 + 1) * dt:.1f} s); "
+                                "repair or drop the sensor before calibration")
+
+
+def fpr_data(name: str, cols: dict, setup, cfg: dict):
+    from ..calibrate.apply import fpr_data as make
+    from ..segment.cut import edges
+
+    a, b = cfg["break_s"]
+    windows = [(float(e) - a, float(e) + b) for ch in cfg["breaks"] if ch in cols for e in edges(cols["t"], cols[ch])]
+    try:
+        return make(cols, setup, cfg["segment_s"], breaks=windows)
+    except TsidError as err:
+        raise TsidError(f"flight {name}: {err}") from None
+
+
+def fit_flights(flights: list, cfg: dict) -> list[str]:
+    """Flights the pooled sensor errors are estimated from: the patterns of fit_flights, else the
+    flights whose p, q, r standard deviations all reach excitation_deg_s."""
+    names = [f[0] for f in flights]
+    if cfg["fit_flights"]:
+        chosen = [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in cfg["fit_flights"])]
+        if not chosen:
+            raise TsidError(f"[{STAGE}] fit_flights {cfg['fit_flights']} matches no flight ({', '.join(names)})")
+        return chosen
+    need = np.deg2rad(cfg["excitation_deg_s"])
+    chosen = [n for n, cols, _, _ in flights if all(np.std(cols[c]) >= lim for c, lim in zip("pqr", need, strict=True))]
+    if not chosen:
+        raise TsidError(f"[{STAGE}] no flight is excited enough to estimate sensor errors (std of p, q, r >= "
+                        f"{cfg['excitation_deg_s']} deg/s); name calibration flights in fit_flights")
+    return chosen
+
+
+def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: dict, setup, values: dict) -> None:
+    """Corrected flight Parquet: ingest columns with corrections, new channels, *_meas copies."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ..calibrate.apply import correct
+
+    try:
+        new, notes = correct(cols, setup, values)
+    except TsidError as err:
+        raise TsidError(f"flight {name}: {err}") from None
+    out = dict(cols)
+    out.update(new)
+    units = {"ax_cg": "m/s^2", "ay_cg": "m/s^2", "az_cg": "m/s^2", "pdot": "rad/s^2", "qdot": "rad/s^2",
+             "rdot": "rad/s^2", "alpha": "rad", "beta": "rad"}
+    pa_fields = []
+    for c in out:
+        base = c[:-5] if c.endswith("_meas") else c
+        f = dict(fields.get(base, {}))
+        f.setdefault("unit", units.get(base, fields.get(setup.channels.get(base, ""), {}).get("unit", "")))
+        if c.endswith("_meas"):
+            f["calibration"] = "as measured (ingest)"
+        elif c in notes:
+            f["calibration"] = notes[c]
+        pa_fields.append(pa.field(c, pa.float64(), metadata={k: str(v) for k, v in f.items()}))
+    md = {k: json.dumps(v) for k, v in meta.items()}
+    md["calibration"] = json.dumps({"sensor_errors": values, "channels": setup.channels,
+                                    "positions": {k: list(v) if v else None for k, v in setup.positions.items()}})
+    table = pa.Table.from_arrays([pa.array(np.asarray(x, float)) for x in out.values()],
+                                 schema=pa.schema(pa_fields, metadata=md))
+    path = ctx.out(f"{name}.parquet")
+    pq.write_table(table, path)
+    ctx.rows(f"{name}.parquet", len(cols["t"]))
+
+
+def summary(work: Workspace) -> dict[str, Any]:
+    """compatibility.json of the last run (for the CLI)."""
+    path = work.stage_dir(STAGE) / "compatibility.json"
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
