@@ -166,6 +166,111 @@ def simulate(
               f"{summary['wall_s']:.1f} s ({summary['sim_s_per_wall_s']} x real time)")
 
 
+ConfigOpt = Annotated[Path | None, typer.Option(
+    "--config", help="TOML file with the stage's settings: its [calibrate] / [trim] table, or top-level keys.")]
+
+
+def _stage_config(path: Path | None, stage: str) -> dict:
+    """Settings of `stage` from a TOML file (its [stage] table when it has one); {} without a file."""
+    import tomllib
+
+    from .errors import TsidError
+
+    if path is None:
+        return {}
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise TsidError(f"{path}: cannot read the config ({err})") from None
+    table = doc.get(stage, doc)
+    if not isinstance(table, dict):
+        raise TsidError(f"{path}: [{stage}] must be a table")
+    return table
+
+
+@app.command()
+def calibrate(
+    work: WorkOpt = DEFAULT_WORK,
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
+    from .stages import calibrate as stage
+    from .workspace import Workspace, run_stage
+
+    ws = Workspace(work)
+    with ws.lock():
+        request = stage.plan(ws, _stage_config(config, "calibrate"), Path.cwd())
+        outcome = run_stage(ws, request, stage.run, force=force)
+    report = stage.summary(ws)
+    if as_json:
+        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
+               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        sys.stdout.write(json.dumps({"stages": [row], "compatibility": report}, indent=2) + "\n")
+        return
+    print_outcomes([outcome], False)
+    first = next(iter(report.get("flights", {}).values()), {})
+    errors = report.get("errors") or first.get("errors", [])
+    table = Table(title=f"sensor errors ({report.get('mode', '')})")
+    for col, just in (("error", "left"), ("value", "right"), ("sigma", "right"), ("sigma (input noise)", "right"),
+                      ("unit", "left")):
+        table.add_column(col, justify=just)
+    for e in errors:
+        if e["estimated"]:
+            table.add_row(e["name"], f"{e['value']:.5g}", f"{e['sigma']:.2g}" if e["sigma"] is not None else "",
+                          f"{e['sigma_total']:.2g}" if e["sigma_total"] is not None else "", e["unit"])
+    out.print(table)
+    table = Table(title="compatibility per flight (residual RMS; angles in deg)")
+    table.add_column("flight")
+    table.add_column("result")
+    names = list(first.get("residual_rms", {}))
+    for n in names:
+        table.add_column(n, justify="right")
+    for flight, f in report.get("flights", {}).items():
+        cells = [f"{v * (57.29578 if n in ('alpha', 'beta', 'phi', 'theta', 'psi') else 1.0):.3g}"
+                 for n, v in f["residual_rms"].items()]
+        table.add_row(flight, "[green]pass[/]" if f["pass"] else "[red]fail[/]", *cells)
+    out.print(table)
+    out.print(f"residual figures: {ws.stage_dir('calibrate') / 'figures'}")
+
+
+@app.command()
+def trim(
+    work: WorkOpt = DEFAULT_WORK,
+    config: ConfigOpt = None,
+    where: Annotated[str | None, typer.Option(
+        "--where", help="Show only segments matching, e.g. \"kind == 'elevator_3211' and flap_deg == 0\".")] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
+    from .stages import trim as stage
+    from .workspace import Workspace, run_stage
+
+    ws = Workspace(work)
+    with ws.lock():
+        request = stage.plan(ws, _stage_config(config, "trim"), Path.cwd())
+        outcome = run_stage(ws, request, stage.run, force=force)
+    rows = stage.summary(ws, where)
+    if as_json:
+        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
+               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        sys.stdout.write(json.dumps({"stages": [row], "segments": rows}, indent=2, default=str) + "\n")
+        return
+    print_outcomes([outcome], False)
+    table = Table(title=f"{len(rows)} segments" + (f" where {where}" if where else ""))
+    for col in ("segment", "kind", "t0 s", "t1 s", "h m", "V m/s", "alpha deg", "flap deg", "c.g. %MAC",
+                "mass kg", "dsb", "gear", "ramp", "load"):
+        table.add_column(col, justify="left" if col in ("segment", "kind", "load") else "right")
+    for r in rows:
+        table.add_row(r["segment"], r["kind"], f"{r['t0']:.1f}", f"{r['t1']:.1f}", f"{r['h']:.0f}",
+                      f"{r['v_tas']:.1f}", f"{57.29578 * r['alpha_trim']:.2f}", f"{r['flap_deg']:g}",
+                      f"{r['xcg_mac']:.1f}", f"{r['mass']:.0f}", f"{r['dsb']:.2f}", f"{r['gear']:.2f}",
+                      f"{r['ramp']:.2f}", r["load_state"])
+    out.print(table)
+
+
 @app.command("point-identify")
 def point_identify(
     model: Annotated[Path, typer.Option("--model", "-m", help="Model file (TOML), see docs/models.md.")],
