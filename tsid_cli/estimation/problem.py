@@ -23,7 +23,7 @@ INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
 START_MODES = ("given", "equation-error")
 FIT_KEYS = {
     "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
-    "free", "x0_states",
+    "free", "x0_states", "horizon",
 }
 
 
@@ -37,7 +37,9 @@ class FitOptions:
     states of every segment added to the free parameters, started from the first sample);
     biases: outputs with a per-segment bias; values: start-value overrides; fix / free:
     parameter names to hold or release; x0_states: states whose initial value is estimated
-    (default all, with 'estimated')."""
+    (default all, with 'estimated'); horizon: fractions of each segment's length fitted first,
+    in turn, before the whole (a continuation that widens the region of convergence from poor
+    starts; each short fit stops at det R change < max(tol, 1e-3))."""
 
     name: str = "fit"
     initial_state: str | None = None
@@ -50,6 +52,7 @@ class FitOptions:
     fix: list[str] = field(default_factory=list)
     free: list[str] = field(default_factory=list)
     x0_states: list[str] | None = None
+    horizon: list[float] = field(default_factory=list)
 
 
 def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None = None) -> FitOptions:
@@ -83,6 +86,12 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
             if not _is_number(merged[key]) or not float(merged[key]) > lo:
                 raise TsidError(f"{where}: '{key}' must be a positive number")
             setattr(opt, key, float(merged[key]))
+    if "horizon" in merged:
+        h = merged["horizon"]
+        if (not isinstance(h, list) or not all(_is_number(x) and 0 < x < 1 for x in h)
+                or any(b <= a for a, b in zip(h, h[1:], strict=False))):
+            raise TsidError(f"{where}: 'horizon' must be an increasing list of fractions between 0 and 1")
+        opt.horizon = [float(x) for x in h]
     if "max_iter" in merged:
         if not isinstance(merged["max_iter"], int) or isinstance(merged["max_iter"], bool) or merged["max_iter"] < 1:
             raise TsidError(f"{where}: 'max_iter' must be a positive integer")
@@ -131,6 +140,7 @@ class Fit:
     mask: np.ndarray
     initial_state: str
     warnings: list[str] = field(default_factory=list)
+    equation_error: np.ndarray | None = None   # start values from equation error, when used
 
 
 def _output_names(model) -> list[str]:
@@ -148,8 +158,12 @@ def _input_names(model) -> list[str]:
     return list(ins.keys()) if isinstance(ins, dict) else list(ins)
 
 
-def run_fit(model, data, options: FitOptions, segment_names: list[str], where: str = "fit") -> Fit:
-    """Estimate the model's free parameters from the prepared segments under `options`."""
+def run_fit(model, data, options: FitOptions, segment_names: list[str], where: str = "fit",
+            segments: list[dict] | None = None) -> Fit:
+    """Estimate the model's free parameters from the prepared segments under `options`.
+
+    `segments` (the channel dicts `data` was prepared from) are needed for equation-error start
+    values, which regress on the measured states."""
     mopts = dict(getattr(model, "options", {}) or {})
     initial = options.initial_state or mopts.get("initial_state", "first-sample")
     bias_outputs = options.biases if options.biases is not None else list(mopts.get("biases", []) or [])
@@ -180,10 +194,14 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     _check_measurements(z, mask, outputs, segment_names)
     s_count = z.shape[0]
 
+    ee_start = None
     if start_mode == "equation-error":
         from .equation_error import start_values
 
-        theta0 = start_values(model, data, theta0, free)
+        if segments is None:
+            raise TsidError(f"{where}: start = \"equation-error\" needs the measured segments")
+        theta0, _ = start_values(model, segments, data, theta0, free)
+        ee_start = theta0.copy()
 
     nx = len(states)
     x0_fixed = None
@@ -207,18 +225,21 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     p = len(params)
     n_x0 = len(x0_idx)
 
-    def simulate(theta: np.ndarray):
-        b = theta.shape[0]
-        x0 = None
-        if x0_fixed is not None:
-            x0 = np.repeat(x0_fixed[None], b, axis=0)
-            if n_x0:
-                si = np.array([s for s, _ in x0_idx])
-                ki = np.array([k for _, k in x0_idx])
-                x0[:, si, ki] = theta[:, p:]
-        with np.errstate(all="ignore"):
-            res = model.simulate(theta[:, :p], data, x0=x0, detail=False)
-        return res.y, res.diverged
+    def simulate_on(d):
+        def simulate(theta: np.ndarray):
+            b = theta.shape[0]
+            x0 = None
+            if x0_fixed is not None:
+                x0 = np.repeat(x0_fixed[None], b, axis=0)
+                if n_x0:
+                    si = np.array([s for s, _ in x0_idx])
+                    ki = np.array([k for _, k in x0_idx])
+                    x0[:, si, ki] = theta[:, p:]
+            with np.errstate(all="ignore"):
+                res = model.simulate(theta[:, :p], d, x0=x0, detail=False)
+            return res.y, res.diverged
+
+        return simulate
 
     names = pnames + [f"{states[k]}0_{segment_names[s]}" for s, k in x0_idx]
     theta_all = np.concatenate([theta0, [x0_fixed[s, k] for s, k in x0_idx]]) if n_x0 else theta0
@@ -228,12 +249,18 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     bias_mask = np.zeros((s_count, len(outputs)), bool)
     for n in bias_outputs:
         bias_mask[:, outputs.index(n)] = True
-
-    result = estimate(
-        simulate, z, mask, theta_all, names=names, free=free_all, lower=lower_all, upper=upper_all,
-        biases=bias_mask, output_names=outputs, segment_names=segment_names, tol=options.tol,
-        max_iter=options.max_iter, rel_step=options.rel_step,
-    )
+    common = dict(names=names, free=free_all, lower=lower_all, upper=upper_all, biases=bias_mask,
+                  output_names=outputs, segment_names=segment_names, max_iter=options.max_iter,
+                  rel_step=options.rel_step)
+    start, bias0 = theta_all, None
+    for frac in options.horizon:
+        short = shorten(data, frac)
+        r = estimate(simulate_on(short), short.z, short.mask, start, bias0=bias0, tol=max(options.tol, 1e-3),
+                     **common)
+        start = r.value[: len(names)]
+        bias0 = np.zeros(bias_mask.shape)
+        bias0[bias_mask] = r.value[len(names):]
+    result = estimate(simulate_on(data), z, mask, start, bias0=bias0, tol=options.tol, **common)
     nb = len(result.names) - len(names)
     kinds = ["model"] * p + ["x0"] * n_x0 + ["bias"] * nb
     state_units = _state_units(model, states)
@@ -251,8 +278,18 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
         options=options, result=result, kinds=kinds, units=units, descriptions=descr, start=start,
         output_names=outputs, segment_names=list(segment_names), input_names=in_names,
         t=np.asarray(data.t, float), u=u, z=z, mask=mask, initial_state=initial,
-        warnings=warnings + result.warnings,
+        warnings=warnings + result.warnings, equation_error=ee_start,
     )
+
+
+def shorten(data, fraction: float):
+    """The first `fraction` of every segment (at least 3 samples) as a Prepared batch."""
+    import dataclasses
+
+    n = np.minimum(np.maximum(np.ceil(fraction * data.n).astype(int), 3), data.n)
+    m = int(n.max())
+    return dataclasses.replace(data, t=data.t[:, :m], u=data.u[:, :m], z=data.z[:, :m], E=data.E[:, :m], n=n,
+                               mask=np.arange(m)[None, :] < n[:, None])
 
 
 def _check_measurements(z: np.ndarray, mask: np.ndarray, outputs: list[str], segments: list[str]) -> None:

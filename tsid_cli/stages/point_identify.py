@@ -176,12 +176,13 @@ def run(ctx: StageContext) -> None:
         raise TsidError(f"--where \"{p['where']}\" selects no segment")
     model = load_model(p["model"])
     seg_names = list(table["segment"])
-    data = model.prepare(load_segments(table), names=seg_names, dt=p["dt"])
+    segments = load_segments(table)
+    data = model.prepare(segments, names=seg_names, dt=p["dt"])
     est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
     for i, raw in enumerate(p["fits"]):
         opt = fit_options(raw, f"[{STAGE}] fits[{i}]", p["defaults"])
         try:
-            fit = run_fit(model, data, opt, seg_names, where=f"fit '{opt.name}'")
+            fit = run_fit(model, data, opt, seg_names, where=f"fit '{opt.name}'", segments=segments)
         except FitFailed as err:
             raise FitFailed(f"fit '{opt.name}' ({Path(p['model']).name}): {err}") from None
         r = fit.result
