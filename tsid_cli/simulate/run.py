@@ -8,7 +8,8 @@
    elevator, power lever, engine state), build its inputs (campaign.schedule) and optional
    Dryden gusts; the trim state is the initial state (with `full`, grid points without a
    level-flight trim, e.g. flaps at 26,000 ft, are skipped and listed in the summary);
-3. integrate every test of the campaign in ONE batched engine call (RK4 at the log rate);
+3. integrate the tests in ONE batched engine call (RK4 at the log rate; campaigns of more than
+   BATCH_MAX = 64 tests, i.e. --full, in calls of 64 to bound the memory);
 4. per test: sensor measurands -> recorded channels (sensors.record), the raw CSV log
    (das.write_log) and its truth sidecar (truth.write_truth); finally `campaign.json`.
 Deterministic for a seed: each test draws from its own generator seeded by (seed, test name).
@@ -37,6 +38,7 @@ from .turbulence import dryden, intensity, steady_wind_ned
 
 SENSOR_ERRORS = "sensor_errors"
 NO_LOAD_T = 1.0e6  # s, release time of a test without a load (never reached)
+BATCH_MAX = 64     # tests per engine call: the default campaign is one call; --full is chunked for memory
 # truth sidecar: engine output -> sidecar column (canonical names where they exist)
 SIDE_DEFINITIONS = ("alpha_H", "eps_H", "eta_H", "C_S", "CS_d", "alpha_d", "deps_dalpha", "CL_wb",
                     "CLa_wb", "elev", "x_load", "m_on", "T_avail", "power_frac")
@@ -124,36 +126,29 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
         raise TsidError(f"{camp.path}: no test could be trimmed")
     phases["trim_and_inputs_s"] = time.perf_counter() - t_phase
 
-    t_phase = time.perf_counter()
-    report("integrate", 0, 1)
-    data = model.prepare([p["segment"] for p in prepared])
-    x0 = np.stack([p["x0"] for p in prepared])[None]
-    res = model.simulate(theta[None, :], data, x0)
-    report("integrate", 1, 1)
-    phases["integrate_s"] = time.perf_counter() - t_phase
-    t_phase = time.perf_counter()
-    bad = [tests[s].name for s in np.flatnonzero(res.diverged[0])]
-    if bad:
-        raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
-
+    phases["integrate_s"] = phases["record_and_write_s"] = 0.0
     summary_tests = []
-    for s, (test, prep) in enumerate(zip(tests, prepared, strict=True)):
-        report("record", s, len(tests))
-        n = int(data.n[s])
-        truth = _truth_arrays(model, res, prep["segment"], s, n)
-        info = {k: np.array([v]) for k, v in prep["info"].items()}
-        cols, noise = SN.record(sensors, truth, info, [prep["noise_rng"]], errors=SENSOR_ERRORS not in withhold)
-        log = write_log(out / test.name, truth["t"][0], {k: v[0] for k, v in cols.items()}, sensors, compress)
-        side_cols, describe = _sidecar_columns(model, res, truth, prep, s, n)
-        meta = _sidecar_meta(camp, model, theta, test, prep, withhold, seed, sensors, noise, log)
-        pq_path, js_path = write_truth(out / "truth" / test.name, side_cols, describe, meta)
-        summary_tests.append({
-            "name": test.name, "kind": test.kind, "log": log.name, "rows": n,
-            "duration_s": round((n - 1) * dt, 6), "log_sha256": sha256_file(log),
-            "truth": [str(pq_path.relative_to(out)), str(js_path.relative_to(out))],
-        })
+    chunks = math.ceil(len(tests) / BATCH_MAX)
+    for c in range(chunks):
+        part = slice(c * BATCH_MAX, (c + 1) * BATCH_MAX)
+        t_phase = time.perf_counter()
+        report("integrate", c, chunks)
+        data = model.prepare([p["segment"] for p in prepared[part]])
+        x0 = np.stack([p["x0"] for p in prepared[part]])[None]
+        res = model.simulate(theta[None, :], data, x0)
+        phases["integrate_s"] += time.perf_counter() - t_phase
+        t_phase = time.perf_counter()
+        bad = [tests[part][s].name for s in np.flatnonzero(res.diverged[0])]
+        if bad:
+            raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
+        for s, (test, prep) in enumerate(zip(tests[part], prepared[part], strict=True)):
+            report("record", len(summary_tests), len(tests))
+            summary_tests.append(_record_test(camp, model, theta, sensors, res, data, s, test, prep, out, withhold,
+                                              seed, compress, dt))
+        phases["record_and_write_s"] += time.perf_counter() - t_phase
+        del res, data
+    report("integrate", chunks, chunks)
     report("record", len(tests), len(tests))
-    phases["record_and_write_s"] = time.perf_counter() - t_phase
     wall = time.perf_counter() - t_wall
     simulated = sum(t["duration_s"] for t in summary_tests)
     rel = lambda p: os.path.relpath(p, out.resolve())  # noqa: E731 - paths as seen from `out`
@@ -170,6 +165,24 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     tmp.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, out / "campaign.json")
     return summary
+
+
+def _record_test(camp, model, theta, sensors, res, data, s: int, test: C.Test, prep: dict, out: Path,
+                 withhold: list[str], seed: int, compress: bool, dt: float) -> dict:
+    """Sensors, raw log and truth sidecar of segment s of an integration; its campaign.json entry."""
+    n = int(data.n[s])
+    truth = _truth_arrays(model, res, prep["segment"], s, n)
+    info = {k: np.array([v]) for k, v in prep["info"].items()}
+    cols, noise = SN.record(sensors, truth, info, [prep["noise_rng"]], errors=SENSOR_ERRORS not in withhold)
+    log = write_log(out / test.name, truth["t"][0], {k: v[0] for k, v in cols.items()}, sensors, compress)
+    side_cols, describe = _sidecar_columns(model, res, truth, prep, s, n)
+    meta = _sidecar_meta(camp, model, theta, test, prep, withhold, seed, sensors, noise, log)
+    pq_path, js_path = write_truth(out / "truth" / test.name, side_cols, describe, meta)
+    return {
+        "name": test.name, "kind": test.kind, "log": log.name, "rows": n,
+        "duration_s": round((n - 1) * dt, 6), "log_sha256": sha256_file(log),
+        "truth": [str(pq_path.relative_to(out)), str(js_path.relative_to(out))],
+    }
 
 
 def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: float) -> dict:
@@ -223,8 +236,8 @@ def _t_avail(cond: dict) -> float:
 
 # sensors.TRUTH name -> truth-model output / sidecar column (inputs keep their names)
 SIDECAR_NAMES = {"u": "u_gnd", "v": "v_gnd", "w": "w_gnd", "u_air": "u_rel", "v_air": "v_rel",
-                 "w_air": "w_rel", "V": "v_tas", "x_n": "x_north", "y_e": "y_east", "ax_cg": "ax",
-                 "ay_cg": "ay", "az_cg": "az", "x_cg": "xcg", "y_cg": "ycg", "z_cg": "zcg", "T_air": "t_air"}
+                 "w_air": "w_rel", "V": "v_tas", "x_n": "x_north", "y_e": "y_east", "x_cg": "xcg",
+                 "y_cg": "ycg", "z_cg": "zcg", "T_air": "t_air"}
 
 
 def sensor_truth(columns: dict[str, np.ndarray], where: str = "truth") -> dict[str, np.ndarray]:

@@ -2,10 +2,11 @@
 
 Per log `<test>.csv[.gz]` the simulator writes `truth/<test>.parquet` and `truth/<test>.json`:
 - Parquet (one row per logged sample, float32 except `t`): true states and air data under their
-  canonical names (SI: rad, rad/s, m/s, m, Pa, kg, kg m^2, N), the true inputs and configuration,
-  wind and gusts, every aerodynamic coefficient and each of its terms as `<coef>.<term>` (e.g.
-  `CL.tail`, `Cm.speedbrake_downwash`, `Cn.ramp`), and the model's intermediate variables
-  (`alpha_H`, `eps_H`, `C_S`, `x_load`, ...). Field metadata: `unit` (SI) and `description`.
+  canonical names (SI: rad, rad/s, m/s, m, Pa, kg, kg m^2, N; specific force at the c.g. as
+  `ax_cg ay_cg az_cg`, since canonical `ax` is at the accelerometer), the true inputs and
+  configuration, wind and gusts, every aerodynamic coefficient and each of its terms as
+  `<coef>.<term>` (e.g. `CL.tail`, `Cm.speedbrake_downwash`, `Cn.ramp`), and the model's
+  intermediate variables (`alpha_H`, `eps_H`, `C_S`, `x_load`, ...). Field metadata: `unit` (SI) and `description`.
 - JSON: the test as flown (condition, schedule, events with times), the trim, the truth
   parameters actually used (with withheld effects applied), the sensor error models used with
   the realised noise mean/std per channel, seeds, file hashes and tsid version.
@@ -24,7 +25,7 @@ import pyarrow.parquet as pq
 
 UNITS = {
     "t": "s", "v_tas": "m/s", "alpha": "rad", "beta": "rad", "p": "rad/s", "q": "rad/s", "r": "rad/s",
-    "phi": "rad", "theta": "rad", "psi": "rad", "ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
+    "phi": "rad", "theta": "rad", "psi": "rad", "ax_cg": "m/s^2", "ay_cg": "m/s^2", "az_cg": "m/s^2",
     "pdot": "rad/s^2", "qdot": "rad/s^2", "rdot": "rad/s^2", "h": "m", "qbar": "Pa", "mach": "1",
     "rho": "kg/m^3", "t_air": "K", "p_air": "Pa", "de": "rad", "da": "rad", "dr": "rad", "dsb": "1",
     "flap": "rad", "gear": "1", "ramp": "1", "load_release": "1", "load_exit": "1", "thrust": "N",
