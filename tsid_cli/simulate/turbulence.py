@@ -9,8 +9,9 @@ Each filter is realised as a state-space system, discretised exactly (matrix exp
 Van Loan integral of the noise intensity) and scaled so that the stationary standard deviation of
 its output is `sigma` exactly.
 Outputs: gust velocities u_g, v_g, w_g in m/s along body x (forward), y (right) and z (down),
-positive when the air moves that way (so a positive w_g raises the angle of attack by w_g / V
-when it is subtracted from the aircraft's inertial velocity).
+positive when the air moves that way: the truth model subtracts them (with the steady wind) from
+the aircraft's inertial velocity, so a positive w_g (air moving down) lowers the angle of attack
+by about w_g / V.
 """
 
 from __future__ import annotations
