@@ -1,0 +1,110 @@
+"""Benchmark: output-error fits on the real flight data (ATTAS TC3, TC11, HFB-320), tsid against a
+plain scipy implementation of the same fits run in the same process (benchmarks/scipy_baseline.py:
+solve_ivp inside least_squares).
+
+Prints per case: tsid wall time (best of 3 fits), iterations, largest relative deviation from the
+published values; the baseline's wall time, model evaluations and deviation; the speed ratio.
+Usage: python benchmarks/oem_real.py [--cases tc3,tc11,hfb320] [--skip-baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import scipy_baseline as baseline  # noqa: E402
+
+from tsid_cli.estimation.problem import FitOptions, run_fit  # noqa: E402
+from tsid_cli.model import load_model  # noqa: E402
+from tsid_cli.pipeline import load_pipeline, run_pipeline  # noqa: E402
+from tsid_cli.workspace import Workspace  # noqa: E402
+
+PUBLISHED = {
+    "tc3": [-2.06748, 1.02929, -6.30585, 1.1452, -3.84437, 0.0103848, -0.18385, -0.48560, -0.39121, -1.7609,
+            3.03138, 0.034585],
+    "tc11": [-8.98779e-3, -0.483362, 0.104198, 0.676322, 0.475234, -4.92651, -2.00573, -7.20806],
+    "hfb320": [0.117758, -0.0517459, 0.234846, -0.204710, 0.363549, 3.21232, 0.134413, -0.0139045, -1.00241,
+               -27.0570, -1.43707],
+}
+HFB_TIGHT = [0.117776, -0.0517727, 0.234952, -0.204502, 0.363411, 3.21170, 0.134395, -0.0138968, -1.00232,
+             -27.0630, -1.43719]
+CASES = {
+    "tc3": ("attas-tc3", ["fAttasAilRud1", "fAttasAilRud2"], 0.04, FitOptions()),
+    "tc11": ("attas-tc11", ["fAttasElv1", "fAttasElv2"], 0.04, FitOptions(initial_state="first-segment")),
+    "hfb320": ("hfb320", ["hfb320_1_10"], 0.1, FitOptions()),
+}
+
+
+def tsid_case(key: str, work: Path):
+    import pandas as pd
+
+    pipe, flights, dt, options = CASES[key]
+    run_pipeline(load_pipeline(ROOT / "pipelines" / pipe), Workspace(work / pipe), only="ingest")
+    model = load_model(ROOT / "pipelines" / pipe / "model.toml")
+    segs = [{c: v.to_numpy() for c, v in pd.read_parquet(work / pipe / "ingest" / f"{f}.parquet").items()}
+            for f in flights]
+    data = model.prepare(segs, names=flights, dt=dt)
+    best, fit = np.inf, None
+    for _ in range(3):
+        t0 = time.perf_counter()
+        fit = run_fit(model, data, options, flights)
+        best = min(best, time.perf_counter() - t0)
+    return model, fit, best
+
+
+def baseline_case(key: str, model):
+    start = model.theta0.copy()
+    if key == "tc3":
+        return baseline.fit(baseline.tc3(start))
+    if key == "tc11":
+        return baseline.fit(baseline.tc11(start))
+    return baseline.fit(baseline.hfb320(start))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", default="tc3,tc11,hfb320")
+    ap.add_argument("--skip-baseline", action="store_true")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for key in args.cases.split(","):
+            model, fit, secs = tsid_case(key, Path(tmp))
+            ref = np.array(PUBLISHED[key])
+            r = fit.result
+            dev = float(np.max(np.abs(r.value[: len(ref)] / ref - 1)))
+            row = {"case": key, "tsid_s": secs, "iterations": r.iterations, "dev": dev, "det_r": r.det_r}
+            print(f"{key}: tsid {secs:.3f} s, {r.iterations} iterations, det R {r.det_r:.6g}, "
+                  f"max rel. deviation from published {dev:.1e}", flush=True)
+            if not args.skip_baseline:
+                b = baseline_case(key, model)
+                bref = np.array(HFB_TIGHT) if key == "hfb320" else ref
+                row.update(base_s=b["seconds"], base_evals=b["evaluations"], base_outer=b["outer"],
+                           base_dev=float(np.max(np.abs(b["theta"] / bref - 1))), base_det_r=b["det_r"])
+                print(f"{key}: scipy {b['seconds']:.1f} s, {b['evaluations']} model evaluations in "
+                      f"{b['outer']} R updates, det R {b['det_r']:.6g}, max rel. deviation "
+                      f"{row['base_dev']:.1e}{' (vs the tight row)' if key == 'hfb320' else ''}, "
+                      f"ratio {b['seconds'] / secs:.0f}x", flush=True)
+            rows.append(row)
+    print()
+    head = f"{'case':8s} {'tsid s':>8s} {'iter':>5s} {'dev':>8s}"
+    if not args.skip_baseline:
+        head += f" {'scipy s':>9s} {'evals':>6s} {'dev':>8s} {'speed-up':>9s}"
+    print(head)
+    for r in rows:
+        line = f"{r['case']:8s} {r['tsid_s']:8.3f} {r['iterations']:5d} {r['dev']:8.1e}"
+        if "base_s" in r:
+            line += f" {r['base_s']:9.1f} {r['base_evals']:6d} {r['base_dev']:8.1e} {r['base_s'] / r['tsid_s']:8.0f}x"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
