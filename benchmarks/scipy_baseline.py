@@ -139,7 +139,9 @@ def fit(case: Case, tol: float = 1e-4, max_outer: int = 30) -> dict:
     r = np.mean((z - np.concatenate(y0)) ** 2, axis=0)
     det_old = np.prod(r)
     evaluations = 0
-    for outer in range(1, max_outer + 1):
+    outer = 0
+    while outer < max_outer:
+        outer += 1
         w = 1.0 / np.sqrt(r)
 
         def residuals(th, w=w):
