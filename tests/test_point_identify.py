@@ -182,3 +182,25 @@ def test_unexcited_input_and_unidentifiable_parameter_are_warned(elv, tmp_path):
     # the resolvable parameters still come out: Ma, Mq within a few sigma of the published fit
     for k in ("Za", "Ma", "Mq"):
         assert abs(est[k]["value"] - TC11_OWN[k]) < 5 * est[k]["std"], k
+
+
+def test_one_fit_per_segment_in_worker_processes(elv, tmp_path):
+    """group = "segment": each elevator record fitted alone (two work units in two processes);
+    each matches a fit of that record made directly."""
+    from tsid_cli.estimation.problem import FitOptions, run_fit
+    from tsid_cli.model import load_model
+    from tsid_cli.stages import point_identify as stage
+    from tsid_cli.workspace import run_stage
+
+    ws = Workspace(elv)
+    cfg = {"model": "model.toml", "dt": 0.04, "group": "segment", "workers": 2, "figures": False}
+    with ws.lock():
+        out = run_stage(ws, stage.plan(ws, cfg, PIPES / "attas-tc11"), stage.run, force=True)
+    assert out.manifest["workers"] == 2
+    est = pd.read_parquet(elv / "point-identify" / "estimates.parquet")
+    assert sorted(set(est["fit"])) == ["fit/fAttasElv1", "fit/fAttasElv2"]
+    model = load_model(PIPES / "attas-tc11" / "model.toml")
+    seg = {c: v.to_numpy() for c, v in pd.read_parquet(elv / "ingest" / "fAttasElv2.parquet").items()}
+    direct = run_fit(model, model.prepare([seg], names=["fAttasElv2"], dt=0.04), FitOptions(), ["fAttasElv2"])
+    got = est[est["fit"] == "fit/fAttasElv2"].set_index("parameter")["value"]
+    np.testing.assert_allclose(got[model.param_names].to_numpy(), direct.result.value, rtol=1e-12)

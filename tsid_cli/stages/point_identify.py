@@ -5,8 +5,11 @@ folder), optional `segments = [{flight, t0, t1, name}]` (default: every ingested
 the trim stage's manoeuvre table when that stage has run), `where` (filter over the segment
 table, a safe expression), `fits = [{name, initial_state, biases, start, tol, max_iter, values,
 fix, free}]` (default one fit named 'fit'; keys at the top level are defaults for every fit),
-`figures` (default true), `dt` (s: treat samples as spaced by dt whatever `t` says, for records
-that join manoeuvres with time gaps, as the published ATTAS files do).
+`group` ("all": every selected segment in one fit, the default; "segment": one fit per
+segment, labelled '<fit>/<segment>'; or a segment-table column: one fit per value), `workers`
+(processes for independent fits; default the machine's cores), `figures` (default true), `dt`
+(s: treat samples as spaced by dt whatever `t` says, for records that join manoeuvres with time
+gaps, as the published ATTAS files do).
 Outputs in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value, std,
 std_corrected, rel_std, start, unit, free, flags, description), `fits.parquet` (fit, segment,
 output, n, rms, theil, r: per output and segment, plus segment 'all'), `residuals.parquet` (fit,
@@ -28,7 +31,7 @@ from ..errors import TsidError
 from ..workspace import StageContext, StageRequest, Workspace
 
 STAGE = "point-identify"
-CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt"}
+CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt", "group", "workers"}
 SEGMENT_KEYS = {"flight", "t0", "t1", "name"}
 TIME_TOL = 1e-9
 
@@ -80,12 +83,18 @@ def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
     dt = config.get("dt")
     if dt is not None and (isinstance(dt, bool) or not isinstance(dt, int | float) or not dt > 0):
         raise TsidError(f"[{STAGE}] 'dt' must be a positive number (s)")
+    group = config.get("group", "all")
+    if not isinstance(group, str) or not group:
+        raise TsidError(f"[{STAGE}] 'group' must be \"all\", \"segment\" or a segment-table column name")
+    workers = config.get("workers")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise TsidError(f"[{STAGE}] 'workers' must be a positive integer")
     inputs = list(work.outputs("ingest"))
     if work.read_manifest("trim") is not None:
         inputs += [p for p in work.outputs("trim") if p.name == "segments.parquet"]
     params = {
         "model": str(model), "fits": fits, "defaults": defaults, "segments": segments,
-        "where": where, "figures": figures, "dt": dt,
+        "where": where, "figures": figures, "dt": dt, "group": group, "workers": workers,
     }
     return StageRequest(STAGE, params=params, configs=[model], inputs=inputs)
 
@@ -163,66 +172,108 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
     return out
 
 
+def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str):
+    """One independent fit (a work unit for a worker process): load, prepare, estimate."""
+    from ..estimation.problem import run_fit
+    from ..model import load_model
+
+    model = load_model(model_path)
+    data = model.prepare(segments, names=names, dt=dt)
+    return run_fit(model, data, options, names, where=f"fit '{label}'", segments=segments)
+
+
+def groups_of(table, group: str) -> list[tuple[str, list[int]]]:
+    """Row indices of the segment table fitted together: all, each segment, or equal values of a column."""
+    if group == "all":
+        return [("", list(range(len(table))))]
+    if group == "segment":
+        return [(str(s), [i]) for i, s in enumerate(table["segment"])]
+    if group not in table.columns or group == "parquet":
+        raise TsidError(f"[{STAGE}] group = '{group}': no such segment-table column "
+                        f"(columns: {', '.join(c for c in table.columns if c != 'parquet')})")
+    out: dict[str, list[int]] = {}
+    for i, v in enumerate(table[group]):
+        out.setdefault(f"{v:g}" if isinstance(v, float) else str(v), []).append(i)
+    return list(out.items())
+
+
 def run(ctx: StageContext) -> None:
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
     import pandas as pd
 
     from ..errors import FitFailed
-    from ..estimation.problem import fit_options, run_fit
-    from ..model import load_model
+    from ..estimation.problem import fit_options
 
     p = ctx.params
     table = select(segment_table(ctx.work, ctx.request.inputs, p["segments"]), p["where"])
     if table.empty:
         raise TsidError(f"--where \"{p['where']}\" selects no segment")
-    model = load_model(p["model"])
     seg_names = list(table["segment"])
     segments = load_segments(table)
-    data = model.prepare(segments, names=seg_names, dt=p["dt"])
-    est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
+    groups = groups_of(table, p["group"])
+    units = []
     for i, raw in enumerate(p["fits"]):
         opt = fit_options(raw, f"[{STAGE}] fits[{i}]", p["defaults"])
-        try:
-            fit = run_fit(model, data, opt, seg_names, where=f"fit '{opt.name}'", segments=segments)
-        except FitFailed as err:
-            raise FitFailed(f"fit '{opt.name}' ({Path(p['model']).name}): {err}") from None
+        for label, rows in groups:
+            name = opt.name if len(groups) == 1 else f"{opt.name}/{label}"
+            units.append((name, opt, rows))
+    workers = min(p["workers"] or os.cpu_count() or 1, len(units))
+    fits = []
+    try:
+        if workers <= 1:
+            fits = [fit_unit(p["model"], [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name)
+                    for name, opt, rows in units]
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = [pool.submit(fit_unit, p["model"], [segments[j] for j in rows],
+                                       [seg_names[j] for j in rows], p["dt"], opt, name)
+                           for name, opt, rows in units]
+                fits = [f.result() for f in futures]
+    except FitFailed as err:
+        raise FitFailed(f"{Path(p['model']).name}: {err}") from None
+    est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
+    for (label, _, _), fit in zip(units, fits, strict=True):
         r = fit.result
+        names = fit.segment_names
         for w in fit.warnings:
-            ctx.warn(f"fit '{opt.name}': {w}")
+            ctx.warn(f"fit '{label}': {w}")
         for j, name in enumerate(r.names):
             est_rows.append({
-                "fit": opt.name, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
+                "fit": label, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
                 "std": r.std[j], "std_corrected": r.std_corrected[j], "rel_std": r.rel_std[j],
                 "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
                 "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
             })
         n_seg = fit.mask.sum(axis=1)
-        for s, seg in enumerate(seg_names):
+        for s, seg in enumerate(names):
             for k, out in enumerate(fit.output_names):
-                fit_rows.append({"fit": opt.name, "segment": seg, "output": out, "n": int(n_seg[s]),
+                fit_rows.append({"fit": label, "segment": seg, "output": out, "n": int(n_seg[s]),
                                  "rms": r.rms[s, k], "theil": r.theil[s, k], "r": r.r[k]})
         for k, out in enumerate(fit.output_names):
-            fit_rows.append({"fit": opt.name, "segment": "all", "output": out, "n": int(n_seg.sum()),
+            fit_rows.append({"fit": label, "segment": "all", "output": out, "n": int(n_seg.sum()),
                              "rms": r.rms_total[k], "theil": r.theil_total[k], "r": r.r[k]})
-        for s, seg in enumerate(seg_names):
+        for s, seg in enumerate(names):
             m = fit.mask[s]
             for k, out in enumerate(fit.output_names):
                 res_rows.append(pd.DataFrame({
-                    "fit": opt.name, "segment": seg, "t": fit.t[s, m], "output": out,
+                    "fit": label, "segment": seg, "t": fit.t[s, m], "output": out,
                     "measured": fit.z[s, m, k], "model": r.y[s, m, k], "residual": r.residuals[s, m, k],
                 }))
         free = np.flatnonzero(r.free)
         for a in free:
             for b in free:
-                corr_rows.append({"fit": opt.name, "parameter": r.names[a], "other": r.names[b],
+                corr_rows.append({"fit": label, "parameter": r.names[a], "other": r.names[b],
                                   "corr": r.corr[a, b]})
         summary.append({
-            "fit": opt.name, "model": p["model"], "converged": r.converged, "iterations": r.iterations,
+            "fit": label, "model": p["model"], "converged": r.converged, "iterations": r.iterations,
             "det_r": r.det_r, "seconds": round(r.seconds, 4), "initial_state": fit.initial_state,
-            "segments": seg_names, "outputs": fit.output_names, "r": r.r.tolist(),
+            "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
         })
         if p["figures"]:
-            _figures(ctx, fit)
+            _figures(ctx, fit, label)
     tables = {
         "estimates.parquet": pd.DataFrame(est_rows),
         "fits.parquet": pd.DataFrame(fit_rows),
@@ -236,6 +287,7 @@ def run(ctx: StageContext) -> None:
     ctx.out("summary.json").write_text(json.dumps({"fits": summary}, indent=2, default=_json_default) + "\n",
                                        encoding="utf-8")
     ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
+    ctx.record("workers", workers)
 
 
 def _json_default(o: Any) -> Any:
@@ -259,7 +311,7 @@ def _parquet(df, path: Path) -> None:
     pq.write_table(tbl, path)
 
 
-def _figures(ctx: StageContext, fit) -> None:
+def _figures(ctx: StageContext, fit, label: str) -> None:
     from ..estimation.problem import _unit_of
     from ..report.figures import time_histories
 
@@ -268,9 +320,8 @@ def _figures(ctx: StageContext, fit) -> None:
         m = fit.mask[s]
         outs = [(o, _unit_of(o), fit.z[s, m, k], r.y[s, m, k]) for k, o in enumerate(fit.output_names)]
         ins = [(n, _unit_of(n), fit.u[s, m, k]) for k, n in enumerate(fit.input_names)] if fit.u.size else []
-        safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{fit.options.name}_{seg}")
-        time_histories(ctx.out(f"figures/{safe}.png"), fit.t[s, m], outs, ins,
-                       title=f"{fit.options.name}: {seg}")
+        safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{label}_{seg}")
+        time_histories(ctx.out(f"figures/{safe}.png"), fit.t[s, m], outs, ins, title=f"{label}: {seg}")
 
 
 def summary(work: Workspace) -> dict[str, Any]:
