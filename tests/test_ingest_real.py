@@ -121,6 +121,6 @@ def test_pipelines_ingest_the_real_files(tmp_path):
     for name, count in (("attas", 6), ("hfb320", 1)):
         pipe = load_pipeline(ROOT / "pipelines" / name)
         assert len(pipe.logs) == count and all(p.is_file() for p in pipe.logs)
-        (outcome,) = run_pipeline(pipe, Workspace(tmp_path / name))
+        (outcome,) = run_pipeline(pipe, Workspace(tmp_path / name), only="ingest")
         assert outcome.status == "ran"
         assert len([o for o in outcome.outputs if o.endswith(".parquet")]) == count
