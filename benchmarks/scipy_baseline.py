@@ -4,7 +4,8 @@
 (diagonal) re-estimated between least-squares solves until det(R) changes by less than 1e-4.
 
 Used by benchmarks/oem_real.py as the speed baseline; reads the flight files directly (SI units,
-angles in rad) from ../shared/data/flight/.
+angles in rad) from ../shared/data/flight/. Samples are taken as equally spaced (0.04 s ATTAS,
+0.1 s HFB-320), as in the published fits: the ATTAS records join two manoeuvres with a 30 s gap.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def tc3(start: np.ndarray) -> Case:
         a = attas(f)
         z = np.column_stack([a[:, 6], a[:, 8]]) * D2R
         u = np.column_stack([(a[:, 28] - a[:, 27]) / 2, a[:, 29], a[:, 13]]) * D2R
-        segs.append((a[:, 0] - a[0, 0], u, z, z[0].copy()))
+        segs.append((np.arange(len(a)) * 0.04, u, z, z[0].copy()))
 
     def rhs(x, u, th):
         p, r = x
@@ -62,7 +63,7 @@ def tc11(start: np.ndarray, own_first_sample: bool = False) -> Case:
         z = np.column_stack([a[:, 12], a[:, 7]]) * D2R
         u = a[:, 21:22] * D2R
         first = z[0].copy() if first is None else first
-        segs.append((a[:, 0] - a[0, 0], u, z, z[0].copy() if own_first_sample else first))
+        segs.append((np.arange(len(a)) * 0.04, u, z, z[0].copy() if own_first_sample else first))
 
     def rhs(x, u, th):
         al, q = x
@@ -111,7 +112,7 @@ def hfb_obs(x, u, th):
 def hfb320(start: np.ndarray) -> Case:
     a = np.loadtxt(DATA / "hfb320_1_10.asc")
     x0 = np.array([106.023, 0.111685, 0.104887, -3.32659e-3])
-    return Case("HFB-320", [(a[:, 0], a[:, [1, 3]], a[:, 4:11], x0)], hfb_rhs, hfb_obs, start)
+    return Case("HFB-320", [(np.arange(len(a)) * 0.1, a[:, [1, 3]], a[:, 4:11], x0)], hfb_rhs, hfb_obs, start)
 
 
 def simulate(case: Case, th: np.ndarray) -> list[np.ndarray] | None:

@@ -116,3 +116,16 @@ def test_rate_derivative_of_a_sine():
     x = np.sin(1.5 * t)
     d = rate_derivative(x, dt)
     np.testing.assert_allclose(d[10:-10], 1.5 * np.cos(1.5 * t[10:-10]), atol=6e-3)
+
+
+def test_ols_warns_for_dead_and_collinear_regressors():
+    rng = np.random.default_rng(5)
+    n = 300
+    a = rng.standard_normal(n)
+    x = np.column_stack([np.ones(n), a, a + 1e-3 * rng.standard_normal(n), np.full(n, 2.0)])
+    z = 1.0 + 2.0 * a + 0.1 * rng.standard_normal(n)
+    res = ols(x, z, ["bias", "Cm_alpha", "Cm_alpha_copy", "Cm_gear"])
+    assert "regressor Cm_gear: no excitation (constant)" in res.warnings
+    assert "unidentifiable" in res.flags[3] and "unidentifiable" not in res.flags[0]
+    assert any("Cm_alpha and Cm_alpha_copy: correlation" in w for w in res.warnings)
+    assert "corr" in res.flags[1] and "corr" in res.flags[2]

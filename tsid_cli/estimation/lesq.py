@@ -3,7 +3,8 @@
 Input: regressor matrix X[N,p] (one column per parameter, in the units that make X @ theta the
 dependent variable's units), dependent variable z[N]. Output: `OlsResult` with estimates, their
 standard errors (s^2 (X^T X)^-1 and the colored-residual corrected ones), R^2, the overall F
-statistic, the fit error s, PRESS and the residuals.
+statistic, the fit error s, PRESS, the residuals, and flags/warnings (constant regressors other
+than the first constant column, |correlation| > 0.95, relative sigma > 50 %).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ class OlsResult:
     residuals: np.ndarray
     fitted: np.ndarray
     dof: int
+    flags: list[list[str]]
+    warnings: list[str]
 
     @property
     def rel_std(self) -> np.ndarray:
@@ -77,8 +80,12 @@ def ols(x: np.ndarray, z: np.ndarray, names: list[str] | None = None, intercept:
         press = float(np.sum((e / (1.0 - h)) ** 2))
     w = x[None, :, None, :]
     ccov = xtx_inv @ stats.colored_info(w, e[None, :, None], np.ones((1, n), bool)) @ xtx_inv
+    corr = stats.correlation(cov)
+    const = np.all(x == x[:1], axis=0)
+    dead = const & ~((x[0] != 0) & (np.cumsum(const & (x[0] != 0)) == 1)) if n else const
+    flags, warnings = stats.parameter_flags(names, theta, std, corr, dead, np.zeros(p, bool))
+    warnings = [f"regressor {names[i]}: no excitation (constant)" for i in np.flatnonzero(dead)] + warnings
     return OlsResult(
-        names=names, value=theta, std=std, std_corrected=np.sqrt(np.diag(ccov)), cov=cov,
-        corr=stats.correlation(cov), r2=r2, f=f, s2=s2, press=press, residuals=e, fitted=fitted,
-        dof=dof,
+        names=names, value=theta, std=std, std_corrected=np.sqrt(np.diag(ccov)), cov=cov, corr=corr,
+        r2=r2, f=f, s2=s2, press=press, residuals=e, fitted=fitted, dof=dof, flags=flags, warnings=warnings,
     )
