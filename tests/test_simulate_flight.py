@@ -406,3 +406,19 @@ def test_sample_logs_ingest_and_match_the_truth_model(tmp_path):
     assert len(quality) == len(logs)
     for flight, q in quality.items():
         assert not [f for f in q["findings"] if f["severity"] != "warning"], flight
+
+
+def test_local_derivatives_in_the_sidecar(flown):
+    """The truth's derivatives at the trim point, for checking point identification."""
+    _, meta = _truth(flown["dir"] / "full", "hold")
+    d, p = meta["local_derivatives"], meta["parameters"]
+    assert d["Cl_p"] == pytest.approx(p["Cl_p"], rel=1e-6)
+    assert d["Cl_da"] == pytest.approx(p["Cl_da"], rel=1e-6)
+    assert d["CD_dsb"] == pytest.approx(p["dCD_sb"], rel=1e-6) and abs(d["CL_dsb"]) < 1e-9   # flap 0
+    assert d["CL_gear"] == pytest.approx(p["dCL_gear"], rel=1e-6)
+    km, l_c = 0.956476, 14.5 / 4.15
+    cm_q = p["Cm_q_wb"] - 2 * km * p["a_H"] * p["eta_H0"] * l_c     # tail pitch damping, q l_H / V
+    assert d["Cm_q"] == pytest.approx(cm_q, rel=0.03)
+    cg = meta["condition"]["x_plane"]
+    assert d["Cm_alpha"] < 0 and 0.40 < 0.25 - d["Cm_alpha"] / d["CL_alpha"] - (cg / 4.15) < 0.55   # neutral point
+    assert 5.4 < d["CL_alpha"] < 6.2 and d["Cn_beta"] > 0 and d["Cl_beta"] < 0 and d["Cm_de"] < 0

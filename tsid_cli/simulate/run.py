@@ -33,7 +33,7 @@ from ..workspace import sha256_file
 from . import campaign as C
 from . import sensors as SN
 from .das import write_log
-from .truth import write_truth
+from .truth import local_derivatives, write_truth
 from .turbulence import dryden, intensity, steady_wind_ned
 
 SENSOR_ERRORS = "sensor_errors"
@@ -304,6 +304,7 @@ def _sidecar_meta(camp, model, theta, test: C.Test, prep: dict, withhold, seed, 
         "events": [{"t": round(float(t), 4), "event": e} for t, e in prep["events"]],
         "info": prep["info"],
         "parameters": dict(zip(model.param_names, map(float, theta), strict=True)),
+        "local_derivatives": local_derivatives(model, theta, trim, model.spec.aircraft.mrp),
         "withheld": list(withhold), "seed": seed,
         "sensors": [{**s.declared(), "noise_mean": float(np.mean(noise[s.source][0])),
                      "noise_std": float(np.std(noise[s.source][0]))} for s in sensors],
