@@ -5,6 +5,7 @@ folder), optional `segments = [{flight, t0, t1, name}]` (default: every ingested
 the trim stage's manoeuvre table when that stage has run), `where` (filter over the segment
 table, a safe expression), `fits = [{name, initial_state, biases, start, tol, max_iter, values,
 fix, free}]` (default one fit named 'fit'; keys at the top level are defaults for every fit),
+`source` (the stage whose flights are read: "calibrate" when it has run, else "ingest"),
 `group` ("all": every selected segment in one fit, the default; "segment": one fit per
 segment, labelled '<fit>/<segment>'; or a segment-table column: one fit per value), `workers`
 (processes for independent fits; default the machine's cores), `figures` (default true), `dt`
@@ -31,7 +32,7 @@ from ..errors import TsidError
 from ..workspace import StageContext, StageRequest, Workspace
 
 STAGE = "point-identify"
-CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt", "group", "workers"}
+CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt", "group", "workers", "source"}
 SEGMENT_KEYS = {"flight", "t0", "t1", "name"}
 TIME_TOL = 1e-9
 
@@ -89,19 +90,24 @@ def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
     workers = config.get("workers")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise TsidError(f"[{STAGE}] 'workers' must be a positive integer")
-    inputs = list(work.outputs("ingest"))
+    source = config.get("source") or ("calibrate" if work.read_manifest("calibrate") is not None else "ingest")
+    if source not in ("calibrate", "ingest"):
+        raise TsidError(f"[{STAGE}] 'source' must be 'calibrate' or 'ingest'")
+    inputs = [p for p in work.outputs(source) if p.suffix == ".parquet"]
+    inputs += [p for p in work.outputs("ingest") if p.name == "flights.json"]
     if work.read_manifest("trim") is not None:
         inputs += [p for p in work.outputs("trim") if p.name == "segments.parquet"]
     params = {
         "model": str(model), "fits": fits, "defaults": defaults, "segments": segments,
-        "where": where, "figures": figures, "dt": dt, "group": group, "workers": workers,
+        "where": where, "figures": figures, "dt": dt, "group": group, "workers": workers, "source": source,
     }
     return StageRequest(STAGE, params=params, configs=[model], inputs=inputs)
 
 
-def segment_table(work: Workspace, inputs: list[Path], segments: list[dict]) -> Any:
-    """The candidate segments: flight, segment, t0, t1 (s), duration (s), parquet path (+ trim
-    columns when the trim stage's table is used)."""
+def segment_table(work: Workspace, inputs: list[Path], segments: list[dict], source: str = "ingest") -> Any:
+    """The candidate segments: flight, segment, t0, t1 (s), duration (s), parquet path in the
+    source stage (ingest, or calibrate when it has run) (+ trim columns when the trim stage's
+    table is used)."""
     import pandas as pd
 
     ingest = work.stage_dir("ingest")
@@ -138,7 +144,11 @@ def segment_table(work: Workspace, inputs: list[Path], segments: list[dict]) -> 
         dup = table["segment"][table["segment"].duplicated()].iloc[0]
         raise TsidError(f"[{STAGE}] segment name '{dup}' appears twice; give each segment a distinct 'name'")
     table["duration"] = table["t1"] - table["t0"]
-    table["parquet"] = [str(ingest / flights[f]["parquet"]) for f in table["flight"]]
+    folder = work.stage_dir(source)
+    table["parquet"] = [str(folder / flights[f]["parquet"]) for f in table["flight"]]
+    for path in dict.fromkeys(table["parquet"]):
+        if not Path(path).is_file():
+            raise TsidError(f"{path}: missing; run the {source} stage first")
     return table
 
 
@@ -207,7 +217,7 @@ def run(ctx: StageContext) -> None:
     from ..estimation.problem import fit_options
 
     p = ctx.params
-    table = select(segment_table(ctx.work, ctx.request.inputs, p["segments"]), p["where"])
+    table = select(segment_table(ctx.work, ctx.request.inputs, p["segments"], p.get("source", "ingest")), p["where"])
     if table.empty:
         raise TsidError(f"--where \"{p['where']}\" selects no segment")
     seg_names = list(table["segment"])
