@@ -195,8 +195,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
         trim = model.trim(cond, theta)
     except TsidError as err:
         raise TsidError(f"{camp.path}: test '{test.name}': no trim ({err})") from None
-    thrust_each = float(trim.thrust) * _t_avail(cond)
-    cond["fuel_rate"] = fuel_rate(cond["v_tas"], cond["h"], thrust_each)
+    cond["fuel_rate"] = fuel_rate(cond["v_tas"], cond["h"], trim_thrust(model, theta, trim))
     n = int(round(test.duration_s / dt)) + 1
     t = np.arange(n) * dt
     from ..model.atmosphere import isa
@@ -226,12 +225,12 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
             "noise_rng": np.random.default_rng(ss_noise)}
 
 
-def _t_avail(cond: dict) -> float:
-    """Available thrust per engine (N) at the trim condition, as in the truth model's T_avail."""
-    from ..model.atmosphere import isa
-
-    rho = float(isa(cond["h"])[2])
-    return 70000.0 * (rho / 1.225) ** 0.75 / (1.0 + cond["v_tas"] / 123.0)
+def trim_thrust(model, theta, trim) -> float:
+    """Thrust per engine (N) at a trim point, evaluated by the truth model itself."""
+    system, slot = model.system, model.system.slot
+    w = np.array([trim.signals[n] for n in system.b.exo], float)[:, None]
+    v = system.point(np.asarray(theta, float)[None, :], np.asarray(trim.x0, float)[:, None], w, 0.0)
+    return float(np.ravel(v[slot["thrust_total"]])[0]) / max(1, len(model.spec.aircraft.engines))
 
 
 # sensors.TRUTH name -> truth-model output / sidecar column (inputs keep their names)
