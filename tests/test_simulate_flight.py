@@ -163,7 +163,7 @@ def _short_period_truth(model, test: C.Test):
     omega^2 = Z_a M_q - M_a, 2 zeta omega = -(Z_a + M_q + M_adot), with M_adot from the wing-tail
     transit time (d Cm / d alpha(t - tau) times -tau)."""
     theta = model.theta0
-    cond = condition(test, np.zeros(3))
+    cond = condition(test, np.zeros(3), C.Mac(4.15, 1.0375))
     trim = model.trim(cond, theta)
     system, slot, exo = model.system, model.system.slot, model.system.b.exo
     w = np.array([trim.signals[n] for n in exo])[:, None]

@@ -30,8 +30,6 @@ from ..errors import TsidError
 FT = 0.3048
 KT = 1852.0 / 3600.0
 DEG = math.pi / 180.0
-MAC_M = 4.15              # m, mean aerodynamic chord of the truth model
-X_MAC_LE = 1.0375         # m, MAC leading edge from the datum (the 25 % MAC point)
 SPOILER_START_DEG = 3.0
 SPOILER_FULL_DEG = 10.0
 SPOILER_MAX_DEG = 45.0
@@ -47,9 +45,20 @@ MANOEUVRES = ("elevator_3211", "elevator_pulse", "bank_to_bank", "rudder_doublet
 KINDS = ("sysid", "speedbrake", "gear", "ramp", "loaddrop", "hold")
 
 
-def x_of_mac(frac: float) -> float:
-    """Body x (m from the datum, positive forward) of a point at `frac` of the MAC."""
-    return X_MAC_LE - frac * MAC_M
+@dataclass(frozen=True)
+class Mac:
+    """The truth model's mean aerodynamic chord: length c (m) and leading edge x (m, datum)."""
+
+    c: float
+    x_le: float
+
+    def x(self, frac: float) -> float:
+        """Body x (m from the datum, positive forward) of a point at `frac` of the MAC."""
+        return self.x_le - frac * self.c
+
+    def frac(self, x: float) -> float:
+        """Fraction of the MAC of a body x (m from the datum)."""
+        return (self.x_le - x) / self.c
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,7 @@ class Campaign:
     site: dict[str, float]
     tests: list[Test]
     effects: dict[str, dict[str, float]]
+    mac: Mac
     gap_s: float = 600.0
 
 
@@ -144,6 +154,8 @@ def load_campaign(path: Path | str, full: bool = False) -> Campaign:
     for key in ("truth", "channels"):
         if not isinstance(head.get(key), str):
             raise TsidError(f"{path}: [campaign] needs {key} = \"<file>\" (relative to the campaign file)")
+    truth = (path.parent / head["truth"]).resolve()
+    mac = _mac(truth, path)
     defaults = _table(doc, "defaults", path)
     sequences = {name: _sequence(spec, path, name) for name, spec in _table(doc, "sequences", path).items()}
     tests: list[Test] = []
@@ -157,7 +169,7 @@ def load_campaign(path: Path | str, full: bool = False) -> Campaign:
     if "ramp" in doc:
         tests += _ramp(doc["ramp"], base, sequences, path)
     if "loaddrop" in doc:
-        tests += _loaddrop(doc["loaddrop"], base, sequences, path)
+        tests += _loaddrop(doc["loaddrop"], base, sequences, path, mac)
     for i, spec in enumerate(doc.get("tests", [])):
         tests.append(_explicit(spec, base, sequences, path, i))
     names = [t.name for t in tests]
@@ -175,13 +187,26 @@ def load_campaign(path: Path | str, full: bool = False) -> Campaign:
     _keys(site, {"lat_deg", "lon_deg", "terrain_ft", "mag_var_deg"}, path, "[campaign] site")
     return Campaign(
         path=path, name=str(head.get("name", path.stem)),
-        truth=(path.parent / head["truth"]).resolve(), channels=(path.parent / head["channels"]).resolve(),
+        truth=truth, channels=(path.parent / head["channels"]).resolve(), mac=mac,
         rate_hz=_num(head, "rate_hz", path, "[campaign]", 50.0), seed=int(head.get("seed", 0)),
         clock_start_s=_num(head, "clock_start_s", path, "[campaign]", 32400.0),
         site={"lat_deg": float(site.get("lat_deg", 48.716)), "lon_deg": float(site.get("lon_deg", 11.534)),
               "terrain_ft": float(site.get("terrain_ft", 1220.0)), "mag_var_deg": float(site.get("mag_var_deg", 2.5))},
         tests=tests, effects=effects, gap_s=_num(head, "gap_s", path, "[campaign]", 600.0),
     )
+
+
+def _mac(truth: Path, path: Path) -> Mac:
+    """MAC length and leading edge from the truth model's [geometry] (read as TOML, not compiled)."""
+    try:
+        geo = tomllib.loads(truth.read_text(encoding="utf-8")).get("geometry", {})
+        return Mac(float(geo["c"]), float(geo["x_mac_le"]))
+    except FileNotFoundError:
+        raise TsidError(f"{path}: [campaign] truth: {truth} not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise TsidError(f"{truth}: not valid TOML ({err})") from None
+    except (KeyError, TypeError, ValueError):
+        raise TsidError(f"{truth}: [geometry] needs numbers c and x_mac_le (MAC length and leading edge)") from None
 
 
 def select(tests: list[Test], only: list[str] | None, path: Path) -> list[Test]:
@@ -363,7 +388,7 @@ def _ramp(spec: dict, base: dict, sequences: dict, path: Path) -> list[Test]:
     return tests
 
 
-def _loaddrop(spec: dict, base: dict, sequences: dict, path: Path) -> list[Test]:
+def _loaddrop(spec: dict, base: dict, sequences: dict, path: Path, mac: Mac) -> list[Test]:
     where = "[loaddrop]"
     _keys(spec, {"altitude_ft", "speed_kcas", "flap_deg", "aircraft_kg", "cg_after_mac", "load_x0_m",
                  "loads_kg", "release_s", "travel_s", "ramp_close_s", "ramp_travel_s", "duration_s",
@@ -371,7 +396,7 @@ def _loaddrop(spec: dict, base: dict, sequences: dict, path: Path) -> list[Test]
     a, v = _num(spec, "altitude_ft", path, where), _num(spec, "speed_kcas", path, where)
     f = float(spec.get("flap_deg", 0.0))
     m_ac = _num(spec, "aircraft_kg", path, where)
-    x_ac = x_of_mac(_num(spec, "cg_after_mac", path, where))
+    x_ac = mac.x(_num(spec, "cg_after_mac", path, where))
     x0 = _num(spec, "load_x0_m", path, where)
     rel, travel = _num(spec, "release_s", path, where, 10.0), _num(spec, "travel_s", path, where, 1.5)
     rt = _num(spec, "ramp_travel_s", path, where, 15.0)
@@ -380,7 +405,7 @@ def _loaddrop(spec: dict, base: dict, sequences: dict, path: Path) -> list[Test]
     for load in spec.get("loads_kg", []):
         load = float(load)
         total = m_ac + load
-        cg = (X_MAC_LE - (m_ac * x_ac + load * x0) / total) / MAC_M
+        cg = mac.frac((m_ac * x_ac + load * x0) / total)
         tests.append(Test(
             name=f"drop{load:04.0f}_h{a / 1000:02.0f}_v{v:03.0f}_f{f:02.0f}", kind="loaddrop", altitude_ft=a,
             speed_kcas=v, flap_deg=f, duration_s=_num(spec, "duration_s", path, where, 60.0), ramp=1.0,

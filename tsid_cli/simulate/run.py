@@ -63,7 +63,7 @@ def apply_withheld(model, camp: C.Campaign, withhold: list[str]) -> np.ndarray:
     return theta
 
 
-def condition(test: C.Test, wind_ned: np.ndarray) -> dict[str, float]:
+def condition(test: C.Test, wind_ned: np.ndarray, mac: C.Mac) -> dict[str, float]:
     """Trim condition of a test: altitude, true airspeed, configuration and mass signals."""
     v_tas, _ = SN.cas_to_tas(test.speed_kcas * C.KT, test.h_m)
     loaded = test.load_kg > 0
@@ -71,7 +71,7 @@ def condition(test: C.Test, wind_ned: np.ndarray) -> dict[str, float]:
         "h": test.h_m, "v_tas": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
         "ramp": test.ramp, "dsb": 0.0, "da": 0.0, "dr": 0.0, "sp_l": 0.0, "sp_r": 0.0,
         "m_plane0": test.mass_kg - test.load_kg,
-        "x_plane": test.aircraft_x_m if loaded else C.x_of_mac(test.cg_mac),
+        "x_plane": test.aircraft_x_m if loaded else mac.x(test.cg_mac),
         "m_load": test.load_kg, "x_load0": test.load_x0_m if loaded else 0.0,
         "t_load0": test.load_release_s if loaded else NO_LOAD_T,
         "t_load_out": test.t_load_out if loaded else NO_LOAD_T + test.load_travel_s,
@@ -189,7 +189,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     """Trim, inputs, gusts, initial state and per-test scalars of one test."""
     ss_sched, ss_gust, ss_noise = C.test_seed(seed, test.name).spawn(3)
     wind = steady_wind_ned(test.wind_kt, test.wind_from_deg)
-    cond = condition(test, wind)
+    cond = condition(test, wind, camp.mac)
     cond["psi"] = math.radians(test.heading_deg)
     try:
         trim = model.trim(cond, theta)
@@ -214,7 +214,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     info = {
         "de_trim": float(trim.elevator), "t_load0": cond["t_load0"], "t_load_out": cond["t_load_out"],
         "m_sheet": test.mass_kg, "m_load": test.load_kg, "xcg_mac_sheet": test.cg_mac,
-        "xcg_mac_after": (C.X_MAC_LE - cond["x_plane"]) / C.MAC_M if test.load_kg > 0 else test.cg_mac,
+        "xcg_mac_after": camp.mac.frac(cond["x_plane"]) if test.load_kg > 0 else test.cg_mac,
         "fuel0": test.fuel_kg, "test_point": float(test.test_point),
         "clock0": camp.clock_start_s + (test.test_point - 1) * camp.gap_s,
         "lat0": math.radians(camp.site["lat_deg"]), "lon0": math.radians(camp.site["lon_deg"]),
