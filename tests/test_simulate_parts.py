@@ -57,15 +57,19 @@ def test_select_patterns_and_unknown(tmp_path):
         C.select(camp.tests, ["nothing*"], camp.path)
 
 
+TRUTH_LINE = f"truth = '{(TRANSALL / 'truth.toml').as_posix()}'"
+
+
 @pytest.mark.parametrize("text, message", [
     ("[campaign]\ntruth = 't.toml'\nchannels = 'c.toml'\nbogus = 1\n", "unknown key 'bogus' in \\[campaign\\]"),
+    ("[campaign]\ntruth = 'missing.toml'\nchannels = 'c.toml'\n", "truth: .*missing.toml not found"),
     ("[campaign]\nchannels = 'c.toml'\n", "needs truth"),
-    ("[campaign]\ntruth = 't'\nchannels = 'c'\n[defaults]\nmass_kg = 'heavy'\n", "'mass_kg' must be a number"),
-    ("[campaign]\ntruth = 't'\nchannels = 'c'\n[sequences.s]\nduration_s = 10\n"
+    (f"[campaign]\n{TRUTH_LINE}\nchannels = 'c'\n[defaults]\nmass_kg = 'heavy'\n", "'mass_kg' must be a number"),
+    (f"[campaign]\n{TRUTH_LINE}\nchannels = 'c'\n[sequences.s]\nduration_s = 10\n"
      "manoeuvres = [{ kind = 'loop', at_s = 1 }]\n", "kind 'loop' is not one of"),
-    ("[campaign]\ntruth = 't'\nchannels = 'c'\n[[tests]]\nname = 'a'\naltitude_ft = 8000\nspeed_kcas = 150\n"
+    (f"[campaign]\n{TRUTH_LINE}\nchannels = 'c'\n[[tests]]\nname = 'a'\naltitude_ft = 8000\nspeed_kcas = 150\n"
      "sequence = 'none'\n", "sequence 'none' is not defined"),
-    ("[campaign]\ntruth = 't'\nchannels = 'c'\n[[tests]]\nname = 'a'\naltitude_ft = 8000\nspeed_kcas = 150\n"
+    (f"[campaign]\n{TRUTH_LINE}\nchannels = 'c'\n[[tests]]\nname = 'a'\naltitude_ft = 8000\nspeed_kcas = 150\n"
      "[[tests]]\nname = 'a'\naltitude_ft = 8000\nspeed_kcas = 150\n", "appears twice"),
     ("[campaign\n", "not valid TOML"),
 ])
