@@ -204,3 +204,33 @@ def test_one_fit_per_segment_in_worker_processes(elv, tmp_path):
     direct = run_fit(model, model.prepare([seg], names=["fAttasElv2"], dt=0.04), FitOptions(), ["fAttasElv2"])
     got = est[est["fit"] == "fit/fAttasElv2"].set_index("parameter")["value"]
     np.testing.assert_allclose(got[model.param_names].to_numpy(), direct.result.value, rtol=1e-12)
+
+
+@pytest.mark.parametrize("cfg, message", [
+    ({"model": "model.toml", "fits": [{"name": "a", "tol_x": 1}]}, "fits[0]: unknown key 'tol_x'"),
+    ({"model": "model.toml", "fits": [{"name": "a"}, {"name": "a"}]}, "fit names must be unique"),
+    ({"model": "model.toml", "fits": [{"initial_state": "sometimes"}]}, "'initial_state' must be one of"),
+    ({"model": "model.toml", "horizon": [0.7, 0.3]}, "'horizon' must be an increasing list"),
+    ({"model": "nope.toml"}, "nope.toml: model file not found"),
+    ({"model": "model.toml", "segments": [{"flight": "x", "t0": "a"}]}, "segments[0]: 't0' must be a number"),
+    ({"model": "model.toml", "dt": -1}, "'dt' must be a positive number"),
+    ({"model": "model.toml", "colour": 1}, "unknown key 'colour'"),
+])
+def test_config_errors_name_the_key(elv, cfg, message):
+    from tsid_cli.errors import TsidError
+    from tsid_cli.stages import point_identify as stage
+
+    with pytest.raises(TsidError) as err:
+        stage.plan(Workspace(elv), cfg, PIPES / "attas-tc11")
+    assert message in str(err.value)
+
+
+def test_fit_option_errors_name_the_fit_and_parameter(elv):
+    from tsid_cli.errors import TsidError
+    from tsid_cli.stages import point_identify as stage
+    from tsid_cli.workspace import run_stage
+
+    ws = Workspace(elv)
+    cfg = {"model": "model.toml", "dt": 0.04, "figures": False, "fits": [{"name": "x", "fix": ["Mqq"]}]}
+    with ws.lock(), pytest.raises(TsidError, match="fit 'x': unknown parameter 'Mqq'"):
+        run_stage(ws, stage.plan(ws, cfg, PIPES / "attas-tc11"), stage.run, force=True)
