@@ -273,3 +273,91 @@ def test_theil_and_rms():
     assert stats.theil(z, z, mask)[0, 0] == 0.0
     assert stats.theil(z, -z, mask)[0, 0] == pytest.approx(1.0)
     assert stats.rms(z, mask)[0, 0] == pytest.approx(np.sqrt(14 / 3))
+
+
+def test_time_delay_parameter_through_the_engine():
+    """x' = a x + b delay(u, tau): the delay (0.13 s at dt 0.02 s, between samples) is estimated
+    with the other parameters from a noisy simulation of the truth."""
+    from tsid_cli.estimation.problem import FitOptions, run_fit
+    from tsid_cli.model import model_from_text
+
+    model = model_from_text('''
+kind = "state-space"
+[inputs]
+u = "de"
+[states]
+x = "a*x + b*delay(u, tau)"
+[outputs]
+x = "x"
+[parameters]
+a = -1.0
+b = 1.0
+tau = { value = 0.05, lower = 0.0, upper = 0.5, unit = "s" }
+''')
+    rng = np.random.default_rng(12)
+    t = np.arange(0, 20, 0.02)
+    de = 0.1 * np.sign(np.sin(0.9 * t + 0.3 * np.sin(2.3 * t)))
+    seg = {"t": t, "de": de, "x": np.zeros_like(t)}
+    data = model.prepare([seg], names=["s"])
+    truth = np.array([-2.0, 3.0, 0.13])
+    y = model.simulate(truth[None], data).y[0, 0, :, 0]
+    seg["x"] = y + 0.002 * rng.standard_normal(len(t))
+    data = model.prepare([seg], names=["s"])
+    fit = run_fit(model, data, FitOptions(), ["s"])
+    r = fit.result
+    assert r.converged
+    assert np.all(np.abs(r.value - truth) < 4 * r.std), (r.value, r.std)
+    assert r.std[2] < 0.01
+
+
+def test_estimated_initial_states_and_output_biases_through_the_engine():
+    """Two segments whose true initial states differ from their (noisy, biased) first samples:
+    with initial_state = "estimated" and a bias on alpha the fit recovers x0, the biases and the
+    derivatives; starting from the first samples it cannot."""
+    from tsid_cli.estimation.problem import FitOptions, run_fit
+    from tsid_cli.model import model_from_text
+
+    model = model_from_text('''
+kind = "state-space"
+[inputs]
+de = "de"
+[states]
+alpha = "Za*alpha + q + Zde*de"
+q = "Ma*alpha + Mq*q + Mde*de"
+[outputs]
+alpha = "alpha"
+q = "q"
+[parameters]
+Za = -0.8
+Zde = -0.1
+Ma = -4.0
+Mq = -1.5
+Mde = -6.0
+''')
+    rng = np.random.default_rng(13)
+    truth = np.array([-0.6, -0.08, -5.0, -2.0, -7.2])
+    x0_true = np.array([[0.02, -0.01], [-0.015, 0.02]])
+    bias = np.array([0.01, -0.005])
+    t = np.arange(0, 12, 0.04)
+    segs = []
+    for s in range(2):
+        de = 0.03 * np.sign(np.sin(1.1 * t + s)) * (t < 8)
+        segs.append({"t": t, "de": de, "alpha": np.zeros_like(t), "q": np.zeros_like(t)})
+    data = model.prepare(segs, names=["a", "b"])
+    y = model.simulate(truth[None], data, x0=x0_true[None]).y[0]
+    for s in range(2):
+        segs[s]["alpha"] = y[s, :, 0] + bias[s] + 0.0005 * rng.standard_normal(len(t))
+        segs[s]["q"] = y[s, :, 1] + 0.001 * rng.standard_normal(len(t))
+    data = model.prepare(segs, names=["a", "b"])
+    fit = run_fit(model, data, FitOptions(initial_state="estimated", biases=["alpha"]), ["a", "b"])
+    r = fit.result
+    got = dict(zip(r.names, r.value, strict=True))
+    sig = dict(zip(r.names, r.std, strict=True))
+    expect = dict(zip(model.param_names, truth, strict=True))
+    expect.update({"alpha0_a": x0_true[0, 0], "q0_a": x0_true[0, 1], "alpha0_b": x0_true[1, 0],
+                   "q0_b": x0_true[1, 1], "bias_alpha_a": bias[0], "bias_alpha_b": bias[1]})
+    for k, v in expect.items():
+        assert abs(got[k] - v) < 4.5 * sig[k], (k, got[k], v, sig[k])
+    assert fit.kinds.count("x0") == 4 and fit.kinds.count("bias") == 2
+    plain = run_fit(model, data, FitOptions(), ["a", "b"]).result
+    assert plain.det_r > 3 * r.det_r
