@@ -129,3 +129,92 @@ def test_ols_warns_for_dead_and_collinear_regressors():
     assert "unidentifiable" in res.flags[3] and "unidentifiable" not in res.flags[0]
     assert any("Cm_alpha and Cm_alpha_copy: correlation" in w for w in res.warnings)
     assert "corr" in res.flags[1] and "corr" in res.flags[2]
+
+
+AIRCRAFT = """
+kind = "aircraft"
+[geometry]
+S = 160.0
+b = 40.0
+c = 4.15
+mrp = [0.0, 0.0, 0.0]
+x_mac_le = 1.0
+[mass]
+mass = 40000.0
+xcg = 0.0
+ixx = 1.1e6
+iyy = 1.9e6
+izz = 2.9e6
+ixz = 5.0e4
+[[engines]]
+thrust = "thrust"
+position = [2.0, 0.0, 0.0]
+incline = 0.02
+[parameters]
+CL0 = 0.3
+CL_alpha = 5.0
+CL_de = 0.4
+CD0 = 0.03
+k_CD = 0.05
+CY_beta = -0.8
+Cl_beta = -0.1
+Cl_p = -0.5
+Cl_da = -0.15
+Cm0 = 0.05
+Cm_alpha = -1.2
+Cm_q = -20.0
+Cm_de = -1.5
+Cn_beta = 0.1
+Cn_r = -0.2
+Cn_dr = -0.08
+[aero]
+axes = "wind"
+CL = "CL0 + CL_alpha*alpha + CL_de*de"
+CD = "CD0 + k_CD*(CL0 + CL_alpha*alpha)**2"
+CY = "CY_beta*beta"
+Cl = "Cl_beta*beta + Cl_p*p_hat + Cl_da*da"
+Cm = "Cm0 + Cm_alpha*alpha + Cm_q*q_hat + Cm_de*de"
+Cn = "Cn_beta*beta + Cn_r*r_hat + Cn_dr*dr"
+[outputs]
+v_tas = "V"
+alpha = "alpha"
+beta = "beta"
+p = "p"
+q = "q"
+r = "r"
+phi = "phi"
+theta = "theta"
+psi = "psi"
+h = "h"
+ax = "ax_cg"
+ay = "ay_cg"
+az = "az_cg"
+pdot = "pdot"
+qdot = "qdot"
+rdot = "rdot"
+[trim]
+elevator = "de"
+thrust = "thrust"
+"""
+
+
+def test_equation_error_aircraft_recovers_the_truth_exactly():
+    """Aircraft kind: the model's specific forces and angular accelerations along a simulated
+    (noise-free) trajectory are regressed on the recorded ax ay az pdot qdot rdot; from starts
+    30 % off, every parameter (k_CD enters nonlinearly) comes back to rounding error."""
+    from tsid_cli.estimation.equation_error import start_values
+    from tsid_cli.model import model_from_text
+
+    m = model_from_text(AIRCRAFT)
+    seg = {k: np.asarray(v, float).copy() for k, v in m.trim({"h": 2400.0, "v_tas": 100.0}).segment(20.0, 0.02).items()}
+    tt = seg["t"]
+    seg["de"] = seg["de"] + 0.03 * np.sign(np.sin(0.8 * tt)) * (tt < 12)
+    seg["da"] = 0.05 * np.sign(np.sin(0.5 * tt + 1)) * (tt > 3) * (tt < 15)
+    seg["dr"] = 0.04 * np.sign(np.sin(0.6 * tt + 2)) * (tt > 5) * (tt < 17)
+    res = m.simulate(m.theta0[None], m.prepare([seg], names=["s"]))
+    for k, o in enumerate(m.outputs):
+        seg[o] = res.y[0, 0, :, k]
+    data = m.prepare([seg], names=["s"])
+    theta, fit = start_values(m, [seg], data, 0.7 * m.theta0, m.free)
+    np.testing.assert_allclose(theta, m.theta0, rtol=1e-9)
+    assert np.all(fit.std < 1e-6 * np.maximum(np.abs(m.theta0), 1e-3))

@@ -113,7 +113,8 @@ def predict(model, theta: np.ndarray, x: np.ndarray, data, slots: list[int]) -> 
 def start_values(model, segments: list[dict], data, theta0: np.ndarray, free: np.ndarray,
                  iterations: int = 3) -> tuple[np.ndarray, OlsResult | None]:
     """Equation-error estimate of the free parameters (fixed ones keep theta0); also the last
-    least-squares fit (weighted regressors, for its statistics) or None when nothing is free."""
+    least-squares fit of the correction (weighted regressors: its sigmas and correlations are
+    those of the estimate; its R^2 is that of the last correction), None when nothing is free."""
     x = _state_histories(model, segments, data)
     names, slots, y = _targets(model, segments, data)
     mask = np.asarray(data.mask, bool)
