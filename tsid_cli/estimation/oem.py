@@ -92,7 +92,9 @@ class _Eval:
 class _Problem:
     """The fixed data of one estimation: simulate, measurements, parameter layout, bounds."""
 
-    def __init__(self, simulate, z, mask, n_model, bias_at, free, lower, upper, rel_step):
+    def __init__(self, simulate, z, mask, n_model, bias_at, free, lower, upper, rel_step, names, segments):
+        self.names = names
+        self.segments = segments
         self.simulate = simulate
         self.z = z
         self.mask = mask
@@ -139,7 +141,7 @@ class _Problem:
         if bad[0].any():
             if not strict:
                 return None
-            raise FitFailed(f"simulation diverges in segment(s) {_segments(bad[0])} at the current estimate")
+            raise FitFailed(f"simulation diverges in segment(s) {self.where(bad[0])} at the current estimate")
         if bad[1:].any():
             again = np.flatnonzero(bad[1:].any(axis=1))
             d[again] = -d[again]
@@ -147,8 +149,8 @@ class _Problem:
             batch2[np.arange(len(again)), idx[again]] += d[again]
             y2, bad2 = self.outputs(batch2)
             if bad2.any():
-                raise FitFailed("simulation diverges for a 1e-6 perturbation of "
-                                f"parameter index {idx[again[bad2.any(axis=1)][0]]}")
+                raise FitFailed(f"simulation diverges for a {self.rel_step:g} relative perturbation of "
+                                f"parameter {self.names[idx[again[bad2.any(axis=1)][0]]]}")
             y[1 + again] = y2
         sens = np.moveaxis((y[1:] - y[0]) / d[:, None, None, None], 0, -1)
         nb = len(self.idx) - len(idx)
@@ -158,6 +160,9 @@ class _Problem:
                 sb[s, :, k, j] = 1.0
             sens = np.concatenate([sens, sb], axis=-1)
         return sens, y[0]
+
+    def where(self, bad: np.ndarray) -> str:
+        return ", ".join(self.segments[i] for i in np.flatnonzero(bad))
 
     def normal(self, sens: np.ndarray, ev: _Eval) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w = sens * (self.m3 / ev.r)[..., None]
@@ -188,10 +193,6 @@ class _Problem:
         full = np.zeros_like(theta)
         full[self.idx] = delta
         return full
-
-
-def _segments(bad: np.ndarray) -> str:
-    return ", ".join(str(i) for i in np.flatnonzero(bad))
 
 
 def estimate(
@@ -238,7 +239,7 @@ def estimate(
     lo = np.concatenate([np.full(p, -np.inf) if lower is None else np.asarray(lower, float), np.full(nb, -np.inf)])
     hi = np.concatenate([np.full(p, np.inf) if upper is None else np.asarray(upper, float), np.full(nb, np.inf)])
     z_clean = np.where(mask[..., None], np.nan_to_num(z), 0.0)
-    prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step)
+    prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step, names, segment_names)
 
     theta = np.clip(np.concatenate([theta0, b0[bias_at[:, 0], bias_at[:, 1]] if nb else []]), lo, hi)
     t_a = time.perf_counter()
@@ -247,8 +248,8 @@ def estimate(
     if ev is None:
         _, bad = prob.outputs(theta[None])
         raise FitFailed(
-            f"simulation diverges from the start values in segment(s) "
-            f"{', '.join(segment_names[i] for i in np.flatnonzero(bad[0]))}; check start values and bounds"
+            f"simulation diverges from the start values in segment(s) {prob.where(bad[0])}; "
+            "check start values and bounds"
         )
     history: list[Iteration] = []
     lam = 0.0
