@@ -270,7 +270,8 @@ def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return 1.4826 * mad / np.sqrt(6.0)
 
 
-def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, sigma_u: np.ndarray) -> np.ndarray:
+def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, sigma_u: np.ndarray,
+                     idx: np.ndarray | None = None) -> np.ndarray:
     """Information-like matrix Q [P, P] of the measured-input noise seen by an output-error fit.
 
     The white noise eps_k (std sigma_u [6]) on the inputs that drive the reconstruction moves the
@@ -278,10 +279,16 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, si
     weighted sensitivities w [S, N, ny, P] (R^-1 dy/dtheta, zero where masked) the estimate's
     covariance grows from M^-1 to M^-1 + M^-1 Q M^-1, Q = sum_k J_k^T diag(sigma_u^2) J_k,
     J_k = sum_{t>k} w_t^T dy_t/deps_k. J is found by one backward (adjoint) sweep per segment,
-    with Jacobians along the fitted trajectory by finite differences.
+    with Jacobians along the fitted trajectory by finite differences. idx: the theta index of each
+    column of w (default: all of theta); a segment only sees the shared columns and its own x0.
     """
     d = model.data
     ns, S, nx = model.ns, d.segments, len(STATES)
+    at = np.arange(theta.size) if idx is None else np.asarray(idx)
+    own = [np.flatnonzero((at < ns) | ((at >= ns + nx * s) & (at < ns + nx * (s + 1)))) for s in range(S)]
+    k = max(len(c) for c in own)
+    cols = np.stack([np.pad(c, (0, k - len(c)), constant_values=-1) for c in own])      # [S, K], -1 = none
+    wk = np.take_along_axis(w, np.maximum(cols, 0)[:, None, None, :], axis=3) * (cols >= 0)[:, None, None, :]
     seg = np.arange(S)
     par = np.repeat(theta[None, :ns], S, axis=0)
     x0 = theta[ns:].reshape(S, nx)
@@ -306,21 +313,26 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, si
         B[:, :, j] = (_f(x, up) - f0) / hu[:, j][:, None]
         D[..., j] = (model.observe(x, up, par, seg, skew=False) - y0) / hu[:, j].T[:, :, None]
     Ad = np.moveaxis(A, -1, 1) * d.dt                                     # [N, S, 7, 7]
-    Phi = np.eye(nx) + Ad + 0.5 * Ad @ Ad
-    Bt = np.moveaxis(B, -1, 1) * d.dt                                     # [N, S, 7, 6]
-    var = sigma_u**2
+    PhiT = np.swapaxes(np.eye(nx) + Ad + 0.5 * Ad @ Ad, -1, -2)
+    BtT = np.swapaxes(np.moveaxis(B, -1, 1) * d.dt, -1, -2)               # [N, S, 6, 7]
+    CT = np.swapaxes(C, -1, -2)                                           # [S, N, 7, ny]
+    DT = np.swapaxes(D, -1, -2)                                           # [S, N, 6, ny]
+    sd = sigma_u[None, :, None]
     n = w.shape[1]
-    lam = np.zeros((S, nx, w.shape[-1]))
-    q = np.zeros((w.shape[-1], w.shape[-1]))
-    for k in range(n - 1, -1, -1):
-        ck = np.einsum("syi,syp->sip", C[:, k], w[:, k])
-        jk = np.einsum("syj,syp->sjp", D[:, k], w[:, k])
-        if k < n - 1:
-            jk += np.einsum("sij,sip->sjp", Bt[k], lam)
-            lam = np.einsum("sij,sip->sjp", Phi[k], lam)
-        lam += ck
-        jk *= d.mask[:, k][:, None, None]
-        q += np.einsum("sjp,j,sjq->pq", jk, var, jk)
+    lam = np.zeros((S, nx, k))
+    qk = np.zeros((S, k, k))
+    for t in range(n - 1, -1, -1):
+        jk = DT[:, t] @ wk[:, t]
+        if t < n - 1:
+            jk += BtT[t] @ lam
+            lam = PhiT[t] @ lam
+        lam += CT[:, t] @ wk[:, t]
+        jk *= sd * d.mask[:, t][:, None, None]
+        qk += np.swapaxes(jk, -1, -2) @ jk
+    q = np.zeros((w.shape[-1],) * 2)
+    for s in range(S):
+        c = cols[s][cols[s] >= 0]
+        q[np.ix_(c, c)] += qk[s][: c.size, : c.size]
     return q
 
 
@@ -424,7 +436,7 @@ def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int 
     idx = np.flatnonzero(res.free)
     sens = sensitivities(model, res.value, idx)
     w = sens * (data.mask[..., None] / res.r)[..., None]
-    q = input_noise_info(model, res.value, w, sigma_u)
+    q = input_noise_info(model, res.value, w, sigma_u, idx)
     cov = np.nan_to_num(res.cov[np.ix_(idx, idx)])
     total = np.full(res.value.size, np.nan)
     total[idx] = np.sqrt(np.maximum(np.diag(res.cov)[idx] + np.diag(cov @ q @ cov), 0.0))

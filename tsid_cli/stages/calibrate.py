@@ -2,7 +2,7 @@
 
 Config (pipeline.toml [calibrate] or `tsid calibrate --config FILE`, every key optional; defaults
 and units in docs/calibrate.md): channels, outputs, estimate, skews, position_error, pool,
-fit_flights, excitation_deg_s, segment_s, sensors, cg, breaks, break_s, stuck_s, max_rms,
+fit_flights, excitation_deg_s, segment_s, decimate, sensors, cg, breaks, break_s, stuck_s, max_rms,
 figures. Reads WORK/ingest/<flight>.parquet. Checks every flight has the reconstruction's
 channels and that no vane or gyro is stuck; fits the flight-path reconstruction (pooled over
 the excited flights, or per flight); checks every flight's residuals against `max_rms`.
@@ -37,6 +37,7 @@ DEFAULTS: dict[str, Any] = {
     "fit_flights": [],
     "excitation_deg_s": [1.0, 0.2, 0.3],
     "segment_s": 35.0,
+    "decimate": 1,
     "sensors": {},
     "cg": [0.0, 0.0, 0.0],
     "breaks": ["load_release"],
@@ -86,6 +87,8 @@ def options(config: dict[str, Any]) -> dict[str, Any]:
     for key in ("position_error", "pool", "figures"):
         if not isinstance(cfg[key], bool):
             raise TsidError(f"[{STAGE}] '{key}' must be true or false")
+    if isinstance(cfg["decimate"], bool) or not isinstance(cfg["decimate"], int) or cfg["decimate"] < 1:
+        raise TsidError(f"[{STAGE}] 'decimate' must be a whole number >= 1 (every n-th sample is fitted)")
     for key in ("segment_s", "stuck_s"):
         if isinstance(cfg[key], bool) or not isinstance(cfg[key], int | float) or not cfg[key] > 0:
             raise TsidError(f"[{STAGE}] '{key}' must be a positive number (s)")
@@ -265,8 +268,9 @@ def fpr_data(name: str, cols: dict, setup, cfg: dict):
 
     a, b = cfg["break_s"]
     windows = [(float(e) - a, float(e) + b) for ch in cfg["breaks"] if ch in cols for e in edges(cols["t"], cols[ch])]
+    k = cfg["decimate"]
     try:
-        return make(cols, setup, cfg["segment_s"], breaks=windows)
+        return make({c: x[::k] for c, x in cols.items()} if k > 1 else cols, setup, cfg["segment_s"], breaks=windows)
     except TsidError as err:
         raise TsidError(f"flight {name}: {err}") from None
 
