@@ -46,7 +46,7 @@ def body_velocity(speed: np.ndarray, alpha: np.ndarray, beta: np.ndarray) -> np.
 
 def air_to_cg(
     speed: np.ndarray, alpha: np.ndarray, beta: np.ndarray, omega: np.ndarray,
-    d_pitot: np.ndarray, d_alpha: np.ndarray, d_beta: np.ndarray, iterations: int = 4,
+    d_pitot: np.ndarray, d_alpha: np.ndarray, d_beta: np.ndarray, iterations: int = 6,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(V, alpha, beta) at the c.g. from readings at three sensor positions (m/s, rad)."""
     v_cg, a_cg, b_cg = speed, alpha, beta
@@ -64,7 +64,7 @@ def air_to_cg(
 def rate_derivative(x: np.ndarray, dt: float, window_s: float = 0.25) -> np.ndarray:
     """Time derivative of sampled signals x [N, ...] along axis 0 (units of x per s).
 
-    Local quadratic fit over about `window_s` (Savitzky-Golay), which differentiates without
+    Local cubic fit over about `window_s` (Savitzky-Golay), which differentiates without
     amplifying the sensor noise as much as a plain difference.
     """
     from scipy.signal import savgol_filter
@@ -75,4 +75,4 @@ def rate_derivative(x: np.ndarray, dt: float, window_s: float = 0.25) -> np.ndar
         win = n if n % 2 else n - 1
     if win < 3:
         return np.gradient(x, dt, axis=0)
-    return savgol_filter(x, win, min(2, win - 1), deriv=1, delta=dt, axis=0, mode="interp")
+    return savgol_filter(x, win, min(3, win - 1), deriv=1, delta=dt, axis=0, mode="interp")
