@@ -144,6 +144,25 @@ def measured(cols: dict[str, np.ndarray], setup: Setup, output: str) -> np.ndarr
     return np.unwrap(x) if output == "psi" else x
 
 
+def adc_temperature(cols: dict[str, np.ndarray], v_tas: np.ndarray, dt: float, window_s: float = 5.0):
+    """Static air temperature (K) the air-data computer used, from its own true airspeed and Mach
+    ((V / M)^2 / (gamma R), smoothed over window_s); None (ISA) without a mach channel. The SAT
+    probe channel is not used: its own bias would leak into every corrected air-data channel."""
+    from scipy.ndimage import uniform_filter1d
+
+    from ..model.atmosphere import GAMMA, R_AIR
+
+    if "mach" not in cols:
+        return None
+    ratio = np.where(cols["mach"] > 0.05, v_tas / np.maximum(cols["mach"], 1e-6), np.nan)
+    sat = ratio**2 / (GAMMA * R_AIR)
+    ok = np.isfinite(sat)
+    if not ok.any():
+        return None
+    sat = np.interp(np.arange(sat.size), np.flatnonzero(ok), sat[ok])
+    return uniform_filter1d(sat, max(1, int(round(window_s / dt))), mode="nearest")
+
+
 def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float]
             ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Corrected channels (see module doc) and, per written channel, what was applied."""
@@ -193,7 +212,7 @@ def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float]
         out["h"] = sensed["h"]
     if "pe_k0" in values and "v_tas" in sensed and "h" in sensed:
         air = airdata.correct(out["h"], out["v_tas"], out.get("alpha", alpha_s), values["pe_k0"],
-                              values["pe_kalpha"], cols.get("sat"))
+                              values["pe_kalpha"], adc_temperature(cols, out["v_tas"], dt))
         pe = f"position error dp/qc = {values['pe_k0']:.5g} + {values['pe_kalpha']:.5g} alpha"
         for c in ("h", "v_tas", "mach", "qbar", "rho", "v_cas"):
             if c in ("h", "v_tas") or c in cols:

@@ -214,10 +214,12 @@ def setup_for(name: str, cols: dict, meta: dict, cfg: dict, ctx: StageContext):
 
     chans = {}
     for o in cfg["outputs"]:
-        ch = cfg["channels"].get(o) or (f"{o}_vane" if f"{o}_vane" in cols else o)
-        if ch not in cols:
+        looked = [cfg["channels"][o]] if o in cfg["channels"] else ([f"{o}_vane", o] if o in ("alpha", "beta") else [o])
+        ch = next((c for c in looked if c in cols), None)
+        if ch is None:
             what = "air-data" if o in ("v_tas", "alpha", "beta", "h") else "attitude"
-            raise TsidError(f"flight {name}: {what} channel '{ch}' is missing; the flight-path reconstruction needs it "
+            raise TsidError(f"flight {name}: {what} channel '{o}' is missing (looked for "
+                            f"{' and '.join(repr(c) for c in looked)}); the flight-path reconstruction needs it "
                             f"(drop '{o}' from [calibrate] outputs to calibrate without it)")
         chans[o] = ch
     for ch in INPUTS:
