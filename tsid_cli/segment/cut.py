@@ -119,7 +119,7 @@ def group(channel: str, found: list[Pulse], events: np.ndarray, join_rel: float 
             q = groups[-1][-1]
             gap = p.t0 - q.t1
             ratio = max(abs(p.peak), abs(q.peak)) / max(min(abs(p.peak), abs(q.peak)), 1e-12)
-            marked = bool(np.any((events > q.t1 + 0.2) & (events <= p.t0 + 0.3)))
+            marked = bool(np.any((events > q.t1 - 0.05) & (events <= p.t0 + 0.3)))
             if gap <= max(join_abs_s, join_rel * q.width) and ratio <= amp_ratio and not marked:
                 groups[-1].append(p)
                 continue
@@ -128,9 +128,10 @@ def group(channel: str, found: list[Pulse], events: np.ndarray, join_rel: float 
 
 
 def moves(t: np.ndarray, x: np.ndarray, channel: str, rate: float = 0.02, min_change: float = 0.05,
-          smooth_s: float = 0.5, bridge_s: float = 1.0) -> list[Activity]:
+          smooth_s: float = 0.5, bridge_s: float = 1.0, settle: float = 0.0) -> list[Activity]:
     """Moves of a configuration channel (fraction 0..1): smoothed |dx/dt| > rate (1/s) for a
-    run whose total change is at least min_change."""
+    run whose total change is at least min_change; the move starts and ends where the smoothed
+    position is within max(4 noise sigmas, settle * |change|) of its levels before and after."""
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     k = max(1, int(round(smooth_s / dt)))
     xs = _smooth(x, k)
@@ -150,8 +151,9 @@ def moves(t: np.ndarray, x: np.ndarray, channel: str, rate: float = 0.02, min_ch
         before, after = float(np.median(x[max(a - k, 0): a + 1])), float(np.median(x[b: b + k + 1]))
         if abs(after - before) < min_change:
             continue
-        near0 = np.flatnonzero(np.abs(xs[: i0 + 1] - before) <= tol)
-        near1 = np.flatnonzero(np.abs(xs[i1 - 1:] - after) <= tol)
+        band = max(tol, settle * abs(after - before))
+        near0 = np.flatnonzero(np.abs(xs[: i0 + 1] - before) <= band)
+        near1 = np.flatnonzero(np.abs(xs[i1 - 1:] - after) <= band)
         j0 = int(near0[-1]) if near0.size else i0
         j1 = i1 - 1 + int(near1[0]) if near1.size else i1 - 1
         out.append(Activity(channel, float(t[j0]), float(t[j1]), change=after - before, before=before, after=after))
@@ -162,7 +164,7 @@ def steps(t: np.ndarray, x: np.ndarray, channel: str, high: float, hold_s: float
           rate: float = 0.02) -> list[Activity]:
     """Step inputs of a control: an isolated fast level change (smoothed |dx/dt| > rate, SI/s) of
     at least `high`, with no other change of the control within `hold_s` before or after it."""
-    found = moves(t, x, channel, rate=rate, min_change=high)
+    found = moves(t, x, channel, rate=rate, min_change=high, settle=0.1)
     out = []
     for i, m in enumerate(found):
         prev = found[i - 1].t1 if i > 0 else -np.inf

@@ -32,7 +32,7 @@ def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> 
     vocab = sorted({s for v in texts.values() for s in v.tolist()})
     code = {s: CODE0 + i for i, s in enumerate(vocab)}
     literals: dict[float, str] = {}
-    clean = _replace_strings(text, code, literals, shown, vocab, texts)
+    clean = _replace_strings(text, code, literals, shown)
     try:
         node = E.parse(clean, label)
     except TsidError as err:
@@ -45,6 +45,11 @@ def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> 
         if E.uses(node, bad):
             raise TsidError(f"{shown}: {bad}() is not available in a filter")
     _check_text_use(node, set(texts), literals, shown)
+    absent = [v for v in literals.values() if v not in vocab]
+    if absent:
+        held = "; ".join(f"{k}: {', '.join(sorted(set(v.tolist()))[:12])}" for k, v in sorted(texts.items()))
+        raise TsidError(f"{shown}: no text column holds '{absent[0]}'" + (f" ({held})" if texts else
+                                                                          " (the table has no text columns)"))
     names = sorted(E.names(node))
     slot = {k: i for i, k in enumerate(names)}
     values = []
@@ -63,9 +68,9 @@ def _is_text(v) -> bool:
     return a.dtype.kind in ("U", "S", "O")
 
 
-def _replace_strings(text: str, code: dict[str, float], literals: dict[float, str], shown: str,
-                     vocab: list[str], texts: dict[str, np.ndarray]) -> str:
-    """`text` with every string literal replaced by its code number (a lexer pass, no parsing)."""
+def _replace_strings(text: str, code: dict[str, float], literals: dict[float, str], shown: str) -> str:
+    """`text` with every string literal replaced by a code number (a lexer pass, no parsing);
+    strings no text column holds get fresh codes (reported after the structure is checked)."""
     lines = text.splitlines(keepends=True) or [""]
     starts = np.cumsum([0] + [len(x) for x in lines])
     out, pos = [], 0
@@ -81,9 +86,7 @@ def _replace_strings(text: str, code: dict[str, float], literals: dict[float, st
             raise TsidError(f"{shown}: string {raw} is not allowed (plain quoted text only, e.g. 'elevator_3211')")
         value = raw[1:-1]
         if value not in code:
-            where_ = "; ".join(f"{k}: {', '.join(sorted(set(v.tolist()))[:12])}" for k, v in sorted(texts.items()))
-            raise TsidError(f"{shown}: no text column holds '{value}'" + (f" ({where_})" if vocab else
-                                                                          " (the table has no text columns)"))
+            code[value] = CODE0 + len(code)
         a = int(starts[tok.start[0] - 1] + tok.start[1])
         b = int(starts[tok.end[0] - 1] + tok.end[1])
         out.append(text[pos:a])
