@@ -8,8 +8,9 @@ into a manoeuvre when the gap between them is short compared with the previous p
 no pilot event mark falls between them.
 Configuration channels (speed brake, gear, ramp door; fractions 0..1) give **moves**: runs where
 the smoothed position changes faster than a rate threshold, kept when the total change is large
-enough, and widened to where the smoothed position leaves and reaches its end levels (within
-four noise sigmas). Discretes (load release) give rising **edges**.
+enough, and widened to where the position (averaged over 0.6 s) leaves its mean level of the
+`level_s` before and reaches that of the `level_s` after, within four noise sigmas.
+Discretes (load release) give rising **edges**.
 Times in s; thresholds in the channel's SI unit. All functions are pure numpy on 1-D arrays.
 """
 
@@ -128,7 +129,7 @@ def group(channel: str, found: list[Pulse], events: np.ndarray, join_rel: float 
 
 
 def moves(t: np.ndarray, x: np.ndarray, channel: str, rate: float = 0.02, min_change: float = 0.05,
-          smooth_s: float = 0.5, bridge_s: float = 1.0, settle: float = 0.0) -> list[Activity]:
+          smooth_s: float = 0.5, bridge_s: float = 1.0, settle: float = 0.0, level_s: float = 2.0) -> list[Activity]:
     """Moves of a configuration channel (fraction 0..1): smoothed |dx/dt| > rate (1/s) for a
     run whose total change is at least min_change; the move starts and ends where the smoothed
     position is within max(4 noise sigmas, settle * |change|) of its levels before and after."""
@@ -143,28 +144,38 @@ def moves(t: np.ndarray, x: np.ndarray, channel: str, rate: float = 0.02, min_ch
             merged[-1][1] = i1
         else:
             merged.append([i0, i1])
-    resid = x - xs
-    tol = max(4.0 * 1.4826 * float(np.median(np.abs(resid - np.median(resid)))) / np.sqrt(k), 1e-3)
+    k2 = max(1, int(round(0.6 / dt)))
+    x2 = _smooth(x, k2)
     out = []
     for i0, i1 in merged:
         a, b = max(i0 - k, 0), min(i1 + k, x.size - 1)
-        before, after = float(np.median(x[max(a - k, 0): a + 1])), float(np.median(x[b: b + k + 1]))
+        pre = x2[max(a - int(level_s / dt), 0): a + 1]
+        post = x2[b: b + int(level_s / dt) + 1]
+        before, after = float(np.mean(pre)), float(np.mean(post))
         if abs(after - before) < min_change:
             continue
-        band = max(tol, settle * abs(after - before))
-        near0 = np.flatnonzero(np.abs(xs[: i0 + 1] - before) <= band)
-        near1 = np.flatnonzero(np.abs(xs[i1 - 1:] - after) <= band)
+        tol0 = max(4.0 * _spread(pre), settle * abs(after - before), 1e-4)
+        tol1 = max(4.0 * _spread(post), settle * abs(after - before), 1e-4)
+        near0 = np.flatnonzero(np.abs(x2[: i0 + 1] - before) <= tol0)
+        near1 = np.flatnonzero(np.abs(x2[i1 - 1:] - after) <= tol1)
         j0 = int(near0[-1]) if near0.size else i0
         j1 = i1 - 1 + int(near1[0]) if near1.size else i1 - 1
         out.append(Activity(channel, float(t[j0]), float(t[j1]), change=after - before, before=before, after=after))
     return out
 
 
+def _spread(x: np.ndarray) -> float:
+    """Robust standard deviation (0 for fewer than 3 values)."""
+    if x.size < 3:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
 def steps(t: np.ndarray, x: np.ndarray, channel: str, high: float, hold_s: float = 10.0,
           rate: float = 0.02) -> list[Activity]:
     """Step inputs of a control: an isolated fast level change (smoothed |dx/dt| > rate, SI/s) of
     at least `high`, with no other change of the control within `hold_s` before or after it."""
-    found = moves(t, x, channel, rate=rate, min_change=high, settle=0.1)
+    found = moves(t, x, channel, rate=rate, min_change=high, settle=0.1, level_s=0.5)
     out = []
     for i, m in enumerate(found):
         prev = found[i - 1].t1 if i > 0 else -np.inf

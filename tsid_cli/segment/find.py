@@ -168,10 +168,12 @@ def find_segments(flight: str, cols: dict[str, np.ndarray], cfg: Config) -> tupl
         rows.append(_row(flight, "trim", t0, t1, np.nan, np.nan, None, cols, window, cfg, drop))
     warnings = []
     if not trims_found:
-        worst = max((k for k in failed if k != "inputs"), key=lambda k: failed[k], default="inputs")
+        chans = [k for k in failed if k != "inputs"] or ["inputs"]
+        worst = max(chans, key=lambda k: failed[k][::-1])
         warnings.append(
             f"{flight}: no trim segment (steady level flight of at least {cfg.steady.min_s:g} s); channel "
-            f"'{worst}' is beyond its threshold in {100 * failed[worst]:.0f} % of the flight")
+            f"'{worst}' is beyond its threshold in {100 * failed[worst][0]:.0f} % of the flight "
+            f"({100 * failed[worst][1]:.0f} % where everything else is steady)")
     rows.sort(key=lambda r: (r["t0"], r["kind"] != "trim"))
     for k, r in enumerate(rows):
         r["segment"] = f"{flight}.{k:02d}"
