@@ -188,3 +188,17 @@ def test_vane_that_does_not_fit_fails_naming_flight_and_channel(one_flight):
     write_modified(one_flight, "sb040_h16_v195_f00", disturb)
     with pytest.raises(TsidError, match=r"flight sb040_h16_v195_f00: channel 'alpha_vane' does not fit"):
         calibrate(one_flight, {})
+
+
+@pytest.mark.slow
+def test_whole_sample_campaign_as_the_pipeline_runs_it(tmp_path):
+    """All ten logs, the pipeline's [calibrate] table (about 3 minutes): >= 95 % of the 22 pooled
+    sensor errors within 2 sigma of the truth, every flight passes."""
+    work = Workspace(tmp_path / "w")
+    ingest_into(work, sorted(p.name[: -len(".csv.gz")] for p in LOGS.glob("*.csv.gz")))
+    calibrate(work, load_pipeline(PIPE).config["calibrate"])
+    report = json.loads((work.stage_dir("calibrate") / "compatibility.json").read_text())
+    truth = truth_errors(FLIGHTS[0])
+    dev = [(e["value"] - truth[e["name"]]) / e["sigma_total"] for e in report["errors"] if e["estimated"]]
+    assert sum(abs(d) <= 2 for d in dev) >= 0.95 * len(dev) and max(map(abs, dev)) <= 3
+    assert len(report["fit_flights"]) == 6 and all(f["pass"] for f in report["flights"].values())
