@@ -16,6 +16,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -149,8 +150,12 @@ def run(ctx: StageContext) -> None:
         for name, *_ in flights:
             values[name] = res.sensor_values()
             entries[name] = res.errors()
-    fits = {}
+    fits: dict[str, Any] = {}
+    if cfg["pool"]:
+        fits.update(split(res, [datas[n] for n in chosen], chosen))
     for name, *_ in flights:
+        if name in fits:
+            continue
         if cfg["pool"]:
             fixed = compat.catalog(tuple(cfg["outputs"]), set(), values=values[name], skews=skews,
                                    position_error=cfg["position_error"])
@@ -197,6 +202,32 @@ def run(ctx: StageContext) -> None:
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
     ctx.rows("compatibility.json", len(flights))
+
+
+@dataclass
+class FlightFit:
+    """One flight's share of a pooled fit: residual RMS per output, reconstructed outputs."""
+
+    rms: dict[str, float]
+    y: np.ndarray
+    iterations: int
+    converged: bool
+    input_noise: dict[str, float]
+
+
+def split(res, parts: list, names: list[str]) -> dict[str, FlightFit]:
+    """Per-flight views of a fit over concatenated flights (compat.concat order)."""
+    out, s0 = {}, 0
+    for name, data in zip(names, parts, strict=True):
+        n = data.t.shape[1]
+        e = res.residuals[s0: s0 + data.segments, :n]
+        m = data.mask[..., None]
+        rms = np.sqrt((np.where(m, e, 0.0) ** 2).sum(axis=(0, 1)) / max(int(data.mask.sum()), 1))
+        out[name] = FlightFit(rms=dict(zip(data.outputs, map(float, rms), strict=True)),
+                              y=res.y[s0: s0 + data.segments, :n], iterations=res.iterations,
+                              converged=res.converged, input_noise=res.input_noise)
+        s0 += data.segments
+    return out
 
 
 def _jsonable(x):
