@@ -44,12 +44,13 @@ def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> 
     for bad in ("table", "delay"):
         if E.uses(node, bad):
             raise TsidError(f"{shown}: {bad}() is not available in a filter")
-    _check_text_use(node, set(texts), literals, shown)
+    partner = _check_text_use(node, set(texts), literals, shown)
     absent = [v for v in literals.values() if v not in vocab]
     if absent:
-        held = "; ".join(f"{k}: {', '.join(sorted(set(v.tolist()))[:12])}" for k, v in sorted(texts.items()))
-        raise TsidError(f"{shown}: no text column holds '{absent[0]}'" + (f" ({held})" if texts else
-                                                                          " (the table has no text columns)"))
+        col = partner.get(absent[0])
+        values = sorted(set(texts[col].tolist())) if col else []
+        held = f" ({col} holds: {', '.join(values[:15])}{', ...' if len(values) > 15 else ''})" if col else ""
+        raise TsidError(f"{shown}: no text column holds '{absent[0]}'{held}")
     names = sorted(E.names(node))
     slot = {k: i for i, k in enumerate(names)}
     values = []
@@ -97,9 +98,11 @@ def _replace_strings(text: str, code: dict[str, float], literals: dict[float, st
     return "".join(out)
 
 
-def _check_text_use(node: E.Node, texts: set[str], literals: dict[float, str], shown: str) -> None:
-    """Text columns and string codes only meet each other, in == or != comparisons."""
+def _check_text_use(node: E.Node, texts: set[str], literals: dict[float, str], shown: str) -> dict[str, str]:
+    """Text columns and string codes only meet each other, in == or != comparisons; returns
+    string -> the text column it is compared with."""
     allowed: set[int] = set()
+    partner: dict[str, str] = {}
     for n in E.walk(node):
         if n.op in E.COMPARE.values() and len(n.args) == 2:
             a, b = n.args
@@ -114,6 +117,9 @@ def _check_text_use(node: E.Node, texts: set[str], literals: dict[float, str], s
                 if n.op not in ("eq", "ne"):
                     raise TsidError(f"{shown}: text can only be compared with == or !=")
                 allowed.update((id(a), id(b)))
+                lit, col = (a, b) if a.op == "num" else (b, a)
+                if lit.op == "num" and col.op == "name":
+                    partner[literals[lit.value]] = col.value
     for n in E.walk(node):
         if id(n) in allowed:
             continue
@@ -121,3 +127,4 @@ def _check_text_use(node: E.Node, texts: set[str], literals: dict[float, str], s
             raise TsidError(f"{shown}: string '{literals[n.value]}' must be compared with a text column (== or !=)")
         if n.op == "name" and n.value in texts:
             raise TsidError(f"{shown}: text column '{n.value}' must be compared with a quoted string (== or !=)")
+    return partner
