@@ -2,8 +2,10 @@
 plain scipy implementation of the same fits run in the same process (benchmarks/scipy_baseline.py:
 solve_ivp inside least_squares).
 
+Both start from the same values (HFB-320: the README's; ATTAS: tsid's equation-error values).
 Prints per case: tsid wall time (best of 3 fits), iterations, largest relative deviation from the
-published values; the baseline's wall time, model evaluations and deviation; the speed ratio.
+published values; the baseline's wall time, model evaluations, deviation (relative, and in
+Cramer-Rao sigmas from tsid's estimate); the speed ratio.
 Usage: python benchmarks/oem_real.py [--cases tc3,tc11,hfb320] [--skip-baseline]
 """
 
@@ -44,6 +46,10 @@ CASES = {
 
 
 def tsid_case(key: str, work: Path):
+    """Start values (README's for HFB-320, equation error for the ATTAS cases, whose model-file
+    guesses are too poor for the baseline) and the best of 3 timed tsid fits from them."""
+    import dataclasses
+
     import pandas as pd
 
     pipe, flights, dt, options = CASES[key]
@@ -52,16 +58,20 @@ def tsid_case(key: str, work: Path):
     segs = [{c: v.to_numpy() for c, v in pd.read_parquet(work / pipe / "ingest" / f"{f}.parquet").items()}
             for f in flights]
     data = model.prepare(segs, names=flights, dt=dt)
+    start = model.theta0.copy()
+    if key != "hfb320":
+        ee = run_fit(model, data, dataclasses.replace(options, start="equation-error"), flights, segments=segs)
+        start = ee.equation_error
+    options = dataclasses.replace(options, values=dict(zip(model.param_names, start.tolist(), strict=True)))
     best, fit = np.inf, None
     for _ in range(3):
         t0 = time.perf_counter()
         fit = run_fit(model, data, options, flights)
         best = min(best, time.perf_counter() - t0)
-    return model, fit, best
+    return model, fit, best, start
 
 
-def baseline_case(key: str, model):
-    start = model.theta0.copy()
+def baseline_case(key: str, start: np.ndarray):
     if key == "tc3":
         return baseline.fit(baseline.tc3(start))
     if key == "tc11":
@@ -77,7 +87,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for key in args.cases.split(","):
-            model, fit, secs = tsid_case(key, Path(tmp))
+            model, fit, secs, start = tsid_case(key, Path(tmp))
             ref = np.array(PUBLISHED[key])
             r = fit.result
             dev = float(np.max(np.abs(r.value[: len(ref)] / ref - 1)))
@@ -85,24 +95,27 @@ def main() -> None:
             print(f"{key}: tsid {secs:.3f} s, {r.iterations} iterations, det R {r.det_r:.6g}, "
                   f"max rel. deviation from published {dev:.1e}", flush=True)
             if not args.skip_baseline:
-                b = baseline_case(key, model)
+                b = baseline_case(key, start)
                 bref = np.array(HFB_TIGHT) if key == "hfb320" else ref
+                sig = float(np.max(np.abs(b["theta"] - r.value[: len(ref)]) / r.std[: len(ref)]))
                 row.update(base_s=b["seconds"], base_evals=b["evaluations"], base_outer=b["outer"],
-                           base_dev=float(np.max(np.abs(b["theta"] / bref - 1))), base_det_r=b["det_r"])
+                           base_dev=float(np.max(np.abs(b["theta"] / bref - 1))), base_det_r=b["det_r"],
+                           base_sigma=sig)
                 print(f"{key}: scipy {b['seconds']:.1f} s, {b['evaluations']} model evaluations in "
                       f"{b['outer']} R updates, det R {b['det_r']:.6g}, max rel. deviation "
                       f"{row['base_dev']:.1e}{' (vs the tight row)' if key == 'hfb320' else ''}, "
-                      f"ratio {b['seconds'] / secs:.0f}x", flush=True)
+                      f"{sig:.2f} sigma from tsid's estimate, ratio {b['seconds'] / secs:.0f}x", flush=True)
             rows.append(row)
     print()
     head = f"{'case':8s} {'tsid s':>8s} {'iter':>5s} {'dev':>8s}"
     if not args.skip_baseline:
-        head += f" {'scipy s':>9s} {'evals':>6s} {'dev':>8s} {'speed-up':>9s}"
+        head += f" {'scipy s':>9s} {'evals':>6s} {'dev':>8s} {'sigma':>6s} {'speed-up':>9s}"
     print(head)
     for r in rows:
         line = f"{r['case']:8s} {r['tsid_s']:8.3f} {r['iterations']:5d} {r['dev']:8.1e}"
         if "base_s" in r:
-            line += f" {r['base_s']:9.1f} {r['base_evals']:6d} {r['base_dev']:8.1e} {r['base_s'] / r['tsid_s']:8.0f}x"
+            line += (f" {r['base_s']:9.1f} {r['base_evals']:6d} {r['base_dev']:8.1e} {r['base_sigma']:6.2f}"
+                     f" {r['base_s'] / r['tsid_s']:8.0f}x")
         print(line)
 
 

@@ -1,7 +1,11 @@
 """The same three output-error fits written the way a careful Python user would, with scipy only:
-`solve_ivp` (RK45, tight tolerances, inputs interpolated linearly between samples) inside
-`least_squares` on residuals weighted by the measurement-noise estimate, the noise covariance R
-(diagonal) re-estimated between least-squares solves until det(R) changes by less than 1e-4.
+`solve_ivp` (RK45, rtol 1e-8, inputs interpolated linearly between samples) inside
+`least_squares` (MINPACK Levenberg-Marquardt) on residuals weighted by the measurement-noise
+estimate, the noise covariance R (diagonal) re-estimated between least-squares solves until det(R)
+changes by less than 1e-4. The finite-difference step is 1e-3 relative: an adaptive integrator's
+step sequence changes with the parameters, and smaller steps (1e-4 and below, even at rtol 1e-9)
+give sensitivities dominated by that noise, on which Levenberg-Marquardt stops far from the
+optimum (checked on TC11).
 
 Used by benchmarks/oem_real.py as the speed baseline; reads the flight files directly (SI units,
 angles in rad) from ../shared/data/flight/. Samples are taken as equally spaced (0.04 s ATTAS,
@@ -21,6 +25,8 @@ from scipy.optimize import least_squares
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "flight"
 D2R = np.pi / 180.0
+RTOL, ATOL = 1e-8, 1e-11   # solve_ivp tolerances
+DIFF_STEP = 1e-3           # least_squares' relative finite-difference step
 
 
 @dataclass
@@ -123,7 +129,7 @@ def simulate(case: Case, th: np.ndarray) -> list[np.ndarray] | None:
             uu = np.array([np.interp(tt, t, u[:, k]) for k in range(u.shape[1])])
             return case.rhs(x, uu, th)
 
-        sol = solve_ivp(f, (t[0], t[-1]), x0, t_eval=t, rtol=1e-6, atol=1e-9)
+        sol = solve_ivp(f, (t[0], t[-1]), x0, t_eval=t, rtol=RTOL, atol=ATOL)
         if not sol.success or sol.y.shape[1] != len(t):
             return None
         y = case.obs(sol.y, u.T, th)
@@ -153,7 +159,7 @@ def fit(case: Case, tol: float = 1e-4, max_outer: int = 30) -> dict:
                 return np.full(z.size, 1e6)
             return ((z - np.concatenate(y)) * w).ravel()
 
-        sol = least_squares(residuals, theta, method="lm", diff_step=1e-4, xtol=1e-8, ftol=1e-8)
+        sol = least_squares(residuals, theta, method="lm", diff_step=DIFF_STEP, xtol=1e-8, ftol=1e-8)
         theta = sol.x
         e = z - np.concatenate(simulate(case, theta))
         r = np.mean(e**2, axis=0)
