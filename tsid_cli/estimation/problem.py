@@ -207,8 +207,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     x0_fixed = None
     x0_idx: list[tuple[int, int]] = []
     if initial in ("first-segment", "estimated"):
-        first = model.simulate(theta0[None], data)
-        x_start = np.asarray(first.x)[0, :, 0, :]
+        x_start = np.asarray(model.initial_state(theta0[None], data), float)[0]
         if initial == "first-segment":
             x0_fixed = np.broadcast_to(x_start[0], (s_count, nx)).copy()
         else:
