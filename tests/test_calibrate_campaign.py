@@ -183,7 +183,7 @@ def test_stuck_vane_names_flight_and_channel_through_the_cli(one_flight):
 
 def test_vane_that_does_not_fit_fails_naming_flight_and_channel(one_flight):
     def disturb(c):
-        c["alpha_vane"] = c["alpha_vane"] + np.deg2rad(0.5) * np.sin(2 * np.pi * 0.3 * c["t"])
+        c["alpha_vane"] = c["alpha_vane"] + np.deg2rad(1.0) * np.sin(2 * np.pi * 0.3 * c["t"])
 
     write_modified(one_flight, "sb040_h16_v195_f00", disturb)
     with pytest.raises(TsidError, match=r"flight sb040_h16_v195_f00: channel 'alpha_vane' does not fit"):

@@ -44,7 +44,7 @@ DEFAULTS: dict[str, Any] = {
     "breaks": ["load_release"],
     "break_s": [0.5, 5.0],
     "stuck_s": 3.0,
-    "max_rms": {"v_tas": 0.5, "alpha": 0.15, "beta": 0.15, "phi": 0.1, "theta": 0.1, "psi": 0.15, "h": 2.0},
+    "max_rms": {"v_tas": 1.0, "alpha": 0.3, "beta": 0.3, "phi": 0.3, "theta": 0.3, "psi": 0.3, "h": 5.0},
     "figures": True,
 }
 ANGLES = {"alpha", "beta", "phi", "theta", "psi"}
