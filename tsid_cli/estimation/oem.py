@@ -166,8 +166,10 @@ class _Problem:
 
     def normal(self, sens: np.ndarray, ev: _Eval) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w = sens * (self.m3 / ev.r)[..., None]
-        info = np.einsum("snkp,snkq->pq", w, sens)
-        grad = np.einsum("snkp,snk->p", w, ev.e)
+        p = sens.shape[-1]
+        wf = w.reshape(-1, p)
+        info = wf.T @ sens.reshape(-1, p)
+        grad = wf.T @ ev.e.reshape(-1)
         return info, grad, w
 
     def step(self, info: np.ndarray, grad: np.ndarray, lam: float, theta: np.ndarray) -> np.ndarray:

@@ -57,7 +57,8 @@ def residual_lags(v: np.ndarray, n: int) -> int:
 def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | None = None) -> np.ndarray:
     """Middle factor of Morelli's colored-residual covariance, summed over segments [P,P].
 
-    Q = sum_s sum_i sum_j w_i^T Rvv_s(i-j) w_j, with Rvv_s(k) = 1/N_s sum_t v(t+k) v(t)^T the
+    Q = sum_s sum_i sum_j w_i^T Rvv_s(i-j) w_j (per segment only over the parameters it is
+    sensitive to, e.g. shared ones plus its own initial states), with Rvv_s(k) = 1/N_s sum_t v(t+k) v(t)^T the
     residual auto- and cross-correlation of segment s (all outputs), tapered by a Bartlett window
     of half-width `lags` (default `residual_lags` per segment; a window keeps the estimate
     positive semi-definite and stops the noisy long lags from cancelling the low-frequency
@@ -69,7 +70,10 @@ def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | Non
         m = int(mask[s].sum())
         if m < 2:
             continue
-        ws, vs = w[s], v[s]
+        cols = np.flatnonzero(np.any(w[s] != 0.0, axis=(0, 1)))
+        if not len(cols):
+            continue
+        ws, vs = w[s][..., cols], v[s]
         half = residual_lags(vs, m) if lags is None else int(min(lags, m - 1))
         length = 1 << int(np.ceil(np.log2(n + half + 1)))
         vf = np.fft.fft(vs, n=length, axis=0)
@@ -79,7 +83,8 @@ def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | Non
         spec = np.fft.fft(r * taper[:, None, None], axis=0)
         wf = np.fft.fft(ws, n=length, axis=0)
         sw = np.matmul(spec, wf)
-        q += np.matmul(np.conj(wf).reshape(-1, p).T, sw.reshape(-1, p)).real / length
+        pc = len(cols)
+        q[np.ix_(cols, cols)] += np.matmul(np.conj(wf).reshape(-1, pc).T, sw.reshape(-1, pc)).real / length
     return q
 
 
