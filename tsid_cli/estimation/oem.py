@@ -165,11 +165,20 @@ class _Problem:
         return ", ".join(self.segments[i] for i in np.flatnonzero(bad))
 
     def normal(self, sens: np.ndarray, ev: _Eval) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Information matrix, gradient and weighted sensitivities w = mask dy/dtheta / R.
+
+        Per segment only over the parameters it is sensitive to (shared ones plus its own initial
+        states and biases), so many segments with their own initial states stay cheap.
+        """
         w = sens * (self.m3 / ev.r)[..., None]
         p = sens.shape[-1]
-        wf = w.reshape(-1, p)
-        info = wf.T @ sens.reshape(-1, p)
-        grad = wf.T @ ev.e.reshape(-1)
+        info = np.zeros((p, p))
+        grad = np.zeros(p)
+        for s in range(sens.shape[0]):
+            cols = np.flatnonzero(np.any(w[s] != 0.0, axis=(0, 1)))
+            ws = w[s][..., cols].reshape(-1, len(cols))
+            info[np.ix_(cols, cols)] += ws.T @ sens[s][..., cols].reshape(-1, len(cols))
+            grad[cols] += ws.T @ ev.e[s].reshape(-1)
         return info, grad, w
 
     def step(self, info: np.ndarray, grad: np.ndarray, lam: float, theta: np.ndarray) -> np.ndarray:
