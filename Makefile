@@ -16,8 +16,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/tsid run pipelines/demo --work $(WORK)
-	@echo "Results are in $(WORK)/ (one folder per stage, each with manifest.json)."
+	$(BIN)/tsid run pipelines/transall --work $(WORK)
+	@echo "Results are in $(WORK)/, one folder per stage, each with manifest.json:"
+	@echo "  sensor errors      $(WORK)/calibrate/compatibility.json, figures in $(WORK)/calibrate/figures/"
+	@echo "  manoeuvre table    $(WORK)/trim/segments.parquet"
+	@echo "  local derivatives  $(WORK)/point-identify/estimates.parquet, figures in $(WORK)/point-identify/figures/"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
