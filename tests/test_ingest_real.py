@@ -53,7 +53,7 @@ def test_attas_mat_files_equal_source_after_conversion(tmp_path):
     for mat in mats:
         m = _matrix(mat)
         cols, meta, fields = read_flight(out / f"{mat.stem}.parquet")
-        assert meta["source"] == str(mat)
+        assert Path(meta["source"]).resolve() == mat.resolve()
         assert meta["source_sha256"] == hashlib.sha256(mat.read_bytes()).hexdigest()
         assert meta["channel_map_sha256"] == hashlib.sha256(cmap.read_bytes()).hexdigest()
         assert meta["aircraft"] == "ATTAS" and meta["configuration"] == ["flap", "gear"]
