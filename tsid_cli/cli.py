@@ -172,16 +172,11 @@ ConfigOpt = Annotated[Path | None, typer.Option(
 
 def _stage_config(path: Path | None, stage: str) -> dict:
     """Settings of `stage` from a TOML file (its [stage] table when it has one); {} without a file."""
-    import tomllib
-
-    from .errors import TsidError
+    from .tomlfile import read_toml
 
     if path is None:
         return {}
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise TsidError(f"{path}: cannot read the config ({err})") from None
+    doc = read_toml(path, "config file")
     table = doc.get(stage, doc)
     if not isinstance(table, dict):
         raise TsidError(f"{path}: [{stage}] must be a table")

@@ -12,7 +12,6 @@ pipeline.toml:
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import Any
 
 from . import stages as registry
 from .errors import TsidError
+from .tomlfile import read_toml
 from .workspace import StageOutcome, StageRequest, Workspace, run_stage, staleness
 
 
@@ -41,12 +41,7 @@ def load_pipeline(path: Path | str) -> Pipeline:
     path = Path(path)
     if path.is_dir():
         path = path / "pipeline.toml"
-    if not path.is_file():
-        raise TsidError(f"{path}: pipeline file not found")
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise TsidError(f"{path}: not valid TOML ({err})") from None
+    doc = read_toml(path, "pipeline file")
     stages = doc.get("stages")
     if not isinstance(stages, list) or not stages or not all(isinstance(s, str) for s in stages):
         raise TsidError(f"{path}: 'stages' must be a non-empty list of stage names")

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import TsidError
+from ..tomlfile import read_toml
 
 FT = 0.3048
 KT = 1852.0 / 3600.0
@@ -140,12 +141,7 @@ def load_campaign(path: Path | str, full: bool = False) -> Campaign:
     path = Path(path)
     if path.is_dir():
         path = path / "campaign.toml"
-    if not path.is_file():
-        raise TsidError(f"{path}: campaign file not found")
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise TsidError(f"{path}: not valid TOML ({err})") from None
+    doc = read_toml(path, "campaign file")
     _keys(doc, {"campaign", "defaults", "sequences", "grid", "speedbrake", "gear", "ramp", "loaddrop",
                 "tests", "effects"}, path, "top level")
     head = _table(doc, "campaign", path)
