@@ -53,15 +53,16 @@ def _root(
         os.environ["TSID_DEBUG"] = "1"
 
 
+def outcome_row(o) -> dict:
+    """A stage outcome as the JSON object of `--json` summaries."""
+    return {"stage": o.stage, "status": o.status, "seconds": round(o.seconds, 4),
+            "outputs": o.outputs, "message": o.message, "warnings": o.warnings}
+
+
 def print_outcomes(outcomes, as_json: bool) -> None:
     """A rich table (or JSON) of stage outcomes: stage, status, seconds, outputs."""
     if as_json:
-        rows = [
-            {"stage": o.stage, "status": o.status, "seconds": round(o.seconds, 4),
-             "outputs": o.outputs, "message": o.message, "warnings": o.warnings}
-            for o in outcomes
-        ]
-        sys.stdout.write(json.dumps({"stages": rows}, indent=2) + "\n")
+        sys.stdout.write(json.dumps({"stages": [outcome_row(o) for o in outcomes]}, indent=2) + "\n")
         return
     table = Table(title=None)
     table.add_column("stage")
@@ -101,8 +102,7 @@ def ingest(
     flights = json.loads((folder / "flights.json").read_text(encoding="utf-8"))
     quality = json.loads((folder / "quality.json").read_text(encoding="utf-8"))["flights"]
     if as_json:
-        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
-               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        row = outcome_row(outcome)
         for f in flights:
             f["findings"] = quality[f["flight"]]["findings"]
         sys.stdout.write(json.dumps({"stages": [row], "flights": flights}, indent=2) + "\n")
@@ -200,8 +200,7 @@ def calibrate(
         outcome = run_stage(ws, request, stage.run, force=force)
     report = stage.summary(ws)
     if as_json:
-        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
-               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        row = outcome_row(outcome)
         sys.stdout.write(json.dumps({"stages": [row], "compatibility": report}, indent=2) + "\n")
         return
     print_outcomes([outcome], False)
@@ -249,8 +248,7 @@ def trim(
         outcome = run_stage(ws, request, stage.run, force=force)
     rows = stage.summary(ws, where)
     if as_json:
-        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
-               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        row = outcome_row(outcome)
         sys.stdout.write(json.dumps({"stages": [row], "segments": rows}, indent=2, default=str) + "\n")
         return
     print_outcomes([outcome], False)
@@ -289,8 +287,7 @@ def point_identify(
         outcome = run_stage(ws, request, stage.run, force=force)
     summary = stage.summary(ws)
     if as_json:
-        row = {"stage": outcome.stage, "status": outcome.status, "seconds": round(outcome.seconds, 4),
-               "outputs": outcome.outputs, "message": outcome.message, "warnings": outcome.warnings}
+        row = outcome_row(outcome)
         sys.stdout.write(json.dumps({"stages": [row], **summary}, indent=2, default=str) + "\n")
         return
     print_outcomes([outcome], False)
