@@ -361,3 +361,21 @@ Mde = -6.0
     assert fit.kinds.count("x0") == 4 and fit.kinds.count("bias") == 2
     plain = run_fit(model, data, FitOptions(), ["a", "b"]).result
     assert plain.det_r > 3 * r.det_r
+
+
+def test_segments_of_different_lengths_padded_with_nan():
+    """A shorter segment is padded (mask False, model output NaN past its end, as the engine
+    returns it); the padding must not reach the information matrix."""
+    sim, z, mask = make_case(seed=5)
+    mask[1, 250:] = False
+    z[1, 250:] = np.nan
+
+    def padded(theta):
+        y, diverged = sim(theta)
+        y[:, 1, 250:] = np.nan
+        return y, diverged
+
+    res = estimate(padded, z, mask, LinearSystem.truth * 0.8, names=LinearSystem.names)
+    assert res.converged and np.all(np.isfinite(res.std))
+    dev = (res.value - LinearSystem.truth) / res.std
+    assert np.all(np.abs(dev) < 4.5), dict(zip(res.names, dev.round(2), strict=True))

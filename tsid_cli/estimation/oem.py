@@ -152,7 +152,9 @@ class _Problem:
                 raise FitFailed(f"simulation diverges for a {self.rel_step:g} relative perturbation of "
                                 f"parameter {self.names[idx[again[bad2.any(axis=1)][0]]]}")
             y[1 + again] = y2
-        sens = np.moveaxis((y[1:] - y[0]) / d[:, None, None, None], 0, -1)
+        with np.errstate(invalid="ignore"):
+            sens = np.moveaxis((y[1:] - y[0]) / d[:, None, None, None], 0, -1)
+        sens = np.where(self.m3[..., None], sens, 0.0)  # y is NaN past a shorter segment's end
         nb = len(self.idx) - len(idx)
         if nb:
             sb = np.zeros(sens.shape[:-1] + (nb,))
