@@ -127,6 +127,7 @@ class Reconstruction:
         self.ns = len(shared)
         self.index = {p.name: i for i, p in enumerate(shared)}
         self.skews = [(p.channel, i) for i, p in enumerate(shared) if p.kind == "skew"]
+        self.driving = np.array([i for i, p in enumerate(shared) if p.channel in INPUTS], int)
 
     def names(self) -> list[str]:
         seg = self.data.names or [str(s) for s in range(self.data.segments)]
@@ -135,25 +136,37 @@ class Reconstruction:
     def simulate(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = self.data
         nb, ns, S = theta.shape[0], self.ns, d.segments
+        rows, seg_of, inverse = self.members(theta)
+        y = self._run(rows[:, :ns], rows[:, ns:], seg_of)          # [M, N, ny]
+        bad_row = ~np.isfinite(np.where(d.mask[seg_of][..., None], y, 0.0)).all(axis=(1, 2))
+        out = np.take(y, inverse.reshape(-1), axis=0).reshape((nb, S) + y.shape[1:])
+        return out, bad_row[inverse]
+
+    def members(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The distinct (shared parameters, segment initial state) rows [M, ns + 7] of a batch
+        theta [B, P], their segments [M] and the row of every (member, segment) [B, S]."""
+        nb, ns, S = theta.shape[0], self.ns, self.data.segments
         x0 = theta[:, ns:].reshape(nb, S, len(STATES))
-        seg_of, rows, inverse = [], [], np.empty((nb, S), int)
+        rows, seg_of, inverse = [], [], np.empty((nb, S), int)
+        count = 0
         for s in range(S):
             key = np.concatenate([theta[:, :ns], x0[:, s]], axis=1)
             uniq, inv = np.unique(key, axis=0, return_inverse=True)
-            inverse[:, s] = len(rows) + inv.reshape(-1)
-            rows.extend(uniq)
-            seg_of.extend([s] * len(uniq))
-        rows = np.asarray(rows)
-        seg_of = np.asarray(seg_of)
-        y = self._run(rows[:, :ns], rows[:, ns:], seg_of)          # [M, N, ny]
-        out = y[inverse]                                             # [B, S, N, ny]
-        bad = ~np.isfinite(np.where(d.mask[None, :, :, None], out, 0.0)).all(axis=(2, 3))
-        return out, bad
+            inverse[:, s] = count + inv.reshape(-1)
+            count += len(uniq)
+            rows.append(uniq)
+            seg_of.append(np.full(len(uniq), s))
+        return np.concatenate(rows), np.concatenate(seg_of), inverse
 
     def _run(self, par: np.ndarray, x0: np.ndarray, seg: np.ndarray) -> np.ndarray:
-        """Outputs [M, N, ny] of M members with shared parameters par [M, ns], x0 [M, 7]."""
-        u = self.inputs(par, seg)
-        return self.observe(self.integrate(u, x0), u, par, seg)
+        """Outputs [M, N, ny] of M members with shared parameters par [M, ns], x0 [M, 7]; members
+        that differ only in output-sensor errors share one integration."""
+        key = np.concatenate([par[:, self.driving], x0, seg[:, None]], axis=1)
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        u = self.inputs(par[first], seg[first])
+        x = self.integrate(u, x0[first])
+        return self.observe(x, u, par, seg, traj=inv)
 
     def inputs(self, par: np.ndarray, seg: np.ndarray) -> np.ndarray:
         """True inputs [N, 6, M]: measured ones skewed back and with their biases removed."""
@@ -180,8 +193,32 @@ class Reconstruction:
         return integrate(rhs, x0.T.copy(), u.shape[0] - 1, self.data.dt, "rk4")
 
     def observe(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray,
-                skew: bool = True) -> np.ndarray:
-        """Measured-output model [M, N, ny] from states x [N, 7, M] and true inputs u [N, 6, M]."""
+                skew: bool = True, traj: np.ndarray | None = None) -> np.ndarray:
+        """Measured-output model [M, N, ny] of M members with parameters par [M, ns] in segments
+        seg [M], from the states x [N, 7, K] and true inputs u [N, 6, K] of their trajectories
+        traj [M] (default: one trajectory per member). The true outputs are computed once per
+        trajectory and position-error coefficients."""
+        d = self.data
+        ix = self.index
+        m = par.shape[0]
+        traj = np.arange(m) if traj is None else traj
+        pe = [ix[k] for k in ("pe_k0", "pe_kalpha") if k in ix]
+        key = np.concatenate([traj[:, None], par[:, pe]], axis=1)
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        at = traj[first]
+        val = self.true_outputs(x[:, :, at], u[:, :, at], par[first], seg[first])    # [ny, K, N]
+        inv = inv.reshape(-1)
+        y = np.empty((len(d.outputs), m, val.shape[-1]))
+        lags = dict(self.skews) if skew else {}
+        for j, ch in enumerate(d.outputs):
+            y[j] = par[:, ix[f"scale_{ch}"], None] * val[j][inv] + par[:, ix[f"bias_{ch}"], None]
+            if ch in lags:
+                y[j] = shift(y[j], par[:, lags[ch]] / d.dt)
+        return np.ascontiguousarray(np.moveaxis(y, 0, -1))
+
+    def true_outputs(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """Sensor-error-free outputs [ny, M, N] (air data at the sensors, with the static-source
+        position error when modelled) from states x [N, 7, M] and true inputs u [N, 6, M]."""
         d = self.data
         ix = self.index
         if d.rates is None:
@@ -196,8 +233,8 @@ class Reconstruction:
             alpha_cg = np.arctan2(x[:, 2], x[:, 0])
             speed_cg = np.sqrt((vel * vel).sum(axis=1))
             h_ind, v_ind = airdata.indicated(x[:, 6], speed_cg, alpha_cg, par[:, ix["pe_k0"]], par[:, ix["pe_kalpha"]])
-        cols = []
-        for ch in d.outputs:
+        out = np.empty((len(d.outputs), x.shape[2], x.shape[0]))
+        for j, ch in enumerate(d.outputs):
             if pe and ch == "h":
                 val = h_ind
             elif pe and ch == "v_tas":
@@ -214,14 +251,8 @@ class Reconstruction:
                     val = np.arcsin(local[:, 1] / speed)
             else:
                 val = x[:, STATES.index(ch)]
-            cols.append(par[:, ix[f"scale_{ch}"]] * val + par[:, ix[f"bias_{ch}"]])
-        y = np.moveaxis(np.stack(cols, axis=-1), 1, 0)                    # [M, N, ny]
-        if skew:
-            for ch, i in self.skews:
-                if ch in d.outputs:
-                    j = d.outputs.index(ch)
-                    y[:, :, j] = shift(y[:, :, j], par[:, i] / d.dt)
-        return y
+            out[j] = val.T
+        return out
 
 
 _SENSOR = {"v_tas": "pitot", "alpha": "alpha", "beta": "beta"}
@@ -247,17 +278,22 @@ def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:
 def shift(y: np.ndarray, lag: np.ndarray) -> np.ndarray:
     """y [M, N] delayed by lag [M] samples (fractional): y_out[k] = y(k - lag), cubic (Catmull-Rom)
     interpolation, held at the ends. Cubic rather than linear interpolation keeps the fit's cost
-    smooth in the lag (linear interpolation smooths more between samples and makes local minima)."""
+    smooth in the lag (linear interpolation smooths more between samples and makes local minima).
+    Rows with one lag share one set of indices and weights (a batch has few distinct lags)."""
     n = y.shape[-1]
-    pos = np.clip(np.arange(n)[None, :] - np.asarray(lag, float)[:, None], 0.0, n - 1.0)
-    i1 = np.minimum(np.floor(pos).astype(int), n - 2)
-    f = pos - i1
-
-    def at(i):
-        return np.take_along_axis(y, np.clip(i, 0, n - 1), axis=1)
-
-    p0, p1, p2, p3 = at(i1 - 1), at(i1), at(i1 + 1), at(i1 + 2)
-    return p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0)))
+    lag = np.asarray(lag, float)
+    out = np.empty(np.broadcast_shapes(y.shape, lag.shape + (n,)))
+    values, which = np.unique(lag, return_inverse=True)
+    for j, value in enumerate(values):
+        rows = np.flatnonzero(which.reshape(-1) == j)
+        pos = np.clip(np.arange(n) - value, 0.0, n - 1.0)
+        i1 = np.minimum(np.floor(pos).astype(int), n - 2)
+        f = pos - i1
+        sub = y[rows] if len(rows) < len(lag) else y
+        p0, p1, p2, p3 = (np.take(sub, np.clip(i1 + k, 0, n - 1), axis=-1) for k in (-1, 0, 1, 2))
+        cubic = 2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0)
+        out[rows] = p1 + 0.5 * f * (p2 - p0 + f * cubic)
+    return out
 
 
 def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:
