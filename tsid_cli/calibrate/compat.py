@@ -306,25 +306,22 @@ def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return 1.4826 * mad / np.sqrt(6.0)
 
 
-def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, sigma_u: np.ndarray,
-                     idx: np.ndarray | None = None) -> np.ndarray:
-    """Information-like matrix Q [P, P] of the measured-input noise seen by an output-error fit.
+def input_noise_info(model: Reconstruction, theta: np.ndarray, wk: np.ndarray, cols: np.ndarray,
+                     sigma_u: np.ndarray, size: int) -> np.ndarray:
+    """Information-like matrix Q [size, size] of the measured-input noise seen by an output-error fit.
 
     The white noise eps_k (std sigma_u [6]) on the inputs that drive the reconstruction moves the
     outputs by the linearised response dy_t = C_t Phi(t, k+1) B_k dt eps_k + D_k eps_k; with the
-    weighted sensitivities w [S, N, ny, P] (R^-1 dy/dtheta, zero where masked) the estimate's
-    covariance grows from M^-1 to M^-1 + M^-1 Q M^-1, Q = sum_k J_k^T diag(sigma_u^2) J_k,
-    J_k = sum_{t>k} w_t^T dy_t/deps_k. J is found by one backward (adjoint) sweep per segment,
-    with Jacobians along the fitted trajectory by finite differences. idx: the theta index of each
-    column of w (default: all of theta); a segment only sees the shared columns and its own x0.
+    weighted sensitivities w (R^-1 dy/dtheta, zero where masked) the estimate's covariance grows
+    from M^-1 to M^-1 + M^-1 Q M^-1, Q = sum_k J_k^T diag(sigma_u^2) J_k, J_k = sum_{t>k} w_t^T
+    dy_t/deps_k. J is found by one backward (adjoint) sweep per segment, with Jacobians along the
+    fitted trajectory by finite differences. wk [S, N, ny, K]: each segment's weighted
+    sensitivities to the parameters it sees, at the columns cols [S, K] of Q (-1: none), as
+    `sensitivities` gives them.
     """
     d = model.data
     ns, S, nx = model.ns, d.segments, len(STATES)
-    at = np.arange(theta.size) if idx is None else np.asarray(idx)
-    own = [np.flatnonzero((at < ns) | ((at >= ns + nx * s) & (at < ns + nx * (s + 1)))) for s in range(S)]
-    k = max(len(c) for c in own)
-    cols = np.stack([np.pad(c, (0, k - len(c)), constant_values=-1) for c in own])      # [S, K], -1 = none
-    wk = np.take_along_axis(w, np.maximum(cols, 0)[:, None, None, :], axis=3) * (cols >= 0)[:, None, None, :]
+    k = cols.shape[1]
     seg = np.arange(S)
     par = np.repeat(theta[None, :ns], S, axis=0)
     x0 = theta[ns:].reshape(S, nx)
@@ -354,7 +351,7 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, si
     CT = np.swapaxes(C, -1, -2)                                           # [S, N, 7, ny]
     DT = np.swapaxes(D, -1, -2)                                           # [S, N, 6, ny]
     sd = sigma_u[None, :, None]
-    n = w.shape[1]
+    n = wk.shape[1]
     lam = np.zeros((S, nx, k))
     qk = np.zeros((S, k, k))
     for t in range(n - 1, -1, -1):
@@ -365,10 +362,10 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, w: np.ndarray, si
         lam += CT[:, t] @ wk[:, t]
         jk *= sd * d.mask[:, t][:, None, None]
         qk += np.swapaxes(jk, -1, -2) @ jk
-    q = np.zeros((w.shape[-1],) * 2)
+    q = np.zeros((size, size))
     for s in range(S):
-        c = cols[s][cols[s] >= 0]
-        q[np.ix_(c, c)] += qk[s][: c.size, : c.size]
+        v = cols[s] >= 0
+        q[np.ix_(cols[s][v], cols[s][v])] += qk[s][np.ix_(v, v)]
     return q
 
 
@@ -470,9 +467,9 @@ def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int 
                    tol=tol, max_iter=max_iter)
     sigma_u = input_noise(data.u, data.mask)
     idx = np.flatnonzero(res.free)
-    sens = sensitivities(model, res.value, idx)
+    sens, cols = sensitivities(model, res.value, idx)
     w = sens * (data.mask[..., None] / res.r)[..., None]
-    q = input_noise_info(model, res.value, w, sigma_u, idx)
+    q = input_noise_info(model, res.value, w, cols, sigma_u, idx.size)
     cov = np.nan_to_num(res.cov[np.ix_(idx, idx)])
     total = np.full(res.value.size, np.nan)
     total[idx] = np.sqrt(np.maximum(np.diag(res.cov)[idx] + np.diag(cov @ q @ cov), 0.0))
@@ -487,10 +484,27 @@ def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int 
                          seconds=res.seconds)
 
 
-def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray, rel_step: float = 1e-6) -> np.ndarray:
-    """Forward-difference output sensitivities [S, N, ny, len(idx)] at theta."""
+def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
+                  rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Forward-difference output sensitivities of every segment to the parameters theta[idx] it
+    sees: sens [S, N, ny, K] and cols [S, K], the position in idx of each column (-1: none; the
+    free shared parameters, then the segment's 7 initial states). One batch member per free shared
+    parameter and one per state, perturbing that state in every segment at once (a segment's
+    outputs depend on its own initial state only)."""
+    ns, S, nx = model.ns, model.data.segments, len(STATES)
     h = rel_step * np.maximum(np.abs(theta[idx]), 1e-3)
-    batch = np.repeat(theta[None], 1 + len(idx), axis=0)
-    batch[1 + np.arange(len(idx)), idx] += h
+    sh = np.flatnonzero(idx < ns)
+    own = np.flatnonzero(idx >= ns)
+    seg, state = np.divmod(idx[own] - ns, nx)
+    batch = np.repeat(theta[None], 1 + sh.size + nx, axis=0)
+    batch[1 + np.arange(sh.size), idx[sh]] += h[sh]
+    batch[1 + sh.size + state, idx[own]] += h[own]
+    cols = np.full((S, sh.size + nx), -1)
+    cols[:, : sh.size] = sh
+    cols[seg, sh.size + state] = own
+    step = np.ones(cols.shape)
+    step[:, : sh.size] = h[sh]
+    step[seg, sh.size + state] = h[own]
     y, _ = model.simulate(batch)
-    return np.moveaxis((y[1:] - y[0]) / h[:, None, None, None], 0, -1)
+    sens = np.moveaxis(y[1:] - y[0], 0, -1) / step[:, None, None, :]
+    return sens * (cols >= 0)[:, None, None, :], cols
