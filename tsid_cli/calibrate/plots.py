@@ -23,6 +23,7 @@ def residual_figure(path: Path, title: str, t: np.ndarray, z: np.ndarray, y: np.
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     ny = len(outputs)
     fig, ax = plt.subplots(ny, 2, figsize=(13, 1.7 * ny + 0.8), sharex=True, squeeze=False)
@@ -37,9 +38,11 @@ def residual_figure(path: Path, title: str, t: np.ndarray, z: np.ndarray, y: np.
         ax[j, 0].plot(tt, yy, "r--", lw=0.8)
         ax[j, 1].plot(tt, zz - yy, "b-", lw=0.5)
         ax[j, 0].set_ylabel(f"{name} [{unit}]")
+        for a in ax[j]:
+            a.yaxis.set_major_locator(MaxNLocator(4))
         lim = limit.get(name)
         ax[j, 1].set_title(f"residual RMS {f * rms[name]:.3g} {unit}" + (f" (limit {f * lim:.3g})" if lim else ""),
-                           fontsize=8)
+                           fontsize=8, y=1.0, pad=3)
         if lim:
             for sign in (-1, 1):
                 ax[j, 1].axhline(sign * f * lim, color="grey", lw=0.5, ls=":")
