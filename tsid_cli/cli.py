@@ -53,6 +53,18 @@ def _root(
         os.environ["TSID_DEBUG"] = "1"
 
 
+def run_one(name: str, work: Path, config: dict, force: bool):
+    """Plan and run one stage under the workspace lock: (workspace, stage module, outcome)."""
+    from . import stages
+    from .workspace import Workspace, run_stage
+
+    ws = Workspace(work)
+    stage = stages.get(name)
+    with ws.lock():
+        outcome = run_stage(ws, stage.plan(ws, config, Path.cwd()), stage.run, force=force)
+    return ws, stage, outcome
+
+
 def outcome_row(o) -> dict:
     """A stage outcome as the JSON object of `--json` summaries."""
     return {"stage": o.stage, "status": o.status, "seconds": round(o.seconds, 4),
@@ -90,14 +102,8 @@ def ingest(
     as_json: JsonOpt = False,
 ) -> None:
     """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report."""
-    from .stages import ingest as stage
-    from .workspace import Workspace, run_stage
-
-    ws = Workspace(work)
     config = {"logs": [str(p.resolve()) for p in logs], "channels": str(channels.resolve()), "repair": repair}
-    request = stage.plan(ws, config, Path.cwd())
-    with ws.lock():
-        outcome = run_stage(ws, request, stage.run, force=force)
+    ws, stage, outcome = run_one("ingest", work, config, force)
     folder = ws.stage_dir("ingest")
     flights = json.loads((folder / "flights.json").read_text(encoding="utf-8"))
     quality = json.loads((folder / "quality.json").read_text(encoding="utf-8"))["flights"]
@@ -191,13 +197,7 @@ def calibrate(
     as_json: JsonOpt = False,
 ) -> None:
     """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
-    from .stages import calibrate as stage
-    from .workspace import Workspace, run_stage
-
-    ws = Workspace(work)
-    with ws.lock():
-        request = stage.plan(ws, _stage_config(config, "calibrate"), Path.cwd())
-        outcome = run_stage(ws, request, stage.run, force=force)
+    ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force)
     report = stage.summary(ws)
     if as_json:
         row = outcome_row(outcome)
@@ -239,13 +239,7 @@ def trim(
     as_json: JsonOpt = False,
 ) -> None:
     """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
-    from .stages import trim as stage
-    from .workspace import Workspace, run_stage
-
-    ws = Workspace(work)
-    with ws.lock():
-        request = stage.plan(ws, _stage_config(config, "trim"), Path.cwd())
-        outcome = run_stage(ws, request, stage.run, force=force)
+    ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force)
     rows = stage.summary(ws, where)
     if as_json:
         row = outcome_row(outcome)
@@ -277,14 +271,8 @@ def point_identify(
     as_json: JsonOpt = False,
 ) -> None:
     """Output-error estimates of a model's parameters from the workspace's segments."""
-    from .stages import point_identify as stage
-    from .workspace import Workspace, run_stage
-
-    ws = Workspace(work)
     config = {"model": str(model.resolve()), "where": where, "figures": figures, "dt": dt}
-    with ws.lock():
-        request = stage.plan(ws, config, Path.cwd())
-        outcome = run_stage(ws, request, stage.run, force=force)
+    ws, stage, outcome = run_one("point-identify", work, config, force)
     summary = stage.summary(ws)
     if as_json:
         row = outcome_row(outcome)
