@@ -206,6 +206,40 @@ def test_one_fit_per_segment_in_worker_processes(elv, tmp_path):
     np.testing.assert_allclose(got[model.param_names].to_numpy(), direct.result.value, rtol=1e-12)
 
 
+def test_each_fit_may_have_its_own_model_and_where(elv, tmp_path):
+    """fits = [{model, where}, ...]: one stage run holds fits of different models over different
+    segments (the Transall pipeline's longitudinal and lateral fits); each equals the same fit
+    run alone, and a changed second model reruns the stage."""
+    from tsid_cli.stages import point_identify as stage
+    from tsid_cli.workspace import run_stage
+
+    ws = Workspace(elv)
+    variant = tmp_path / "no_zq.toml"
+    variant.write_text((PIPES / "attas-tc11" / "model.toml").read_text() + "\n")
+    both = {"dt": 0.04, "figures": False, "workers": 1, "fits": [
+        {"name": "one", "model": "model.toml", "where": "flight == 'fAttasElv1'"},
+        {"name": "two", "model": str(variant), "where": "flight == 'fAttasElv2'", "fix": ["Zq"]},
+    ]}
+    with ws.lock():
+        out = run_stage(ws, stage.plan(ws, both, PIPES / "attas-tc11"), stage.run, force=True)
+    est = pd.read_parquet(elv / "point-identify" / "estimates.parquet").set_index(["fit", "parameter"])
+    summary = json.loads((elv / "point-identify" / "summary.json").read_text())["fits"]
+    assert [(f["fit"], f["segments"], Path(f["model"]).name) for f in summary] == [
+        ("one", ["fAttasElv1"], "model.toml"), ("two", ["fAttasElv2"], "no_zq.toml")]
+    assert {str(variant.resolve()), str((PIPES / "attas-tc11" / "model.toml").resolve())} == {
+        c["path"] for c in out.manifest["configs"]}
+    with ws.lock():
+        assert run_stage(ws, stage.plan(ws, both, PIPES / "attas-tc11"), stage.run).status == "up to date"
+        variant.write_text(variant.read_text() + "# edited\n")
+        assert run_stage(ws, stage.plan(ws, both, PIPES / "attas-tc11"), stage.run).status == "ran"
+    alone = {"dt": 0.04, "figures": False, "model": str(variant), "where": "flight == 'fAttasElv2'", "fix": ["Zq"]}
+    with ws.lock():
+        run_stage(ws, stage.plan(ws, alone, PIPES / "attas-tc11"), stage.run, force=True)
+    ref = pd.read_parquet(elv / "point-identify" / "estimates.parquet").set_index("parameter")["value"]
+    np.testing.assert_allclose(est.loc["two"]["value"][ref.index].to_numpy(), ref.to_numpy(), rtol=1e-12)
+    assert not est.loc[("two", "Zq"), "free"] and est.loc[("one", "Zq"), "free"]
+
+
 @pytest.mark.parametrize("cfg, message", [
     ({"model": "model.toml", "fits": [{"name": "a", "tol_x": 1}]}, "fits[0]: unknown key 'tol_x'"),
     ({"model": "model.toml", "fits": [{"name": "a"}, {"name": "a"}]}, "fit names must be unique"),
@@ -215,6 +249,8 @@ def test_one_fit_per_segment_in_worker_processes(elv, tmp_path):
     ({"model": "model.toml", "segments": [{"flight": "x", "t0": "a"}]}, "segments[0]: 't0' must be a number"),
     ({"model": "model.toml", "dt": -1}, "'dt' must be a positive number"),
     ({"model": "model.toml", "colour": 1}, "unknown key 'colour'"),
+    ({"fits": [{"name": "a", "model": "model.toml"}, {"name": "b"}]}, "fits[1] has none and there is no stage"),
+    ({"fits": [{"name": "a", "model": "model.toml", "where": 3}]}, "fits[0]: 'where' must be a string"),
 ])
 def test_config_errors_name_the_key(elv, cfg, message):
     from tsid_cli.errors import TsidError

@@ -3,8 +3,9 @@
 Config (pipeline.toml `[point-identify]` or CLI): `model` (model file, relative to the pipeline
 folder), optional `segments = [{flight, t0, t1, name}]` (default: every ingested flight whole, or
 the trim stage's manoeuvre table when that stage has run), `where` (filter over the segment
-table, a safe expression), `fits = [{name, initial_state, biases, start, tol, max_iter, values,
-fix, free}]` (default one fit named 'fit'; keys at the top level are defaults for every fit),
+table, a safe expression), `fits = [{name, model, where, initial_state, biases, start, tol, max_iter,
+values, fix, free}]` (default one fit named 'fit'; keys at the top level, `model` and `where`
+included, are defaults for every fit),
 `source` (the stage whose flights are read: "calibrate" when it has run, else "ingest"),
 `group` ("all": every selected segment in one fit, the default; "segment": one fit per
 segment, labelled '<fit>/<segment>'; or a segment-table column: one fit per value), `workers`
@@ -33,6 +34,7 @@ from ..workspace import StageContext, StageRequest, Workspace
 
 STAGE = "point-identify"
 CONFIG_KEYS = {"model", "segments", "where", "fits", "figures", "dt", "group", "workers", "source"}
+PER_FIT = {"model", "where"}
 SEGMENT_KEYS = {"flight", "t0", "t1", "name"}
 TIME_TOL = 1e-9
 
@@ -44,23 +46,34 @@ def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
         if key not in CONFIG_KEYS | FIT_KEYS - {"name"}:
             raise TsidError(f"[{STAGE}] unknown key '{key}' (allowed: "
                             f"{', '.join(sorted(CONFIG_KEYS | FIT_KEYS - {'name'}))})")
-    if not isinstance(config.get("model"), str):
-        raise TsidError(f"[{STAGE}] 'model' (the model file) is required")
-    model = (Path(base) / config["model"]).resolve()
-    if not model.is_file():
-        raise TsidError(f"{model}: model file not found")
     defaults = {k: v for k, v in config.items() if k in FIT_KEYS}
     fits = config.get("fits", [{}])
     if not isinstance(fits, list) or not fits or not all(isinstance(f, dict) for f in fits):
         raise TsidError(f"[{STAGE}] 'fits' must be a list of tables")
-    names = []
+    default_model = config.get("model")
+    if default_model is not None and not isinstance(default_model, str):
+        raise TsidError(f"[{STAGE}] 'model' must be a model file name")
+    names, models, plans = [], [], []
     for i, f in enumerate(fits):
-        opt = fit_options(f, f"[{STAGE}] fits[{i}]", defaults)
+        own = {k: f[k] for k in PER_FIT if k in f}
+        opt = fit_options({k: v for k, v in f.items() if k not in PER_FIT}, f"[{STAGE}] fits[{i}]", defaults)
         if len(fits) > 1 and "name" not in f:
             raise TsidError(f"[{STAGE}] fits[{i}]: 'name' is required when there are several fits")
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", opt.name):
             raise TsidError(f"[{STAGE}] fits[{i}]: name '{opt.name}' may hold only letters, digits, '_', '.', '-'")
         names.append(opt.name)
+        name = own.get("model", default_model)
+        if not isinstance(name, str):
+            raise TsidError(f"[{STAGE}] 'model' (the model file) is required"
+                            + (f" (fits[{i}] has none and there is no stage-level 'model')" if len(fits) > 1 else ""))
+        model = (Path(base) / name).resolve()
+        if not model.is_file():
+            raise TsidError(f"{model}: model file not found")
+        where = own.get("where", config.get("where"))
+        if where is not None and not isinstance(where, str):
+            raise TsidError(f"[{STAGE}] fits[{i}]: 'where' must be a string expression")
+        models.append(model)
+        plans.append({**{k: v for k, v in f.items() if k not in PER_FIT}, "model": str(model), "where": where})
     if len(set(names)) != len(names):
         raise TsidError(f"[{STAGE}] fit names must be unique (got {', '.join(names)})")
     segments = config.get("segments", [])
@@ -75,8 +88,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
         for key in ("t0", "t1"):
             if key in s and (isinstance(s[key], bool) or not isinstance(s[key], int | float)):
                 raise TsidError(f"[{STAGE}] segments[{i}]: '{key}' must be a number (s)")
-    where = config.get("where")
-    if where is not None and not isinstance(where, str):
+    if config.get("where") is not None and not isinstance(config["where"], str):
         raise TsidError(f"[{STAGE}] 'where' must be a string expression")
     figures = config.get("figures", True)
     if not isinstance(figures, bool):
@@ -98,10 +110,10 @@ def plan(work: Workspace, config: dict[str, Any], base: Path) -> StageRequest:
     if work.read_manifest("trim") is not None:
         inputs += [p for p in work.outputs("trim") if p.name == "segments.parquet"]
     params = {
-        "model": str(model), "fits": fits, "defaults": defaults, "segments": segments,
-        "where": where, "figures": figures, "dt": dt, "group": group, "workers": workers, "source": source,
+        "fits": plans, "defaults": defaults, "segments": segments,
+        "figures": figures, "dt": dt, "group": group, "workers": workers, "source": source,
     }
-    return StageRequest(STAGE, params=params, configs=[model], inputs=inputs)
+    return StageRequest(STAGE, params=params, configs=list(dict.fromkeys(models)), inputs=inputs)
 
 
 def segment_table(work: Workspace, inputs: list[Path], segments: list[dict], source: str = "ingest") -> Any:
@@ -217,34 +229,42 @@ def run(ctx: StageContext) -> None:
     from ..estimation.problem import fit_options
 
     p = ctx.params
-    table = select(segment_table(ctx.work, ctx.request.inputs, p["segments"], p.get("source", "ingest")), p["where"])
-    if table.empty:
-        raise TsidError(f"--where \"{p['where']}\" selects no segment")
+    table = segment_table(ctx.work, ctx.request.inputs, p["segments"], p.get("source", "ingest"))
+    chosen = [select(table.assign(row=range(len(table))), f["where"]) for f in p["fits"]]
+    for f, sel in zip(p["fits"], chosen, strict=True):
+        if sel.empty:
+            raise TsidError(f"--where \"{f['where']}\" selects no segment"
+                            + (f" (fit '{f['name']}')" if len(p["fits"]) > 1 else ""))
+    used = sorted({int(r) for sel in chosen for r in sel["row"]})
+    table = table.iloc[used].reset_index(drop=True)
+    at = {old: new for new, old in enumerate(used)}
     seg_names = list(table["segment"])
     segments = load_segments(table)
-    groups = groups_of(table, p["group"])
     units = []
-    for i, raw in enumerate(p["fits"]):
-        opt = fit_options(raw, f"[{STAGE}] fits[{i}]", p["defaults"])
+    for i, (raw, sel) in enumerate(zip(p["fits"], chosen, strict=True)):
+        opt = fit_options({k: v for k, v in raw.items() if k not in PER_FIT}, f"[{STAGE}] fits[{i}]", p["defaults"])
+        rows_of = [at[int(r)] for r in sel["row"]]
+        groups = groups_of(sel.drop(columns=["row"]), p["group"])
         for label, rows in groups:
             name = opt.name if len(groups) == 1 else f"{opt.name}/{label}"
-            units.append((name, opt, rows))
+            units.append((name, opt, [rows_of[j] for j in rows], raw["model"]))
     workers = min(p["workers"] or os.cpu_count() or 1, len(units))
     fits = []
     try:
         if workers <= 1:
-            fits = [fit_unit(p["model"], [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name)
-                    for name, opt, rows in units]
+            fits = [fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name)
+                    for name, opt, rows, model in units]
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = [pool.submit(fit_unit, p["model"], [segments[j] for j in rows],
+                futures = [pool.submit(fit_unit, model, [segments[j] for j in rows],
                                        [seg_names[j] for j in rows], p["dt"], opt, name)
-                           for name, opt, rows in units]
+                           for name, opt, rows, model in units]
                 fits = [f.result() for f in futures]
     except FitFailed as err:
-        raise FitFailed(f"{Path(p['model']).name}: {err}") from None
+        models = {Path(u[3]).name for u in units}
+        raise FitFailed(f"{', '.join(sorted(models))}: {err}") from None
     est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
-    for (label, _, _), fit in zip(units, fits, strict=True):
+    for (label, _, _, model), fit in zip(units, fits, strict=True):
         r = fit.result
         names = fit.segment_names
         for w in fit.warnings:
@@ -277,7 +297,7 @@ def run(ctx: StageContext) -> None:
                 corr_rows.append({"fit": label, "parameter": r.names[a], "other": r.names[b],
                                   "corr": r.corr[a, b]})
         summary.append({
-            "fit": label, "model": p["model"], "converged": r.converged, "iterations": r.iterations,
+            "fit": label, "model": model, "converged": r.converged, "iterations": r.iterations,
             "det_r": r.det_r, "seconds": round(r.seconds, 4), "initial_state": fit.initial_state,
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
