@@ -1,0 +1,194 @@
+"""Lateral-directional point identification over the simulated Transall campaign against the truth.
+
+ingest -> calibrate -> trim -> point-identify with the pipeline's settings, the lateral model
+pipelines/transall/point-lateral.toml (beta, p, r, phi; non-dimensional derivatives about the
+actual c.g., measured qbar and V) fitted by output error to the two bank-to-bank manoeuvres (the
+small one below the 3 deg spoiler threshold, the large one with the spoilers out to 20 deg) and
+the rudder doublet of sysid_h08_v190_f00_cg28 in one fit, each segment with its own estimated
+initial state, one set of offsets CY0, Cl0, Cn0. Outputs beta, p, r, phi and ay_cg.
+
+Truth: the sidecar's local derivatives (body axes, about the actual c.g.). Cl_beta is given at the
+model's alpha_ref: sidecar value + Clb1 (alpha_ref - trim alpha) with Clb1 from truth.toml. The
+comparison is made in dimensional form, as the longitudinal test does: the fit measures
+qbar_cal x C (and qbar_cal / V_cal x C for the rate derivatives) from the motion, so the truth's
+C is scaled by the truth's qbar and V over the calibrated ones (mean over the fitted samples:
+qbar_true/qbar_cal = 1.0016, V_cal/V_true = 0.9991 here: the calibration leaves the unestimated
+qc sensor bias in qbar, 0.16 %, which a non-dimensional derivative of 0.05 % sigma would show).
+
+Well excited (colored-residual corrected relative sigma < 10 %): all 19 derivatives of the
+sidecar's list (CY_beta, CY_p, CY_r, CY_dr; Cl_beta, Cl_p, Cl_r, Cl_da, Cl_dr, Cl_sp_l, Cl_sp_r;
+Cn_beta, Cn_p, Cn_r, Cn_da, Cn_dr, Cn_sp_l, Cn_sp_r), worst CY_r at 2 %: the large bank-to-bank
+reaches 22 deg/s of roll rate and 21 deg of bank, the doublet 3.7 deg of sideslip, and the
+lateral accelerometer pins the side-force derivatives. Each lies within 3 corrected sigmas of the
+truth (asserted). What had to be in the model for that (each measured by refitting):
+- the control-position skew: the recorder's 10 ms on da_l, da_r, dr, sp_l, sp_r (not calibrated)
+  makes Cl_p, Cl_da and the spoilers' Cl 3 % too large (10-12 sigma) when ignored (asserted
+  below); tau_u is estimated with the derivatives and recovers the 10 ms;
+- Cl_beta's alpha dependence: the noise-free truth fitted without it gives Cl_p 0.6 % and Cl_da
+  0.55 % off (12 and 11 sigma); with it the noise-free fit is exact (all 19 to 1e-5);
+- the residual alpha bias d_alpha of the calibrated data (0.05 deg here) in p sin(alpha):
+  without it Cn_p, Cn_da and the spoilers' Cn are 2-3 % off (5-6 sigma).
+Poorly excited or not usable:
+- Cl_beta_alpha (the dihedral's alpha slope, truth -0.40): CRB relative sigma 7 %, but the
+  lateral manoeuvres move alpha by only 0.4 deg, and the control-position noise the output-error
+  sigmas ignore moves the estimate by 3-4 of its corrected sigmas (measured: 8 realisations of
+  the recorder's noise and quantisation on the truth's controls give -0.24 +- 0.14 against a
+  sigma of 0.045). It is a nuisance parameter here (it keeps Cl_p, Cl_da unbiased); the
+  comparison is kept as a strict xfail. The same input noise makes the scatter of the roll
+  derivatives 1.5-3 times their corrected sigma; the estimates below still lie within 3 sigma.
+- d_alpha (relative sigma 23 %): a small bias, within 3 sigma of the data's actual alpha error.
+Sensor residuals recovered (asserted): tau_u against the sidecar's control skews, k_beta against
+the calibrated/true sideslip ratio, d_alpha against the mean true-minus-calibrated alpha.
+
+The fast tests ingest and calibrate only the identification flight (about 15 s in all); the slow
+one runs the campaign pipeline's calibration (pooled over all ten flights).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tsid_cli.pipeline import load_pipeline
+from tsid_cli.stages import calibrate, ingest, point_identify, trim
+from tsid_cli.workspace import Workspace, run_stage
+
+ROOT = Path(__file__).resolve().parents[1]
+LOGS = ROOT / "sample_logs"
+PIPE = ROOT / "pipelines" / "transall"
+FLIGHT = "sysid_h08_v190_f00_cg28"
+MODEL = "point-lateral.toml"
+WHERE = f"(kind == 'bank_to_bank' or kind == 'rudder_doublet') and flight == '{FLIGHT}'"
+WELL_EXCITED = 0.10
+NSIGMA = 3.0
+RATE = {"CY_p", "CY_r", "Cl_p", "Cl_r", "Cn_p", "Cn_r"}
+DERIVATIVES = ["CY_beta", "CY_p", "CY_r", "CY_dr",
+               "Cl_beta", "Cl_p", "Cl_r", "Cl_da", "Cl_dr", "Cl_sp_l", "Cl_sp_r",
+               "Cn_beta", "Cn_p", "Cn_r", "Cn_da", "Cn_dr", "Cn_sp_l", "Cn_sp_r"]
+CONTROLS = ["da_l", "da_r", "dr", "sp_l", "sp_r"]
+
+pytestmark = pytest.mark.skipif(not (LOGS / "truth").is_dir(), reason="sample_logs/ campaign not present")
+
+
+def run(work: Workspace, module, config: dict) -> None:
+    with work.lock():
+        run_stage(work, module.plan(work, config, PIPE), module.run)
+
+
+def identify(work: Workspace, logs: list[str]) -> dict:
+    """ingest -> calibrate -> trim with the pipeline's settings, then the lateral point fit
+    (and the same fit with the control skew held at zero)."""
+    cfg = load_pipeline(PIPE).config
+    run(work, ingest, {**cfg["ingest"], "logs": logs})
+    run(work, calibrate, {**cfg["calibrate"], "figures": False})
+    run(work, trim, cfg["trim"])
+    fits = [{"name": "fit"}, {"name": "no-skew", "fix": ["tau_u"]}]
+    run(work, point_identify, {"model": MODEL, "where": WHERE, "fits": fits, "figures": False, "workers": 1})
+    out = work.stage_dir("point-identify")
+    est = pd.read_parquet(out / "estimates.parquet")
+    return {
+        "est": est[est.fit == "fit"].set_index("parameter"),
+        "no_skew": est[est.fit == "no-skew"].set_index("parameter"),
+        "segments": pd.read_parquet(out / "segments.parquet"),
+        "calibrated": pd.read_parquet(work.stage_dir("calibrate") / f"{FLIGHT}.parquet"),
+    }
+
+
+def fitted_samples(segments: pd.DataFrame, t: np.ndarray) -> np.ndarray:
+    keep = np.zeros(t.shape, bool)
+    for a, b in zip(segments.t0, segments.t1, strict=True):
+        keep |= (t >= a - 1e-9) & (t <= b + 1e-9)
+    return keep
+
+
+def truth_local(result: dict) -> dict[str, float]:
+    """The sidecar's local derivatives in the fit's air-data frame (module docstring)."""
+    meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
+    d, par = meta["local_derivatives"], meta["parameters"]
+    truth = tomllib.loads((PIPE / "truth.toml").read_text())
+    model = tomllib.loads((PIPE / MODEL).read_text())
+    flap = meta["condition"]["flap"]
+    tab = truth["tables"]["Clb1"]
+    clb1 = par["k_clb_alpha"] * float(np.interp(flap, tab["x"], tab["y"]))
+    cal = result["calibrated"]
+    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet")
+    t = cal.t.to_numpy()
+    keep = fitted_samples(result["segments"], t)
+    f_q = np.mean(np.interp(t, tr.t, tr.qbar)[keep] / cal.qbar.to_numpy()[keep])
+    f_v = np.mean(cal.v_tas.to_numpy()[keep] / np.interp(t, tr.t, tr.v_tas)[keep])
+    local = {n: d[n] for n in DERIVATIVES if n != "Cl_beta"}
+    local["Cl_beta"] = d["Cl_beta"] + clb1 * (model["constants"]["alpha_ref"] - meta["trim"]["alpha"])
+    out = {n: v * f_q * (f_v if n in RATE else 1.0) for n, v in local.items()}
+    out["Cl_beta_alpha"] = clb1 * f_q
+    return out
+
+
+def sensor_truth(result: dict) -> dict[str, float]:
+    """What calibration left in the data: control skew, sideslip scale, alpha bias."""
+    meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
+    skews = {s["channel"]: s["skew_s"] for s in meta["sensors"] if s["channel"] in CONTROLS}
+    assert len(skews) == len(CONTROLS) and len(set(skews.values())) == 1
+    cal = result["calibrated"]
+    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet")
+    t = cal.t.to_numpy()
+    keep = fitted_samples(result["segments"], t)
+    beta_true = np.interp(t, tr.t, tr.beta)[keep]
+    slope = np.polyfit(beta_true, cal.beta.to_numpy()[keep], 1)[0]
+    d_alpha = np.mean(np.interp(t, tr.t, tr.alpha)[keep] - cal.alpha.to_numpy()[keep])
+    return {"tau_u": next(iter(skews.values())), "k_beta": slope, "d_alpha": d_alpha}
+
+
+def check(est: pd.DataFrame, truth: dict[str, float], names: list[str]) -> list[str]:
+    """Names whose estimate is farther than NSIGMA corrected sigmas from the truth."""
+    return [f"{n}: {est.value[n]:.5f} +- {est.std_corrected[n]:.5f}, truth {truth[n]:.5f}"
+            for n in names if abs(est.value[n] - truth[n]) > NSIGMA * est.std_corrected[n]]
+
+
+@pytest.fixture(scope="module")
+def one_flight(tmp_path_factory):
+    work = Workspace(tmp_path_factory.mktemp("pi-lateral"))
+    return identify(work, [str(LOGS / f"{FLIGHT}.csv.gz")])
+
+
+def test_fitted_segments_are_the_lateral_manoeuvres(one_flight):
+    seg = one_flight["segments"]
+    assert sorted(seg.kind) == ["bank_to_bank", "bank_to_bank", "rudder_doublet"]
+
+
+def test_well_excited_set_is_the_stated_one(one_flight):
+    est = one_flight["est"]
+    well = {n for n in DERIVATIVES if est.std_corrected[n] / abs(est.value[n]) < WELL_EXCITED}
+    assert well == set(DERIVATIVES)
+
+
+def test_derivatives_within_three_sigma_of_the_truth(one_flight):
+    assert check(one_flight["est"], truth_local(one_flight), DERIVATIVES) == []
+
+
+def test_calibration_residuals_are_recovered(one_flight):
+    assert check(one_flight["est"], sensor_truth(one_flight), ["tau_u", "k_beta", "d_alpha"]) == []
+
+
+def test_ignoring_the_control_skew_biases_the_roll_derivatives(one_flight):
+    est, truth = one_flight["no_skew"], truth_local(one_flight)
+    biased = check(est, truth, ["Cl_p", "Cl_da", "Cl_sp_l", "Cl_sp_r"])
+    assert len(biased) == 4
+    assert all(0.02 < est.value[n] / truth[n] - 1 < 0.05 for n in ["Cl_p", "Cl_da", "Cl_sp_l", "Cl_sp_r"])
+
+
+@pytest.mark.xfail(strict=True, reason="input noise: the dihedral's alpha slope scatters 3-4 corrected "
+                   "sigmas (module docstring)")
+def test_dihedral_alpha_slope_within_three_sigma(one_flight):
+    assert check(one_flight["est"], truth_local(one_flight), ["Cl_beta_alpha"]) == []
+
+
+@pytest.mark.slow
+def test_whole_campaign_calibration_recovers_the_derivatives(tmp_path):
+    logs = [str((PIPE / p).resolve()) for p in load_pipeline(PIPE).logs]
+    result = identify(Workspace(tmp_path), logs)
+    assert check(result["est"], truth_local(result), DERIVATIVES) == []
