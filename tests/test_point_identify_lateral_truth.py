@@ -1,47 +1,51 @@
 """Lateral-directional point identification over the simulated Transall campaign against the truth.
 
-ingest -> calibrate -> trim -> point-identify with the pipeline's settings, the lateral model
-pipelines/transall/point-lateral.toml (beta, p, r, phi; non-dimensional derivatives about the
-actual c.g., measured qbar and V) fitted by output error to the two bank-to-bank manoeuvres (the
-small one below the 3 deg spoiler threshold, the large one with the spoilers out to 20 deg) and
-the rudder doublet of sysid_h08_v190_f00_cg28 in one fit, each segment with its own estimated
-initial state, one set of offsets CY0, Cl0, Cn0. Outputs beta, p, r, phi and ay_cg.
+ingest -> calibrate -> trim -> point-identify with the pipeline's settings; the lateral model
+pipelines/transall/point-lateral.toml (states beta, p, r, phi; non-dimensional derivatives about
+the actual c.g.; measured qbar and V) is fitted by output error to the two bank-to-bank
+manoeuvres (the small one below the 3 deg spoiler threshold, the large one with the spoilers out
+to 20 deg) and the rudder doublet of sysid_h08_v190_f00_cg28 in one fit: each segment with its own
+estimated initial state, one set of offsets CY0, Cl0, Cn0; outputs beta, p, r, phi and ay_cg.
 
-Truth: the sidecar's local derivatives (body axes, about the actual c.g.). Cl_beta is given at the
-model's alpha_ref: sidecar value + Clb1 (alpha_ref - trim alpha) with Clb1 from truth.toml. The
+Truth: the sidecar's local derivatives (body axes, about the actual c.g.), Cl_beta moved to the
+model's alpha_ref with Clb1 of truth.toml (sidecar value + Clb1 (alpha_ref - trim alpha)). The
 comparison is made in dimensional form, as the longitudinal test does: the fit measures
-qbar_cal x C (and qbar_cal / V_cal x C for the rate derivatives) from the motion, so the truth's
-C is scaled by the truth's qbar and V over the calibrated ones (mean over the fitted samples:
-qbar_true/qbar_cal = 1.0016, V_cal/V_true = 0.9991 here: the calibration leaves the unestimated
-qc sensor bias in qbar, 0.16 %, which a non-dimensional derivative of 0.05 % sigma would show).
+qbar_cal C (qbar_cal / V_cal C for the rate derivatives) from the motion, so the truth's C is
+scaled by the truth's qbar and V over the calibrated ones (means over the fitted samples:
+qbar_true / qbar_cal = 1.0017 with the one-flight calibration, which leaves the unestimated qc
+sensor bias in qbar, 1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and
+0.9999). Against the unscaled sidecar values every derivative is within 2.7 sigma as well
+(worst Cn_r, -2.5 and -2.6 sigma).
 
-Well excited (colored-residual corrected relative sigma < 10 %): all 19 derivatives of the
-sidecar's list (CY_beta, CY_p, CY_r, CY_dr; Cl_beta, Cl_p, Cl_r, Cl_da, Cl_dr, Cl_sp_l, Cl_sp_r;
-Cn_beta, Cn_p, Cn_r, Cn_da, Cn_dr, Cn_sp_l, Cn_sp_r), worst CY_r at 2 %: the large bank-to-bank
-reaches 22 deg/s of roll rate and 21 deg of bank, the doublet 3.7 deg of sideslip, and the
-lateral accelerometer pins the side-force derivatives. Each lies within 3 corrected sigmas of the
-truth (asserted). What had to be in the model for that (each measured by refitting):
+Well excited (colored-residual corrected relative sigma < 10 %): all 18 derivatives of the
+sidecar's lateral list, CY_beta CY_p CY_r CY_dr, Cl_beta Cl_p Cl_r Cl_da Cl_dr Cl_sp_l Cl_sp_r,
+Cn_beta Cn_p Cn_r Cn_da Cn_dr Cn_sp_l Cn_sp_r (worst CY_r, 2.1 %): the large bank-to-bank reaches
+22 deg/s of roll rate and 21 deg of bank, the doublet 3.7 deg of sideslip, and the lateral
+accelerometer pins the side-force derivatives. Each lies within 3 corrected sigmas of the truth
+(asserted; largest deviations Cn_r -2.0 sigma, one flight, and -2.6 sigma, campaign). What had
+to be in the model for that (each measured by refitting):
 - the control-position skew: the recorder's 10 ms on da_l, da_r, dr, sp_l, sp_r (not calibrated)
-  makes Cl_p, Cl_da and the spoilers' Cl 3 % too large (10-12 sigma) when ignored (asserted
-  below); tau_u is estimated with the derivatives and recovers the 10 ms;
+  makes Cl_p, Cl_da and the spoilers' Cl 3-4 % too large (9-13 sigma) when ignored (asserted);
+  tau_u, estimated with the derivatives, recovers the 10 ms;
 - Cl_beta's alpha dependence: the noise-free truth fitted without it gives Cl_p 0.6 % and Cl_da
-  0.55 % off (12 and 11 sigma); with it the noise-free fit is exact (all 19 to 1e-5);
-- the residual alpha bias d_alpha of the calibrated data (0.05 deg here) in p sin(alpha):
-  without it Cn_p, Cn_da and the spoilers' Cn are 2-3 % off (5-6 sigma).
-Poorly excited or not usable:
-- Cl_beta_alpha (the dihedral's alpha slope, truth -0.40): CRB relative sigma 7 %, but the
-  lateral manoeuvres move alpha by only 0.4 deg, and the control-position noise the output-error
-  sigmas ignore moves the estimate by 3-4 of its corrected sigmas (measured: 8 realisations of
-  the recorder's noise and quantisation on the truth's controls give -0.24 +- 0.14 against a
-  sigma of 0.045). It is a nuisance parameter here (it keeps Cl_p, Cl_da unbiased); the
-  comparison is kept as a strict xfail. The same input noise makes the scatter of the roll
-  derivatives 1.5-3 times their corrected sigma; the estimates below still lie within 3 sigma.
-- d_alpha (relative sigma 23 %): a small bias, within 3 sigma of the data's actual alpha error.
-Sensor residuals recovered (asserted): tau_u against the sidecar's control skews, k_beta against
-the calibrated/true sideslip ratio, d_alpha against the mean true-minus-calibrated alpha.
+  0.55 % off (5 sigmas of the flight-data fit); with it the noise-free fit is exact (asserted);
+- the residual alpha bias of the calibrated data (0.05 deg) in p sin(alpha): without d_alpha,
+  Cn_p, Cn_da and the spoilers' Cn come out 2-3 % off (5-6 sigma);
+- the residual beta scale k_beta (0.2-0.4 % here; the vane scale factor is known to 0.6 %).
+Not usable, or poorly excited:
+- Cl_beta_alpha (the dihedral's alpha slope, truth -0.40; estimate -0.63 +- 0.045): the CRB says
+  7 %, but the manoeuvres move alpha by 0.4 deg only, and the control-position noise, which the
+  output-error sigmas ignore, scatters it by 3-4 of its corrected sigmas (measured: 8
+  realisations of the recorder's noise and quantisation on the truth's controls give -0.24 with
+  a scatter of 0.14). A nuisance parameter that keeps Cl_p and Cl_da unbiased; its comparison is
+  a strict xfail. The same input noise makes the scatter of the roll derivatives 1.5-3 times
+  their corrected sigma (Cn_r, Cl_r, Cl_p, Cl_da: 1.7-2.2), yet the estimates are within 3 sigma.
+- d_alpha (relative sigma 23 % and 77 %): within 3 sigma of the data's actual alpha error.
+Calibration residuals recovered (asserted): tau_u against the sidecar's control skews, k_beta
+against the calibrated / true sideslip ratio, d_alpha against the mean true-minus-calibrated alpha.
 
-The fast tests ingest and calibrate only the identification flight (about 15 s in all); the slow
-one runs the campaign pipeline's calibration (pooled over all ten flights).
+The fast tests ingest and calibrate only the identification flight (about 20 s in all); the slow
+one runs the campaign pipeline's calibration (pooled over all ten flights, about 1 min).
 """
 
 from __future__ import annotations
@@ -106,26 +110,29 @@ def fitted_samples(segments: pd.DataFrame, t: np.ndarray) -> np.ndarray:
     return keep
 
 
-def truth_local(result: dict) -> dict[str, float]:
-    """The sidecar's local derivatives in the fit's air-data frame (module docstring)."""
+def sidecar_local() -> dict[str, float]:
+    """The sidecar's local derivatives, Cl_beta at the model's alpha_ref, and the dihedral's alpha
+    slope Clb1 (truth.toml table at the flight's flap)."""
     meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
     d, par = meta["local_derivatives"], meta["parameters"]
-    truth = tomllib.loads((PIPE / "truth.toml").read_text())
-    model = tomllib.loads((PIPE / MODEL).read_text())
-    flap = meta["condition"]["flap"]
-    tab = truth["tables"]["Clb1"]
-    clb1 = par["k_clb_alpha"] * float(np.interp(flap, tab["x"], tab["y"]))
+    tab = tomllib.loads((PIPE / "truth.toml").read_text())["tables"]["Clb1"]
+    clb1 = par["k_clb_alpha"] * float(np.interp(meta["condition"]["flap"], tab["x"], tab["y"]))
+    alpha_ref = tomllib.loads((PIPE / MODEL).read_text())["constants"]["alpha_ref"]
+    out = {n: d[n] for n in DERIVATIVES if n != "Cl_beta"}
+    out["Cl_beta"] = d["Cl_beta"] + clb1 * (alpha_ref - meta["trim"]["alpha"])
+    out["Cl_beta_alpha"] = clb1
+    return out
+
+
+def truth_local(result: dict) -> dict[str, float]:
+    """The sidecar's local derivatives in the fit's air-data frame (module docstring)."""
     cal = result["calibrated"]
     tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet")
     t = cal.t.to_numpy()
     keep = fitted_samples(result["segments"], t)
     f_q = np.mean(np.interp(t, tr.t, tr.qbar)[keep] / cal.qbar.to_numpy()[keep])
     f_v = np.mean(cal.v_tas.to_numpy()[keep] / np.interp(t, tr.t, tr.v_tas)[keep])
-    local = {n: d[n] for n in DERIVATIVES if n != "Cl_beta"}
-    local["Cl_beta"] = d["Cl_beta"] + clb1 * (model["constants"]["alpha_ref"] - meta["trim"]["alpha"])
-    out = {n: v * f_q * (f_v if n in RATE else 1.0) for n, v in local.items()}
-    out["Cl_beta_alpha"] = clb1 * f_q
-    return out
+    return {n: v * f_q * (f_v if n in RATE else 1.0) for n, v in sidecar_local().items()}
 
 
 def sensor_truth(result: dict) -> dict[str, float]:
@@ -179,6 +186,28 @@ def test_ignoring_the_control_skew_biases_the_roll_derivatives(one_flight):
     biased = check(est, truth, ["Cl_p", "Cl_da", "Cl_sp_l", "Cl_sp_r"])
     assert len(biased) == 4
     assert all(0.02 < est.value[n] / truth[n] - 1 < 0.05 for n in ["Cl_p", "Cl_da", "Cl_sp_l", "Cl_sp_r"])
+
+
+def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
+    """The same segments of the truth's own trajectory (no sensor errors, no noise): every
+    derivative, the dihedral's alpha slope and the sensor residuals come out exactly."""
+    from tsid_cli.estimation.problem import fit_options, run_fit
+    from tsid_cli.model import load_model
+
+    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet").astype(float)
+    t = tr.t.to_numpy()
+    seg = one_flight["segments"]
+    segments = [{c: tr[c].to_numpy()[(t >= a - 1e-9) & (t <= b + 1e-9)] for c in tr.columns}
+                for a, b in zip(seg.t0, seg.t1, strict=True)]
+    names = [str(s) for s in seg.segment]
+    model = load_model(PIPE / MODEL)
+    fit = run_fit(model, model.prepare(segments, names=names), fit_options({}, "noise-free truth"), names,
+                  segments=segments)
+    value = dict(zip(fit.result.names, fit.result.value, strict=True))
+    truth = sidecar_local()
+    worst = max(abs(value[n] / truth[n] - 1) for n in [*DERIVATIVES, "Cl_beta_alpha"])
+    assert worst < 2e-4
+    assert abs(value["tau_u"]) < 1e-5 and abs(value["k_beta"] - 1) < 1e-5 and abs(value["d_alpha"]) < 1e-6
 
 
 @pytest.mark.xfail(strict=True, reason="input noise: the dihedral's alpha slope scatters 3-4 corrected "
