@@ -12,9 +12,8 @@ model's alpha_ref with Clb1 of truth.toml (sidecar value + Clb1 (alpha_ref - tri
 comparison is made in dimensional form, as the longitudinal test does: the fit measures
 qbar_cal C (qbar_cal / V_cal C for the rate derivatives) from the motion, so the truth's C is
 scaled by the truth's qbar and V over the calibrated ones (means over the fitted samples:
-qbar_true / qbar_cal = 1.0017 with the one-flight calibration, which leaves the unestimated qc
-sensor bias in qbar, 1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and
-0.9999). Against the unscaled sidecar values every derivative is within 2.7 sigma as well
+qbar_true / qbar_cal = 1.0017 with the one-flight calibration, which leaves qbar 0.17 % low,
+1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and 0.9999). Against the unscaled sidecar values every derivative is within 2.7 sigma as well
 (worst Cn_r, -2.5 and -2.6 sigma).
 
 Well excited (colored-residual corrected relative sigma < 10 %): all 18 derivatives of the
