@@ -13,8 +13,8 @@ comparison is made in dimensional form, as the longitudinal test does: the fit m
 qbar_cal C (qbar_cal / V_cal C for the rate derivatives) from the motion, so the truth's C is
 scaled by the truth's qbar and V over the calibrated ones (means over the fitted samples:
 qbar_true / qbar_cal = 1.0017 with the one-flight calibration, which leaves qbar 0.17 % low,
-1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and 0.9999). Against the unscaled sidecar values every derivative is within 2.7 sigma as well
-(worst Cn_r, -2.5 and -2.6 sigma).
+1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and 0.9999). Against the
+unscaled sidecar values every derivative is within 2.7 sigma as well (worst Cn_r, -2.5 and -2.6).
 
 Well excited (colored-residual corrected relative sigma < 10 %): all 18 derivatives of the
 sidecar's lateral list, CY_beta CY_p CY_r CY_dr, Cl_beta Cl_p Cl_r Cl_da Cl_dr Cl_sp_l Cl_sp_r,
