@@ -37,8 +37,8 @@ Not usable, or poorly excited:
   output-error sigmas ignore, scatters it by 3-4 of its corrected sigmas (measured: 8
   realisations of the recorder's noise and quantisation on the truth's controls give -0.24 with
   a scatter of 0.14). A nuisance parameter that keeps Cl_p and Cl_da unbiased; its comparison is
-  a strict xfail. The same input noise makes the scatter of the roll derivatives 1.5-3 times
-  their corrected sigma (Cn_r, Cl_r, Cl_p, Cl_da: 1.7-2.2), yet the estimates are within 3 sigma.
+  a strict xfail. The same input noise makes the scatter of Cl_p, Cl_r, Cl_da, Cl_sp_l 1.9-2.2
+  times their corrected sigma, of Cn_r 1.7 (others 0.6-1.5); the estimates are within 3 sigma.
 - d_alpha (relative sigma 23 % and 77 %): within 3 sigma of the data's actual alpha error.
 Calibration residuals recovered (asserted): tau_u against the sidecar's control skews, k_beta
 against the calibrated / true sideslip ratio, d_alpha against the mean true-minus-calibrated alpha.
