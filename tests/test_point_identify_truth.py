@@ -69,7 +69,7 @@ def identify(work: Workspace, logs: list[str]) -> pd.DataFrame:
     run(work, point_identify, {**cfg["point-identify"], "figures": False, "workers": 1})
     est = pd.read_parquet(work.stage_dir("point-identify") / "estimates.parquet")
     seg = pd.read_parquet(work.stage_dir("point-identify") / "segments.parquet")
-    return est.set_index("parameter"), seg.iloc[0]
+    return est[est.fit == "short-period"].set_index("parameter"), seg[seg.kind == "elevator_3211"].iloc[0]
 
 
 def truth_dimensional(segment) -> dict[str, float]:

@@ -313,9 +313,12 @@ def _output_units(model, outputs: list[str]) -> list[str]:
     return [_unit_of(n) for n in outputs]
 
 
+SURFACES = ("de", "da", "dr", "flap", "sp_l", "sp_r")
+
+
 def _unit_of(name: str) -> str:
     """SI unit of a canonical channel name (CONVENTIONS.md); '' when not canonical."""
-    if name in ANGLE_STATES or name in ("de", "da", "dr", "flap") or name.startswith(("de_", "da_", "dr_")):
+    if name in ANGLE_STATES or name in SURFACES or name.startswith(("de_", "da_", "dr_")):
         return "rad"
     if name in RATE_STATES:
         return "rad/s"
