@@ -23,7 +23,7 @@ TRANSALL = ROOT / "pipelines" / "transall"
 def test_default_campaign_covers_the_programme():
     camp = C.load_campaign(TRANSALL / "campaign.toml")
     kinds = {t.kind for t in camp.tests}
-    assert kinds == {"sysid", "speedbrake", "gear", "ramp", "loaddrop"}
+    assert kinds == {"sysid", "speedbrake", "gear", "ramp", "loaddrop", "turn", "stall"}
     names = [t.name for t in camp.tests]
     assert len(names) == len(set(names))
     sb = [t for t in camp.tests if t.kind == "speedbrake"]

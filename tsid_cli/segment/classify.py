@@ -7,9 +7,11 @@ from the response).
 - rudder: 2 alternating adjacent pulses of similar width -> rudder_doublet;
 - power lever or thrust activity -> thrust_input; speed-brake, gear, ramp-door moves ->
   speed_brake, gear, ramp_door; load release -> load_drop;
-- `turns`: |phi| above `phi_min` (rad) for at least `min_s` with the aileron near trim -> turn;
+- `turns`: |phi| above `phi_min` (rad) for at least `min_s` with the aileron near trim -> turn,
+  from the roll-in to the roll-out aileron activity;
 - `stall_approaches`: alpha rising by at least `rise` (rad) at a steady rate over at least
-  `min_s` while the speed falls, or the stall-warning discrete -> stall_approach;
+  `min_s` while the speed falls, or the stall-warning discrete -> stall_approach, from the
+  elevator's departure from trim (`onset`) to the end of the recovery push;
 - anything else is `other`. Widths and times in s.
 """
 
@@ -54,33 +56,94 @@ def classify(act: Activity, role: str, pulse_max_s: float = 5.0, tolerance: floa
     return "other"
 
 
-def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: float = 0.26,
-          min_s: float = 10.0) -> list[Activity]:
-    """Sustained banked flight: smoothed |phi| > phi_min for >= min_s with the aileron mostly
-    quiet (aileron_active: bool per sample, True inside aileron pulses)."""
+def onset(t: np.ndarray, y: np.ndarray, near: float) -> float:
+    """Time (s) a signal leaves its steady level for good around `near` (s): its level and noise
+    from the 6 s ending 2 s before `near`, the first crossing after near - 4 s of 6 noise sigmas
+    (at least 0.05 % of the level's scale) that holds for 1 s, extrapolated back to the level
+    along the local slope (by at most 2 s)."""
     dt = float(np.median(np.diff(t)))
-    banked = np.abs(smooth(phi, dt, 1.0)) > phi_min
+    ys = smooth(y, dt, 0.2)
+    pre = (t >= near - 8.0) & (t < near - 2.0)
+    if pre.sum() < 10:
+        pre = t < near
+    level = float(np.median(ys[pre]))
+    post = (t >= near + 3.0) & (t <= near + 6.0)
+    sign = 1.0 if not post.any() or np.median(ys[post]) >= level else -1.0
+    dev = sign * (ys - level)
+    noise = 1.4826 * float(np.median(np.abs(y[pre] - np.median(y[pre])))) if pre.sum() >= 10 else 0.0
+    over = dev > max(6.0 * noise, 5e-4 * max(abs(level), 1.0))
+    hold = max(1, int(round(1.0 / dt)))
+    for i0, i1 in runs(over & (t >= near - 4.0)):
+        if i1 - i0 >= hold or i1 == t.size:
+            slope = sign * np.gradient(smooth(y, dt, 0.3), dt)[i0]
+            back = dev[i0] / slope if slope > 0 else 0.0
+            return float(t[i0] - min(back, 2.0))
+    return float(near)
+
+
+def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: float = 0.26,
+          min_s: float = 10.0, aileron: list[Activity] | None = None, level: float = 0.035) -> list[Activity]:
+    """Sustained banked flight: smoothed |phi| > phi_min (rad) for >= min_s with the aileron
+    mostly quiet (aileron_active: bool per sample, True inside aileron pulses). The turn runs
+    from roll-in to roll-out: from the start of the aileron activity that rolls in (the last
+    time |phi| < `level` before the bank when there is none) to the end of the one that rolls
+    out (the first time |phi| < `level` after it)."""
+    dt = float(np.median(np.diff(t)))
+    phs = np.abs(smooth(phi, dt, 1.0))
+    banked = phs > phi_min
+    flat = np.abs(smooth(phi, dt, 0.5)) < level
     out = []
     for i0, i1 in runs(banked):
-        if (i1 - i0) * dt >= min_s and aileron_active[i0:i1].mean() < 0.3:
-            out.append(Activity("phi", float(t[i0]), float(t[i1 - 1]), kind="turn"))
+        if (i1 - i0) * dt < min_s or aileron_active[i0:i1].mean() >= 0.3:
+            continue
+        before = np.flatnonzero(flat[:i0])
+        after = np.flatnonzero(flat[i1:])
+        ta = float(t[before[-1]]) if before.size else float(t[0])
+        tb = float(t[i1 + after[0]]) if after.size else float(t[-1])
+        rin = [a for a in aileron or [] if a.t1 >= ta - 1.0 and a.t0 <= t[i0]]
+        rout = [a for a in aileron or [] if a.t0 <= tb + 1.0 and a.t1 >= t[i1 - 1]]
+        t0 = min((a.t0 for a in rin), default=ta)
+        t1 = max((a.t1 for a in rout), default=tb)
+        out.append(Activity("phi", t0, t1, kind="turn"))
     return out
 
 
-def stall_approaches(t: np.ndarray, alpha: np.ndarray, v_tas: np.ndarray, warning: np.ndarray | None = None,
-                     rise: float = 0.07, min_s: float = 10.0) -> list[Activity]:
-    """Slow decelerations to high alpha (see module doc)."""
+def stall_approaches(t: np.ndarray, alpha: np.ndarray, v_tas: np.ndarray, de: np.ndarray | None = None,
+                     warning: np.ndarray | None = None, rise: float = 0.07, min_s: float = 10.0) -> list[Activity]:
+    """Slow decelerations to high alpha: alpha (averaged over 5 s) rising faster than
+    0.1 rise / min_s (rad/s) while the speed falls, for at least min_s (gaps below 3 s bridged,
+    so that doublets on the way do not cut it) and by at least `rise` (rad); or the stall-warning
+    discrete. The approach starts where the pilot starts to pull (the elevator's departure from
+    trim, else alpha's: `onset`) and ends when his recovery push is complete (the first maximum
+    of the elevator after the alpha peak; else the alpha peak)."""
     dt = float(np.median(np.diff(t)))
-    a = smooth(alpha, dt, 2.0)
-    v = smooth(v_tas, dt, 2.0)
-    climbing = (np.gradient(a, dt) > 0.2 * rise / min_s) & (np.gradient(v, dt) < 0.0)
-    found = []
+    a = smooth(alpha, dt, 5.0)
+    v = smooth(v_tas, dt, 5.0)
+    climbing = (np.gradient(a, dt) > 0.1 * rise / min_s) & (np.gradient(v, dt) < 0.0)
+    merged: list[list[int]] = []
     for i0, i1 in runs(climbing):
-        if (i1 - i0) * dt >= min_s and a[i1 - 1] - a[i0] >= rise:
-            found.append((i0, i1))
+        if merged and (i0 - merged[-1][1]) * dt <= 3.0:
+            merged[-1][1] = i1
+        else:
+            merged.append([i0, i1])
+    found = [(i0, i1) for i0, i1 in merged if (i1 - i0) * dt >= min_s and a[i1 - 1] - a[i0] >= rise]
     if warning is not None:
         for i0, i1 in runs(warning > 0.5):
             j0 = max(0, i0 - int(min_s / dt))
             if not any(a0 <= i0 <= a1 for a0, a1 in found):
                 found.append((j0, i1))
-    return [Activity("alpha", float(t[i0]), float(t[i1 - 1]), kind="stall_approach") for i0, i1 in sorted(found)]
+    out = []
+    a1s = smooth(alpha, dt, 1.0)
+    ref = de if de is not None else alpha
+    for i0, i1 in sorted(found):
+        t0 = onset(t, ref, float(t[i0]))
+        near = (t >= t[i1 - 1] - 3.0) & (t <= t[i1 - 1] + 6.0)
+        k = int(np.flatnonzero(near)[np.argmax(a1s[near])])
+        t1 = float(t[k])
+        if de is not None:
+            d = smooth(de, dt, 0.5)
+            up = np.flatnonzero((np.diff(d[k:]) < 0.0) & (t[k + 1:] <= t[k] + 10.0))
+            if up.size:
+                t1 = float(t[k + up[0]])
+        out.append(Activity("alpha", t0, t1, kind="stall_approach"))
+    return out

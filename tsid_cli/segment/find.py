@@ -23,14 +23,15 @@ from .steady import Thresholds, steady
 ROLES = {
     "elevator": ("de",), "aileron": ("da",), "rudder": ("dr",), "thrust": ("pla", "pla_1", "thrust"),
     "speed_brake": ("dsb",), "gear": ("gear",), "ramp": ("ramp",), "load": ("load_release",),
-    "load_exit": ("load_exit",), "event": ("event",),
+    "load_exit": ("load_exit",), "event": ("event",), "bank": ("phi",), "alpha": ("alpha", "alpha_vane"),
+    "airspeed": ("v_tas",), "stall_warning": ("stall_warning",),
 }
 CONTROLS = ("elevator", "aileron", "rudder", "thrust")
 MOVES = ("speed_brake", "gear", "ramp")
 POST_S = {
     "elevator_3211": 6.0, "elevator_pulse": 25.0, "bank_to_bank": 6.0, "rudder_doublet": 10.0,
     "thrust_input": 10.0, "speed_brake": 5.0, "gear": 5.0, "ramp_door": 5.0, "load_drop": 10.0,
-    "turn": 0.0, "stall_approach": 2.0, "other": 5.0,
+    "turn": 5.0, "stall_approach": 3.0, "other": 5.0,
 }
 
 
@@ -76,6 +77,7 @@ def activities(t: np.ndarray, cols: dict[str, np.ndarray], cfg: Config) -> tuple
     found: list[cut.Activity] = []
     active = np.zeros(t.size, bool)
     aileron_active = np.zeros(t.size, bool)
+    aileron: list[cut.Activity] = []
     for role in CONTROLS:
         ch = channel_for(cols, cfg, role)
         if ch is None:
@@ -105,6 +107,8 @@ def activities(t: np.ndarray, cols: dict[str, np.ndarray], cfg: Config) -> tuple
             act.kind = C.classify(act, role, cfg.pulse_max_s)
             active[(t >= act.t0) & (t <= act.t1)] = True
             found.append(act)
+            if role == "aileron":
+                aileron.append(act)
     for role in MOVES:
         ch = channel_for(cols, cfg, role)
         if ch is None:
@@ -125,11 +129,18 @@ def activities(t: np.ndarray, cols: dict[str, np.ndarray], cfg: Config) -> tuple
             t1 = float(later[0]) if later.size else t0 + cfg.load_travel_s
             found.append(cut.Activity(ld, float(t0), t1, kind="load_drop"))
             active[(t >= t0) & (t <= t1)] = True
-    if "phi" in cols:
-        found += C.turns(t, cols["phi"], aileron_active, cfg.turn_phi, cfg.turn_min_s)
-    if "alpha" in cols and "v_tas" in cols:
-        found += C.stall_approaches(t, cols["alpha"], cols["v_tas"], cols.get("stall_warning"),
-                                    cfg.stall_rise, cfg.stall_min_s)
+    flown = []
+    bank, alpha, speed = (channel_for(cols, cfg, r) for r in ("bank", "alpha", "airspeed"))
+    if bank:
+        flown += C.turns(t, cols[bank], aileron_active, cfg.turn_phi, cfg.turn_min_s, aileron)
+    if alpha and speed:
+        de, warn = channel_for(cols, cfg, "elevator"), channel_for(cols, cfg, "stall_warning")
+        flown += C.stall_approaches(t, cols[alpha], cols[speed], cols[de] if de else None,
+                                    cols[warn] if warn else None, cfg.stall_rise, cfg.stall_min_s)
+    for m in flown:
+        active[(t >= m.t0) & (t <= m.t1)] = True
+    # a turn or stall approach owns every input inside it (roll-in and -out, doublets, corrections)
+    found = [a for a in found if not any(a.t0 <= m.t1 and a.t1 >= m.t0 for m in flown)] + flown
     found.sort(key=lambda a: a.t0)
     return found, active
 

@@ -41,9 +41,14 @@ TAU_SPOILER_S = 0.08
 TAU_PILOT_NOISE_S = 0.5
 PILOT_RISE_S = 0.15       # a pilot's "step" takes this long
 EVENT_S = 0.5
+STALL_KICK_DEG = 0.5      # a stall approach starts with a definite pull: alpha +0.5 deg in 1 s
+STALL_KICK_S = 1.0
 MANOEUVRES = ("elevator_3211", "elevator_pulse", "bank_to_bank", "rudder_doublet", "throttle_step",
-              "elevator_step", "hold")
-KINDS = ("sysid", "speedbrake", "gear", "ramp", "loaddrop", "hold")
+              "elevator_step", "hold", "level_turn", "stall_approach")
+PILOTED = ("level_turn", "stall_approach")   # flown closed loop by the pilot model (pilot.py)
+KINDS = ("sysid", "speedbrake", "gear", "ramp", "loaddrop", "hold", "turn", "stall")
+SURFACES = ("de", "da", "dr")
+G = 9.80665
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,17 @@ class Mac:
 
 
 @dataclass(frozen=True)
+class Doublet:
+    """A doublet superimposed on a piloted manoeuvre: +A for width_s, -A for width_s, on a
+    surface (de, da, dr); at_s from the start of the turn's hold or of the stall approach."""
+
+    at_s: float
+    amplitude_deg: float
+    width_s: float = 1.0
+    surface: str = "de"
+
+
+@dataclass(frozen=True)
 class Manoeuvre:
     kind: str
     at_s: float
@@ -71,6 +87,27 @@ class Manoeuvre:
     auto_unit: bool = False   # 3-2-1-1 unit from the true airspeed: clip(75 / V, 0.4, 1.2) s
     max_deg: float | None = None
     min_deg: float | None = None
+    # piloted manoeuvres (level_turn, stall_approach)
+    bank_deg: float = 30.0          # level turn: bank held (deg), its direction, hold time (s)
+    direction: str = "right"
+    hold_s: float = 30.0
+    roll_rate_deg_s: float = 5.0    # roll-in and roll-out rate (deg/s)
+    alpha_deg: float = 10.0         # stall approach: alpha reached (deg), speed bleed (kt/s CAS)
+    bleed_kt_s: float = 1.0
+    recover_deg: float = 3.0        # recovery: alpha lowered by this (deg) in recover_s (s)
+    recover_s: float = 3.0
+    doublets: tuple[Doublet, ...] = ()
+
+
+LEGACY = ("kind", "at_s", "amplitude", "width_s", "auto_unit", "max_deg", "min_deg")
+
+
+def manoeuvre_record(m: Manoeuvre) -> dict:
+    """The manoeuvre as the truth sidecar lists it (the open-loop kinds with their own fields only)."""
+    from dataclasses import asdict
+
+    rec = asdict(m)
+    return rec if m.kind in PILOTED else {k: rec[k] for k in LEGACY}
 
 
 @dataclass(frozen=True)
@@ -256,12 +293,18 @@ def _sequence(spec: Any, path: Path, name: str) -> tuple[float, tuple[Manoeuvre,
     return _num(spec, "duration_s", path, where), tuple(sorted(out, key=lambda m: m.at_s))
 
 
+TURN_KEYS = {"kind", "at_s", "bank_deg", "direction", "hold_s", "roll_rate_deg_s", "doublets"}
+STALL_KEYS = {"kind", "at_s", "alpha_deg", "bleed_kt_s", "recover_deg", "recover_s", "doublets"}
+
+
 def _manoeuvre(m: Any, path: Path, where: str) -> Manoeuvre:
     if not isinstance(m, dict):
         raise TsidError(f"{path}: {where} must be a table")
+    kind = m.get("kind")
+    if kind in PILOTED:
+        return _piloted(m, kind, path, where)
     _keys(m, {"kind", "at_s", "amplitude_deg", "amplitude", "width_s", "unit_s", "max_deg", "min_deg"},
           path, where)
-    kind = m.get("kind")
     if kind not in MANOEUVRES:
         raise TsidError(f"{path}: {where}: kind {kind!r} is not one of {', '.join(MANOEUVRES)}")
     unit = m.get("unit_s", m.get("width_s", 1.0))
@@ -273,6 +316,44 @@ def _manoeuvre(m: Any, path: Path, where: str) -> Manoeuvre:
         max_deg=None if "max_deg" not in m else float(m["max_deg"]),
         min_deg=None if "min_deg" not in m else float(m["min_deg"]),
     )
+
+
+def _piloted(m: dict, kind: str, path: Path, where: str) -> Manoeuvre:
+    """A level turn or a stall approach (keys in docs/simulate.md), checked."""
+    _keys(m, TURN_KEYS if kind == "level_turn" else STALL_KEYS, path, where)
+    out = Manoeuvre(kind=kind, at_s=_num(m, "at_s", path, where))
+    fields = {}
+    if kind == "level_turn":
+        for key, lo, hi in (("bank_deg", 15.0, 60.0), ("hold_s", 5.0, 300.0), ("roll_rate_deg_s", 1.0, 15.0)):
+            fields[key] = _num(m, key, path, where, getattr(out, key))
+            if not lo <= fields[key] <= hi:
+                raise TsidError(f"{path}: {where} '{key}' must lie in {lo:g}..{hi:g}, got {fields[key]:g}")
+        fields["direction"] = m.get("direction", "right")
+        if fields["direction"] not in ("left", "right"):
+            raise TsidError(f"{path}: {where} 'direction' must be \"left\" or \"right\", got {fields['direction']!r}")
+        span = fields["hold_s"]
+    else:
+        for key, lo, hi in (("alpha_deg", 2.0, 11.0), ("bleed_kt_s", 0.2, 3.0), ("recover_deg", 0.5, 10.0),
+                            ("recover_s", 1.0, 20.0)):
+            fields[key] = _num(m, key, path, where, getattr(out, key))
+            if not lo <= fields[key] <= hi:
+                raise TsidError(f"{path}: {where} '{key}' must lie in {lo:g}..{hi:g}, got {fields[key]:g}")
+        span = None
+    doublets = []
+    for j, d in enumerate(m.get("doublets", [])):
+        w = f"{where} doublets[{j}]"
+        _keys(d, {"at_s", "amplitude_deg", "width_s", "surface"}, path, w)
+        surface = d.get("surface", "de")
+        if surface not in SURFACES or (kind == "level_turn" and surface != "de"):
+            allowed = "de" if kind == "level_turn" else ", ".join(SURFACES)
+            raise TsidError(f"{path}: {w} 'surface' must be one of {allowed}, got {surface!r}")
+        dbl = Doublet(_num(d, "at_s", path, w), _num(d, "amplitude_deg", path, w),
+                      _num(d, "width_s", path, w, 1.0), surface)
+        if dbl.at_s < 0 or dbl.width_s <= 0 or (span is not None and dbl.at_s + 2 * dbl.width_s > span):
+            raise TsidError(f"{path}: {w}: the doublet ({dbl.at_s:g} s + 2 x {dbl.width_s:g} s) must lie "
+                            + (f"within the hold (0..{span:g} s)" if span is not None else "after the start"))
+        doublets.append(dbl)
+    return replace(out, doublets=tuple(sorted(doublets, key=lambda d: d.at_s)), **fields)
 
 
 def _seq(sequences: dict, name: Any, path: Path, where: str, offset: float = 0.0):
@@ -422,7 +503,8 @@ def _explicit(spec: Any, base: dict, sequences: dict, path: Path, i: int) -> Tes
         raise TsidError(f"{path}: {where}: needs name = \"...\"")
     kind = spec.get("kind", "sysid")
     if kind not in KINDS or kind == "loaddrop":
-        raise TsidError(f"{path}: {where}: kind {kind!r} is not one of sysid, speedbrake, gear, ramp, hold")
+        raise TsidError(f"{path}: {where}: kind {kind!r} is not one of "
+                        "sysid, speedbrake, gear, ramp, hold, turn, stall")
     dur, ms = (0.0, ())
     if "sequence" in spec:
         dur, ms = _seq(sequences, spec["sequence"], path, where)
@@ -524,16 +606,101 @@ def amplitude_scale(test: Test, qbar: float) -> float:
     return float(np.clip(test.amplitude_qbar_pa / qbar, 0.5, 2.0))
 
 
+@dataclass
+class Plan:
+    """What the pilot model (pilot.py) holds in a piloted test, per sample: the bank reference
+    phi_ref (rad) and its rate p_ref (rad/s); alpha_ref (rad) when the pilot flies alpha (stall
+    approaches), else None and he holds the altitude of the start."""
+
+    phi_ref: np.ndarray
+    p_ref: np.ndarray
+    alpha_ref: np.ndarray | None = None
+
+
+def doublet(t: np.ndarray, at_s: float, amplitude: float, width_s: float, rng: np.random.Generator) -> np.ndarray:
+    """+A for width_s then -A for width_s from at_s, each edge scattered by 5 % of the width."""
+    e = [at_s]
+    for _ in range(2):
+        e.append(e[-1] + width_s * (1.0 + 0.05 * rng.standard_normal()))
+    return pulses(t, e, [amplitude, -amplitude], PILOT_RISE_S)
+
+
+def _turn(m: Manoeuvre, t: np.ndarray, rng, scale: float, cmd: dict, plan: Plan) -> list[tuple[float, str]]:
+    """Roll into a steady bank at roll_rate, hold it hold_s with elevator doublets, roll out:
+    the bank reference the pilot flies, the doublets on his elevator command, the events."""
+    from scipy.integrate import cumulative_trapezoid
+
+    sign = -1.0 if m.direction == "left" else 1.0
+    roll = m.bank_deg / m.roll_rate_deg_s
+    t0 = m.at_s + 0.1 * rng.standard_normal()
+    t_out = t0 + roll + m.hold_s
+    p = pulses(t, [t0, t0 + roll], [1.0], PILOT_RISE_S) - pulses(t, [t_out, t_out + roll], [1.0], PILOT_RISE_S)
+    p *= sign * m.roll_rate_deg_s * DEG
+    plan.p_ref += p
+    plan.phi_ref += cumulative_trapezoid(p, t, initial=0.0)
+    events = [(t0, "level_turn")]
+    for d in m.doublets:
+        td = t0 + roll + d.at_s + 0.1 * rng.standard_normal()
+        amp = d.amplitude_deg * scale * (1.0 + 0.05 * rng.standard_normal())
+        cmd[d.surface] += doublet(t, td, amp, d.width_s, rng) * DEG
+        events.append((td, f"doublet_{d.surface}"))
+    return events + [(t_out, "roll_out"), (t_out + roll, "level_turn_end")]
+
+
+def _stall(m: Manoeuvre, test: Test, trim: dict, t: np.ndarray, rng, scale: float, cmd: dict,
+           plan: Plan) -> list[tuple[float, str]]:
+    """From trim raise alpha so that the speed bleeds at bleed_kt_s (level-flight lift at the
+    falling speed: CL = CL_trim (V0 / V)^2, power held) up to alpha_deg, starting with a pull of
+    STALL_KICK_DEG in STALL_KICK_S that fades out by the end; then recover: alpha lowered by
+    recover_deg in recover_s and held; doublets on the pilot's commands; the events."""
+    a0, cl0, cla = trim["alpha"], trim["cl"], trim["cl_alpha"]
+    a1 = m.alpha_deg * DEG
+    if a1 < a0 + 2.0 * DEG:
+        raise TsidError(f"test '{test.name}': stall approach to alpha {m.alpha_deg:g} deg is not 2 deg above the "
+                        f"trim alpha ({math.degrees(a0):.1f} deg); fly it slower or to a higher alpha")
+    ratio = math.sqrt(cl0 / (cl0 + cla * (a1 - a0)))          # speed at alpha_deg / trim speed
+    dur = test.speed_kcas * (1.0 - ratio) / m.bleed_kt_s
+    t0 = m.at_s + 0.1 * rng.standard_normal()
+    t1 = t0 + dur
+    s = np.clip((t - t0) / dur, 0.0, 1.0)
+    v = 1.0 - (1.0 - ratio) * s
+    rise = cl0 * (1.0 / v ** 2 - 1.0) / cla + STALL_KICK_DEG * DEG * smooth_step(t, t0, STALL_KICK_S) * (1.0 - s)
+    back = (a1 - a0) - m.recover_deg * DEG * smooth_step(t, t1, m.recover_s)
+    if plan.alpha_ref is None:
+        plan.alpha_ref = np.full(t.size, a0)
+    plan.alpha_ref += np.where(t < t1, rise, back)
+    events = [(t0, "stall_approach")]
+    for d in m.doublets:
+        td = t0 + d.at_s + 0.1 * rng.standard_normal()
+        if td + 2.2 * d.width_s > t1:
+            raise TsidError(f"test '{test.name}': stall-approach doublet at {d.at_s:g} s ends after the recovery "
+                            f"starts ({dur:.1f} s into the approach)")
+        amp = d.amplitude_deg * scale * (1.0 + 0.05 * rng.standard_normal())
+        cmd[d.surface] += doublet(t, td, amp, d.width_s, rng) * DEG
+        events.append((td, f"doublet_{d.surface}"))
+    return events + [(t1, "stall_recovery"), (t1 + m.recover_s, "stall_approach_end")]
+
+
 def schedule(test: Test, trim: dict[str, float], t: np.ndarray, rng: np.random.Generator) -> tuple[dict, list]:
     """Input time histories (SI) of one test and its events [(t s, label)].
 
-    trim: de (rad), pla (lever fraction), v_tas (m/s), qbar (Pa) of the trimmed start."""
+    trim: de (rad), pla (lever fraction), v_tas (m/s), qbar (Pa) of the trimmed start; tests
+    with a stall approach also alpha (rad), cl and cl_alpha (1/rad) of the trim. A test with
+    piloted manoeuvres gets sig["pilot"], the `Plan` that pilot.fly closes the loop on (its
+    surfaces here are trim + doublets + stick noise, without the pilot's corrections)."""
     dt = float(t[1] - t[0])
     n = t.size
     scale = amplitude_scale(test, trim["qbar"])
     cmd = {k: np.zeros(n) for k in ("de", "da", "dr", "pla")}
     events: list[tuple[float, str]] = []
+    plan = Plan(np.zeros(n), np.zeros(n)) if any(m.kind in PILOTED for m in test.manoeuvres) else None
     for m in test.manoeuvres:
+        if m.kind == "level_turn":
+            events += _turn(m, t, rng, scale, cmd, plan)
+            continue
+        if m.kind == "stall_approach":
+            events += _stall(m, test, trim, t, rng, scale, cmd, plan)
+            continue
         jit = 1.0 + 0.05 * rng.standard_normal()
         amp = m.amplitude * (1.0 if m.kind in ("throttle_step", "elevator_step") else scale) * jit
         if m.max_deg is not None:
@@ -571,8 +738,7 @@ def schedule(test: Test, trim: dict[str, float], t: np.ndarray, rng: np.random.G
     de = trim["de"] + first_order(cmd["de"], dt, TAU_ELEVATOR_S)
     da = first_order(cmd["da"], dt, TAU_AILERON_S)
     dr = first_order(cmd["dr"], dt, TAU_RUDDER_S)
-    sp_r = first_order(spoiler(np.maximum(-da, 0.0) / DEG), dt, TAU_SPOILER_S) * DEG
-    sp_l = first_order(spoiler(np.maximum(da, 0.0) / DEG), dt, TAU_SPOILER_S) * DEG
+    sp_l, sp_r = spoilers(da, dt)
     pla = np.clip(trim["pla"] + cmd["pla"], 0.0, 1.0)
     dsb = np.zeros(n)
     if test.sb_level > 0:
@@ -594,4 +760,14 @@ def schedule(test: Test, trim: dict[str, float], t: np.ndarray, rng: np.random.G
             button[(t >= t0) & (t < t0 + EVENT_S)] = 1.0
     sig = {"de": de, "da": da, "dr": dr, "sp_l": sp_l, "sp_r": sp_r, "pla": pla, "dsb": dsb,
            "flap": np.full(n, test.flap_deg * DEG), "gear": gear, "ramp": ramp, "event": button}
+    if plan is not None:
+        sig["pilot"] = plan
     return sig, sorted(events)
+
+
+def spoilers(da: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right spoiler deflections (rad) for an aileron history da (rad): the spoiler of
+    the wing whose aileron goes up, by the schedule, through its actuator."""
+    sp_r = first_order(spoiler(np.maximum(-da, 0.0) / DEG), dt, TAU_SPOILER_S) * DEG
+    sp_l = first_order(spoiler(np.maximum(da, 0.0) / DEG), dt, TAU_SPOILER_S) * DEG
+    return sp_l, sp_r

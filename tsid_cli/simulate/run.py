@@ -127,27 +127,34 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     phases["trim_and_inputs_s"] = time.perf_counter() - t_phase
 
     phases["integrate_s"] = phases["record_and_write_s"] = 0.0
-    summary_tests = []
-    chunks = math.ceil(len(tests) / BATCH_MAX)
-    for c in range(chunks):
-        part = slice(c * BATCH_MAX, (c + 1) * BATCH_MAX)
+    entries: dict[int, dict] = {}
+    # open-loop tests in calls of BATCH_MAX; piloted tests (pilot.fly: a few calls each) after them
+    flown = [i for i, p in enumerate(prepared) if p["plan"] is None]
+    piloted = [i for i, p in enumerate(prepared) if p["plan"] is not None]
+    groups = [(False, flown[c:c + BATCH_MAX]) for c in range(0, len(flown), BATCH_MAX)]
+    groups += [(True, piloted[c:c + BATCH_MAX]) for c in range(0, len(piloted), BATCH_MAX)]
+    for c, (closed, part) in enumerate(groups):
         t_phase = time.perf_counter()
-        report("integrate", c, chunks)
-        data = model.prepare([p["segment"] for p in prepared[part]])
-        x0 = np.stack([p["x0"] for p in prepared[part]])[None]
-        res = model.simulate(theta[None, :], data, x0)
+        report("integrate", c, len(groups))
+        if closed:
+            res, data = _fly(model, theta, [tests[i] for i in part], [prepared[i] for i in part], dt)
+        else:
+            data = model.prepare([prepared[i]["segment"] for i in part])
+            x0 = np.stack([prepared[i]["x0"] for i in part])[None]
+            res = model.simulate(theta[None, :], data, x0)
         phases["integrate_s"] += time.perf_counter() - t_phase
         t_phase = time.perf_counter()
-        bad = [tests[part][s].name for s in np.flatnonzero(res.diverged[0])]
+        bad = [tests[part[s]].name for s in np.flatnonzero(res.diverged[0])]
         if bad:
             raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
-        for s, (test, prep) in enumerate(zip(tests[part], prepared[part], strict=True)):
-            report("record", len(summary_tests), len(tests))
-            summary_tests.append(_record_test(camp, model, theta, sensors, res, data, s, test, prep, out, withhold,
-                                              seed, compress, dt))
+        for s, i in enumerate(part):
+            report("record", len(entries), len(tests))
+            entries[i] = _record_test(camp, model, theta, sensors, res, data, s, tests[i], prepared[i], out,
+                                      withhold, seed, compress, dt)
         phases["record_and_write_s"] += time.perf_counter() - t_phase
         del res, data
-    report("integrate", chunks, chunks)
+    summary_tests = [entries[i] for i in range(len(tests))]
+    report("integrate", len(groups), len(groups))
     report("record", len(tests), len(tests))
     wall = time.perf_counter() - t_wall
     simulated = sum(t["duration_s"] for t in summary_tests)
@@ -185,6 +192,24 @@ def _record_test(camp, model, theta, sensors, res, data, s: int, test: C.Test, p
     }
 
 
+def _fly(model, theta, tests: list[C.Test], preps: list[dict], dt: float):
+    """Piloted tests: the pilot's fixed point (pilot.fly); their segments become the ones flown."""
+    from . import pilot as PL
+
+    geo = model.spec.aircraft
+    loops = []
+    for test, prep in zip(tests, preps, strict=True):
+        cond = prep["cond"]
+        g = PL.gains(prep["derivatives"], cond["v_tas"], prep["qbar"], test.mass_kg, geo)
+        loops.append(PL.Piloted(test.name, prep["segment"], prep["plan"], g, prep["x0"],
+                                float(prep["trim"].alpha), float(cond["h"])))
+    res, data, segs, rep = PL.fly(model, theta, loops, dt)
+    for prep, seg, loop in zip(preps, segs, loops, strict=True):
+        prep["segment"] = seg
+        prep["pilot"] = {**rep, "gains": PL.report_gains(loop.gains)}
+    return res, data
+
+
 def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: float) -> dict:
     """Trim, inputs, gusts, initial state and per-test scalars of one test."""
     ss_sched, ss_gust, ss_noise = C.test_seed(seed, test.name).spawn(3)
@@ -202,8 +227,13 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
 
     rho = float(isa(cond["h"])[2])
     qbar = 0.5 * rho * cond["v_tas"] ** 2
-    sig, events = C.schedule(test, {"de": float(trim.elevator), "pla": float(trim.thrust),
-                                    "v_tas": cond["v_tas"], "qbar": qbar}, t, np.random.default_rng(ss_sched))
+    known = {"de": float(trim.elevator), "pla": float(trim.thrust), "v_tas": cond["v_tas"], "qbar": qbar}
+    deriv = None
+    if any(m.kind in C.PILOTED for m in test.manoeuvres):
+        deriv = local_derivatives(model, theta, trim, model.spec.aircraft.mrp)
+        known.update(alpha=float(trim.alpha), cl=trim_lift(model, theta, trim), cl_alpha=deriv["CL_alpha"])
+    sig, events = C.schedule(test, known, t, np.random.default_rng(ss_sched))
+    plan = sig.pop("pilot", None)
     gust = dryden(np.array([cond["v_tas"]]), np.array([intensity(test.turbulence)]), n, dt,
                   np.random.default_rng(ss_gust))[0]
     seg = {"t": t, **sig}
@@ -222,7 +252,7 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
         "alpha_warn": 0.21 - 0.033 * test.flap_deg * C.DEG,
     }
     return {"segment": seg, "x0": x0, "trim": trim, "cond": cond, "events": events, "info": info,
-            "noise_rng": np.random.default_rng(ss_noise)}
+            "noise_rng": np.random.default_rng(ss_noise), "plan": plan, "derivatives": deriv, "qbar": qbar}
 
 
 def trim_thrust(model, theta, trim) -> float:
@@ -231,6 +261,14 @@ def trim_thrust(model, theta, trim) -> float:
     w = np.array([trim.signals[n] for n in system.b.exo], float)[:, None]
     v = system.point(np.asarray(theta, float)[None, :], np.asarray(trim.x0, float)[:, None], w, 0.0)
     return float(np.ravel(v[slot["thrust_total"]])[0]) / max(1, len(model.spec.aircraft.engines))
+
+
+def trim_lift(model, theta, trim) -> float:
+    """Lift coefficient CL of the truth at a trim point."""
+    system = model.system
+    w = np.array([trim.signals[n] for n in system.b.exo], float)[:, None]
+    v = system.point(np.asarray(theta, float)[None, :], np.asarray(trim.x0, float)[:, None], w, 0.0)
+    return float(np.ravel(v[system.slot["CL"]])[0])
 
 
 # sensors.TRUTH name -> truth-model output / sidecar column (inputs keep their names)
@@ -275,6 +313,11 @@ def _sidecar_columns(model, res, truth: dict, prep: dict, s: int, n: int) -> tup
     cols["load_exit"] = (truth["t"][0] >= info["t_load_out"]).astype(float)
     for k in ("wind_n", "wind_e", "u_gust", "v_gust", "w_gust"):
         cols[k] = truth[k][0]
+    plan = prep.get("plan")
+    if plan is not None:
+        cols["phi_ref"], cols["p_ref"] = plan.phi_ref[:n], plan.p_ref[:n]
+        if plan.alpha_ref is not None:
+            cols["alpha_ref"] = plan.alpha_ref[:n]
     idx = model.states.index("eng") if "eng" in model.states else None
     if idx is not None:
         cols["eng"] = res.x[0, s, :n, idx]
@@ -294,7 +337,8 @@ def _sidecar_meta(camp, model, theta, test: C.Test, prep: dict, withhold, seed, 
 
     trim = prep["trim"]
     spec = asdict(test)
-    spec["manoeuvres"] = [asdict(m) for m in test.manoeuvres]
+    spec["manoeuvres"] = [C.manoeuvre_record(m) for m in test.manoeuvres]
+    extra = {"pilot": prep["pilot"]} if prep.get("pilot") else {}
     return {
         "test": spec,
         "condition": prep["cond"],
@@ -309,5 +353,5 @@ def _sidecar_meta(camp, model, theta, test: C.Test, prep: dict, withhold, seed, 
                      "noise_std": float(np.std(noise[s.source][0]))} for s in sensors],
         "log": log.name, "log_sha256": sha256_file(log),
         "truth_model": camp.truth.name, "truth_sha256": sha256_file(camp.truth),
-        "campaign_sha256": sha256_file(camp.path), "tsid_version": __version__,
+        "campaign_sha256": sha256_file(camp.path), "tsid_version": __version__, **extra,
     }

@@ -37,6 +37,7 @@ UNITS = {
     "v_gnd": "m/s", "w_gnd": "m/s", "u_rel": "m/s", "v_rel": "m/s", "w_rel": "m/s", "x_north": "m",
     "y_east": "m", "wind_n": "m/s", "wind_e": "m/s", "u_gust": "m/s", "v_gust": "m/s", "w_gust": "m/s",
     "alpha_H": "rad", "eps_H": "rad", "C_S": "1", "x_load": "m", "eta_H": "1", "eng": "1",
+    "phi_ref": "rad", "p_ref": "rad/s", "alpha_ref": "rad",
 }
 
 
