@@ -392,7 +392,7 @@ def test_sample_logs_ingest_and_match_the_truth_model(tmp_path):
     folder = ROOT / "sample_logs"
     index = json.loads((folder / "campaign.json").read_text())
     assert index["truth_sha256"] == sha256_file(TRANSALL / "truth.toml"), "regenerate sample_logs (README)"
-    assert {t["kind"] for t in index["tests"]} == {"sysid", "speedbrake", "gear", "ramp", "loaddrop"}
+    assert {t["kind"] for t in index["tests"]} == {"sysid", "speedbrake", "gear", "ramp", "loaddrop", "turn", "stall"}
     logs = [folder / t["log"] for t in index["tests"]]
     for t, log in zip(index["tests"], logs, strict=True):
         assert sha256_file(log) == t["log_sha256"]

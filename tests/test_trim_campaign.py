@@ -1,7 +1,8 @@
 """`tsid trim` against the simulator's truth sidecars (sample_logs/).
 
-Every truth manoeuvre of the ten sample logs is found with its input start and end within 0.5 s
-and classified correctly (>= 95 %); every log starts with a trim point; on calibrated flights
+Every truth manoeuvre of the sample logs (level turns and the stall approach included) is found
+with its input start and end within 0.5 s and classified correctly (>= 95 %); every log starts
+with a trim point; on calibrated flights
 the flight-condition tags and trim values agree with the truth within the sensors' accuracy;
 a flight without a trim point gives a warning naming the flight and the channel; the segment
 table answers `--where` filters.
@@ -9,7 +10,8 @@ table answers `--where` filters.
 Truth manoeuvre ends are not in the sidecar's event list (it holds starts); they are read off
 the true control histories in the sidecar: the last time the control is farther than 20 % of the
 manoeuvre's peak from the log's trim value (configuration moves: when the true position is within
-1e-4 of its new level; load drop: the 'load_out' event).
+1e-4 of its new level; load drop: the 'load_out' event; level turn and stall approach: their
+'level_turn_end' and 'stall_approach_end' events, the end of the roll-out and of the recovery).
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ KIND = {"elevator_3211": ("elevator_3211", "de"), "elevator_pulse": ("elevator_p
         "rudder_doublet": ("rudder_doublet", "dr"), "throttle_step": ("thrust_input", "pla"),
         "speedbrake_apply": ("speed_brake", "dsb"), "ramp_open": ("ramp_door", "ramp"),
         "ramp_close": ("ramp_door", "ramp"), "gear_down": ("gear", "gear"), "gear_up": ("gear", "gear"),
-        "load_release": ("load_drop", None)}
+        "load_release": ("load_drop", None), "level_turn": ("turn", None), "stall_approach": ("stall_approach", None)}
+END = {"load_release": "load_out", "level_turn": "level_turn_end", "stall_approach": "stall_approach_end"}
 
 pytestmark = pytest.mark.skipif(not (LOGS / "truth").is_dir(), reason="sample_logs/ campaign not present")
 
@@ -58,8 +61,8 @@ def truth_manoeuvres(flight: str) -> list[dict]:
         kind, ch = KIND[e["event"]]
         t0 = e["t"]
         nxt = min([s for s in starts if s > t0 + 1e-6] + [t[-1]])
-        if ch is None:
-            t1 = next(x["t"] for x in meta["events"] if x["event"] == "load_out")
+        if ch is None:             # piloted manoeuvres and load drops: the sidecar's end event
+            t1 = next(x["t"] for x in meta["events"] if x["event"] == END[e["event"]] and x["t"] > t0)
         elif kind in ("speed_brake", "ramp_door", "gear"):
             x = tr[ch]
             target = x[min(np.searchsorted(t, nxt if kind != "speed_brake" else t[-1]), t.size - 1)]
@@ -90,7 +93,7 @@ def run(work: Workspace, name: str, module, config: dict):
 
 @pytest.fixture(scope="module")
 def all_logs(tmp_path_factory):
-    """The ten sample logs, ingested and cut (from the ingest channels: timing and kinds)."""
+    """The sample logs, ingested and cut (from the ingest channels: timing and kinds)."""
     work = Workspace(tmp_path_factory.mktemp("trim-all"))
     cfg = {"channels": str(PIPE / "channels.toml"), "logs": [str(LOGS / f"{n}.csv.gz") for n in logs()]}
     run(work, "ingest", ingest, cfg)
