@@ -10,7 +10,7 @@ from the response).
 - `turns`: |phi| above `phi_min` (rad) for at least `min_s` with the aileron near trim -> turn,
   from the roll-in to the roll-out aileron activity;
 - `stall_approaches`: alpha rising by at least `rise` (rad) at a steady rate over at least
-  `min_s` while the speed falls, or the stall-warning discrete -> stall_approach, from the
+  `min_s` while the speed falls (by 5 %), or the stall-warning discrete -> stall_approach, from the
   elevator's departure from trim (`onset`) to the end of the recovery push;
 - anything else is `other`. Widths and times in s.
 """
@@ -85,9 +85,9 @@ def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: f
           min_s: float = 10.0, aileron: list[Activity] | None = None, level: float = 0.035) -> list[Activity]:
     """Sustained banked flight: smoothed |phi| > phi_min (rad) for >= min_s with the aileron
     mostly quiet (aileron_active: bool per sample, True inside aileron pulses). The turn runs
-    from roll-in to roll-out: from the start of the aileron activity that rolls in (the last
-    time |phi| < `level` before the bank when there is none) to the end of the one that rolls
-    out (the first time |phi| < `level` after it)."""
+    from roll-in to roll-out: from the start of the aileron activity that rolls in to the end of
+    the one that rolls out (without them: where phi leaves and regains level flight, `onset`
+    around the last and first times |phi| < `level`)."""
     dt = float(np.median(np.diff(t)))
     phs = np.abs(smooth(phi, dt, 1.0))
     banked = phs > phi_min
@@ -102,8 +102,12 @@ def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: f
         tb = float(t[i1 + after[0]]) if after.size else float(t[-1])
         rin = [a for a in aileron or [] if a.t1 >= ta - 1.0 and a.t0 <= t[i0]]
         rout = [a for a in aileron or [] if a.t0 <= tb + 1.0 and a.t1 >= t[i1 - 1]]
-        t0 = min((a.t0 for a in rin), default=ta)
-        t1 = max((a.t1 for a in rout), default=tb)
+        t0 = min((a.t0 for a in rin), default=None)
+        t1 = max((a.t1 for a in rout), default=None)
+        if t0 is None:
+            t0 = onset(t, phi, ta)
+        if t1 is None:
+            t1 = -onset(-t[::-1], phi[::-1], -tb)
         out.append(Activity("phi", t0, t1, kind="turn"))
     return out
 
@@ -111,39 +115,53 @@ def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: f
 def stall_approaches(t: np.ndarray, alpha: np.ndarray, v_tas: np.ndarray, de: np.ndarray | None = None,
                      warning: np.ndarray | None = None, rise: float = 0.07, min_s: float = 10.0) -> list[Activity]:
     """Slow decelerations to high alpha: alpha (averaged over 5 s) rising faster than
-    0.1 rise / min_s (rad/s) while the speed falls, for at least min_s (gaps below 3 s bridged,
-    so that doublets on the way do not cut it) and by at least `rise` (rad); or the stall-warning
+    0.1 rise / min_s (rad/s) for at least min_s (gaps below 3 s bridged, so that doublets on the
+    way do not cut it), its peak (1 s average) at least `rise` (rad) above the level before, while
+    the speed falls by 5 % or more and the pilot pulls (elevator, when given, trailing edge up by
+    0.3 rise or more over the run: not a deceleration flown stick-fixed); or the stall-warning
     discrete. The approach starts where the pilot starts to pull (the elevator's departure from
     trim, else alpha's: `onset`) and ends when his recovery push is complete (the first maximum
-    of the elevator after the alpha peak; else the alpha peak)."""
+    of the elevator after the alpha peak, where its first rise of 0.5 s or more ends; else the
+    alpha peak)."""
     dt = float(np.median(np.diff(t)))
     a = smooth(alpha, dt, 5.0)
     v = smooth(v_tas, dt, 5.0)
-    climbing = (np.gradient(a, dt) > 0.1 * rise / min_s) & (np.gradient(v, dt) < 0.0)
+    climbing = np.gradient(a, dt) > 0.1 * rise / min_s
     merged: list[list[int]] = []
     for i0, i1 in runs(climbing):
         if merged and (i0 - merged[-1][1]) * dt <= 3.0:
             merged[-1][1] = i1
         else:
             merged.append([i0, i1])
-    found = [(i0, i1) for i0, i1 in merged if (i1 - i0) * dt >= min_s and a[i1 - 1] - a[i0] >= rise]
+    a1s = smooth(alpha, dt, 1.0)
+    k3 = int(round(3.0 / dt))
+    found = [(i0, i1) for i0, i1 in merged if (i1 - i0) * dt >= min_s
+             and a1s[i0:i1 + k3].max() - np.median(a1s[max(0, i0 - k3):i0 + 1]) >= rise
+             and v[i1 - 1] - v[i0] <= -0.05 * abs(v[i0])
+             and (de is None or _pulled(de, i0, i1, k3, 0.3 * rise))]
     if warning is not None:
         for i0, i1 in runs(warning > 0.5):
             j0 = max(0, i0 - int(min_s / dt))
             if not any(a0 <= i0 <= a1 for a0, a1 in found):
                 found.append((j0, i1))
     out = []
-    a1s = smooth(alpha, dt, 1.0)
     ref = de if de is not None else alpha
     for i0, i1 in sorted(found):
         t0 = onset(t, ref, float(t[i0]))
         near = (t >= t[i1 - 1] - 3.0) & (t <= t[i1 - 1] + 6.0)
         k = int(np.flatnonzero(near)[np.argmax(a1s[near])])
         t1 = float(t[k])
-        if de is not None:
-            d = smooth(de, dt, 0.5)
-            up = np.flatnonzero((np.diff(d[k:]) < 0.0) & (t[k + 1:] <= t[k] + 10.0))
-            if up.size:
-                t1 = float(t[k + up[0]])
+        if de is not None:                  # the push: the first rise of the elevator lasting 0.5 s
+            j = max(0, k - int(round(1.0 / dt)))
+            d = smooth(de, dt, 0.5)[j: k + int(round(10.0 / dt))]
+            push = [r for r in runs(np.diff(d) > 0.0) if (r[1] - r[0]) * dt >= 0.5]
+            if push:
+                t1 = float(t[j + push[0][1]])
         out.append(Activity("alpha", t0, t1, kind="stall_approach"))
     return out
+
+
+def _pulled(de: np.ndarray, i0: int, i1: int, k: int, by: float) -> bool:
+    """Elevator (rad) over the last k samples of [i0, i1) at least `by` below its level in the
+    k samples before i0 (trailing edge up: the pilot pulls)."""
+    return bool(np.median(de[max(i0, i1 - k):i1]) - np.median(de[max(0, i0 - k):i0 + 1]) <= -by)

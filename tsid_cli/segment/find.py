@@ -59,7 +59,7 @@ class Config:
     post_s: dict[str, float] = field(default_factory=lambda: dict(POST_S))
     turn_phi: float = np.deg2rad(15.0)
     turn_min_s: float = 10.0
-    stall_rise: float = np.deg2rad(4.0)
+    stall_rise: float = np.deg2rad(3.0)
     stall_min_s: float = 10.0
     steady: Thresholds = field(default_factory=Thresholds)
     detents_deg: list[float] = field(default_factory=list)
