@@ -220,3 +220,37 @@ def test_stall_doublet_after_the_recovery_is_an_error(tmp_path):
                     'kind = "stall_approach"\nat_s = 5.0\ndoublets = [{ at_s = 60.0, amplitude_deg = 1.0 }]\n')
     with pytest.raises(TsidError, match="test 't': stall-approach doublet at 60 s ends after the recovery"):
         simulate_campaign(path, tmp_path / "out")
+
+
+def test_schedules_of_the_piloted_manoeuvres():
+    """The pilot's references and the doublets as scheduled (before the pilot closes the loop)."""
+    camp = C.load_campaign(TRANSALL / "campaign.toml")
+    t = np.arange(0.0, 120.0, 0.02)
+    turn = next(x for x in camp.tests if x.name == TURN)
+    trim = {"de": -0.03, "pla": 0.5, "v_tas": 110.0, "qbar": 5700.0}
+    sig, ev = C.schedule(turn, trim, t, np.random.default_rng(0))
+    plan = sig["pilot"]
+    assert plan.alpha_ref is None                               # altitude hold
+    starts = [e for e, k in ev if k == "level_turn"]
+    ends = [e for e, k in ev if k == "level_turn_end"]
+    for (t0, t1), sign in zip(zip(starts, ends, strict=True), (-1.0, 1.0), strict=True):
+        hold = (t > t0 + 30.0 / 3.5 + 0.2) & (t < t1 - 30.0 / 3.5 - 0.2)
+        assert np.allclose(np.degrees(plan.phi_ref[hold]), 30.0 * sign, atol=1e-3)
+        assert np.degrees(np.abs(plan.p_ref[(t > t0 + 0.2) & (t < t0 + 8.0)])).min() == pytest.approx(3.5)
+    assert np.abs(plan.phi_ref[t > ends[-1] + 0.5]).max() < 1e-6          # wings level again
+    assert [k for _, k in ev].count("doublet_de") == 4
+    assert np.abs(sig["da"]).max() < np.deg2rad(0.3)            # stick noise only: no roll-in fed forward here
+    assert np.degrees(np.abs(sig["de"] + 0.03)).max() > 0.8                         # the doublets
+    stall = next(x for x in camp.tests if x.name == STALL)
+    a0 = np.deg2rad(5.7)
+    sig, ev = C.schedule(stall, {**trim, "v_tas": 80.0, "qbar": 3200.0, "alpha": a0, "cl": 0.9, "cl_alpha": 5.8},
+                         t, np.random.default_rng(0))
+    ref = sig["pilot"].alpha_ref
+    t_rec = next(e for e, k in ev if k == "stall_recovery")
+    assert np.degrees(ref[np.searchsorted(t, t_rec) - 1]) == pytest.approx(10.0, abs=0.01)
+    assert np.degrees(ref[-1]) == pytest.approx(7.0, abs=1e-6)
+    assert np.all(np.diff(ref[(t > 10.0) & (t < t_rec)]) > 0.0)
+    # speed falls 1 kt/s: the approach lasts as long as the level-flight speed for 10 deg takes
+    v_end = 140.0 * np.sqrt(0.9 / (0.9 + 5.8 * (np.deg2rad(10.0) - a0)))
+    t0 = next(e for e, k in ev if k == "stall_approach")
+    assert t_rec - t0 == pytest.approx(140.0 - v_end, rel=1e-6)
