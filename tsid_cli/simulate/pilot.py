@@ -3,12 +3,15 @@
 The engine integrates precomputed inputs, so a pilot who corrects what he sees is found as a
 fixed point: the surface commands u (rad, before the actuators) that, flown by the truth, give
 a trajectory Y(u) on which the pilot's law returns u again, u = law(Y(u)). `fly` solves it by
-Newton's method with an approximate Jacobian: each iteration flies every piloted test in one
-batched engine call, and corrects the commands by the residual r = law(Y(u)) - u passed
-through the linearised closed loop (plant and pilot linearised along the last trajectory every
-KNOT_S, exact discretisation), so the iteration stops with the pilot's law satisfied to TOL_RAD
-on the exact, deterministic truth trajectory, gusts included (they are precomputed signals).
-The surfaces recorded are the ones flown.
+Newton's method with an approximate Jacobian, started from a `rehearse`al (the closed loop flown
+with the truth evaluated point by point, transit delays steady): each iteration flies every
+piloted test in one batched engine call, and corrects the commands by the residual
+r = law(Y(u)) - u passed through the linearised closed loop (plant and pilot linearised along
+the last trajectory every KNOT_S, integrators and actuators, exact discretisation), so the
+iteration stops with the pilot's law satisfied to TOL_RAD on the exact, deterministic truth
+trajectory, gusts included (they are precomputed signals). The surfaces recorded are the ones
+flown. The aileron should stay below the spoilers' 3 deg threshold: the linearisation leaves
+the spoiler schedule's kink out, and beyond it the iteration crawls.
 
 The law (gains scaled from the truth's own derivatives at the trim, as a pilot knows his
 aircraft; rad, rad/s, m, m/s):
@@ -134,7 +137,8 @@ def surfaces(seg: dict, fb: np.ndarray, dt: float) -> dict:
 
 def fly(model, theta: np.ndarray, tests: list[Piloted], dt: float):
     """Solve every piloted test's fixed point (module doc); returns (SimResult, Prepared,
-    segments as flown, per-test report {iterations, residual_rad})."""
+    segments as flown, report {iterations, residual_rad, history_rad} of the batch: the largest
+    residual over all its tests, rad)."""
     from scipy.linalg import expm
 
     system = model.system
