@@ -80,6 +80,7 @@ def test_turns_and_stall_approach_found_whole_within_half_a_second(cut, flight):
     for (kind, t0, t1), (_, r) in zip(spans, rows.iterrows(), strict=True):
         assert abs(r.t_input0 - t0) < 0.5 and abs(r.t_input1 - t1) < 0.5, (kind, t0, t1, r.t_input0, r.t_input1)
         assert r.t0 == pytest.approx(r.t_input0 - 1.0)
+        assert r.amplitude == pytest.approx(np.deg2rad(30.0 if kind == "turn" else 4.3), abs=np.deg2rad(1.0))
         assert r.t1 <= r.t_input1 + POST_S[kind] + 1e-9
     assert seg[seg.flight == flight].kind.iloc[0] == "trim"
 

@@ -87,7 +87,7 @@ def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: f
     mostly quiet (aileron_active: bool per sample, True inside aileron pulses). The turn runs
     from roll-in to roll-out: from the start of the aileron activity that rolls in to the end of
     the one that rolls out (without them: where phi leaves and regains level flight, `onset`
-    around the last and first times |phi| < `level`)."""
+    around the last and first times |phi| < `level`). `change`: the median bank of the run (rad)."""
     dt = float(np.median(np.diff(t)))
     phs = np.abs(smooth(phi, dt, 1.0))
     banked = phs > phi_min
@@ -108,7 +108,7 @@ def turns(t: np.ndarray, phi: np.ndarray, aileron_active: np.ndarray, phi_min: f
             t0 = onset(t, phi, ta)
         if t1 is None:
             t1 = -onset(-t[::-1], phi[::-1], -tb)
-        out.append(Activity("phi", t0, t1, kind="turn"))
+        out.append(Activity("phi", t0, t1, change=float(np.median(phi[i0:i1])), kind="turn"))
     return out
 
 
@@ -122,7 +122,7 @@ def stall_approaches(t: np.ndarray, alpha: np.ndarray, v_tas: np.ndarray, de: np
     discrete. The approach starts where the pilot starts to pull (the elevator's departure from
     trim, else alpha's: `onset`) and ends when his recovery push is complete (the first maximum
     of the elevator after the alpha peak, where its first rise of 0.5 s or more ends; else the
-    alpha peak)."""
+    alpha peak). `change`: the alpha rise (rad)."""
     dt = float(np.median(np.diff(t)))
     a = smooth(alpha, dt, 5.0)
     v = smooth(v_tas, dt, 5.0)
@@ -157,7 +157,8 @@ def stall_approaches(t: np.ndarray, alpha: np.ndarray, v_tas: np.ndarray, de: np
             push = [r for r in runs(np.diff(d) > 0.0) if (r[1] - r[0]) * dt >= 0.5]
             if push:
                 t1 = float(t[j + push[0][1]])
-        out.append(Activity("alpha", t0, t1, kind="stall_approach"))
+        peak = float(a1s[i0:i1 + k3].max() - np.median(a1s[max(0, i0 - k3):i0 + 1]))
+        out.append(Activity("alpha", t0, t1, change=peak, kind="stall_approach"))
     return out
 
 
