@@ -1,34 +1,34 @@
-"""Point identification over the simulated Transall campaign against the simulator's truth.
+"""Longitudinal point identification over the simulated Transall campaign against the truth.
 
-The pipeline's point-identify (pipelines/transall/pipeline.toml: local short-period model
-point-short-period-v.toml on the 190 KCAS elevator 3-2-1-1 of sysid_h08_v190_f00_cg28, calibrated
-data) is compared with the truth sidecar's local derivatives (non-dimensional, about the actual
-c.g., downwash at its steady value) made dimensional with the truth's own qbar, V, mass, I_yy and
-CD at the segment start (sample_logs/truth/<flight>.parquet) and S, c of truth.toml:
+The pipeline's short-period fit (pipelines/transall/pipeline.toml, model
+point-short-period-lag.toml: non-dimensional, with the downwash lag and the elevator's
+effectiveness change with deflection) over the 190 KCAS elevator 3-2-1-1 of
+sysid_h08_v190_f00_cg28 and the two level turns with elevator doublets of turn_h08_v190_f00
+(same condition), on calibrated data, is compared with the truth sidecar's local derivatives
+(non-dimensional, about the actual c.g., downwash at its steady value, at the 3-2-1-1's trim):
 
-    Za = -qbar S (CL_alpha + CD) / (m V)       Zq = -qbar S c CL_q / (2 m V^2)
-    Zde = -qbar S CL_de / (m V)                Ma = qbar S c Cm_alpha / I_yy
-    Mq = qbar S c^2 Cm_q / (2 V I_yy)          Mde = qbar S c Cm_de / I_yy
+    CN_alpha = CL_alpha + CD (the thrust's share, T = D in level flight), CN_q = CL_q,
+    CN_de = CL_de, Cm_alpha, Cm_q, Cm_de as they are,
+    Cm_dw = eta_H km a_H deps/dalpha (the share of the tail's moment that lags tau_alpha),
+    Cm_dd = -eta_H km a_H tau_e k_de_de (1 - k_de_alpha alpha), the elevator's curvature.
 
-Well excited (Cramer-Rao relative sigma, colored-residual corrected, < 10 %): Za, Ma, Mq, Mde.
-- Za lies within 3 sigma of the truth (asserted). It needs the speed term Zv v: without it the
-  1 m/s the 3-2-1-1 bleeds biases Za by 7 % (-1.29 against -1.23, even on the noise-free truth).
-- Zq, Zde are poorly excited (relative sigma 40 % and 20 %): the elevator's direct lift and the
-  pitch rate's lift are small beside Za alpha; they are asserted within 3 sigma all the same.
-- Ma, Mq, Mde are NOT expected to match, for a structural reason: the truth's tail sees the wing's
-  downwash tau_alpha = 0.18 s late (a pure transit delay), which the model, without an alpha-dot
-  or delay term, absorbs into its moment derivatives. To first order the delay is an alpha-dot
-  term Madot = -qbar S c eta_H (S_H l_H / S c) a_H deps/dalpha tau_alpha / I_yy (-0.56 /s here),
-  giving the equivalent Ma + Madot Za, Mq + Madot (1 + Zq), Mde + Madot Zde; the estimates still
-  miss that first-order equivalent by 3-7 sigma (the delay's higher orders at the short-period
-  frequency, 2 rad/s x 0.18 s = 0.36 rad, and the speed and slipstream terms move it too; the
-  noise-free truth itself fits to Mq -1.84, Mde -3.17 against -1.73, -3.06). That comparison is
-  kept as a strict xfail, so it fails loudly the day the model structure is made to match. A
-  model with `delay(alpha, tau)` and tau held at 0.18 s is not a way out: Ma and the delay
-  term correlate so strongly on one 3-2-1-1 that sigma Ma is 0.9 /s^2 (40 %).
+Well excited (colored-residual corrected relative sigma < 10 %): CN_alpha, Cm_alpha, Cm_dw,
+Cm_q, Cm_de. Each lies within 3 sigma of the truth (measured: -2.1, -2.5, +2.5, +2.2, +1.3;
+the same fit on the noise-free truth states lands at -2.2, -1.8, +2.1, +1.9, +1.9 sigma, so
+what is left is structure the local model does not carry: the downwash gradient's and the
+slipstream's change with alpha and speed over the turns' range, alpha +1.3 deg, V -3 m/s).
+Poorly excited, asserted within 3 sigma all the same: CN_q (57 %) and CN_de (18 %), small
+beside CN_alpha alpha, Cm_dd (15 %) and the elevator channel's skew tau_u (73 %).
 
-The fast test ingests and calibrates only the identification flight (5 s); the slow one runs the
-whole campaign pipeline (calibration pooled over all ten flights).
+Why the turns: on wings-level manoeuvres alpha-dot ~ q, so the lag, Cm_q and Cm_alpha are
+nearly collinear (the 3-2-1-1 alone: Cm_q and Cm_dw at 22 % sigma; asserted > 15 %). A steady
+turn holds q with alpha-dot = 0, which separates them (the paper's "level turn with superimposed
+elevator doublets ... to accurately estimate the downwash parameters"). Without the lag term
+(Cm_dw held at 0) the same data give Cm_alpha 20 % and Cm_de 16 % off the truth (10 and 8
+sigma; asserted > 5), and the elevator skew tau_u takes up the lag (51 ms against 10).
+
+The fixture ingests, calibrates (pooled over the two flights) and trims the two flights
+(about 10 s); the slow test runs the whole campaign pipeline.
 """
 
 from __future__ import annotations
@@ -49,8 +49,11 @@ ROOT = Path(__file__).resolve().parents[1]
 LOGS = ROOT / "sample_logs"
 PIPE = ROOT / "pipelines" / "transall"
 FLIGHT = "sysid_h08_v190_f00_cg28"
+TURNS = "turn_h08_v190_f00"
+FIT = "short-period"
 WELL_EXCITED = 0.10
 NSIGMA = 3.0
+COMPARED = ["CN_alpha", "CN_q", "CN_de", "Cm_alpha", "Cm_dw", "Cm_q", "Cm_de", "Cm_dd", "tau_u"]
 
 pytestmark = pytest.mark.skipif(not (LOGS / "truth").is_dir(), reason="sample_logs/ campaign not present")
 
@@ -60,79 +63,97 @@ def run(work: Workspace, module, config: dict) -> None:
         run_stage(work, module.plan(work, config, PIPE), module.run)
 
 
-def identify(work: Workspace, logs: list[str]) -> pd.DataFrame:
-    """ingest -> calibrate -> trim -> point-identify with the pipeline's settings over `logs`."""
+def pipeline_fit() -> dict:
+    """The pipeline's short-period fit entry."""
+    fits = load_pipeline(PIPE).config["point-identify"]["fits"]
+    return next(f for f in fits if f["name"] == FIT)
+
+
+def identify(work: Workspace, logs: list[str]) -> dict[str, pd.DataFrame]:
+    """ingest -> calibrate -> trim -> point-identify with the pipeline's settings over `logs`:
+    the pipeline's short-period fit, the same model over the 3-2-1-1 alone, and without the lag."""
     cfg = load_pipeline(PIPE).config
     run(work, ingest, {**cfg["ingest"], "logs": logs})
-    run(work, calibrate, cfg["calibrate"])
+    run(work, calibrate, {**cfg["calibrate"], "figures": False})
     run(work, trim, cfg["trim"])
-    run(work, point_identify, {**cfg["point-identify"], "figures": False, "workers": 1})
+    fit = pipeline_fit()
+    fits = [fit, {**fit, "name": "3211-only", "where": f"kind == 'elevator_3211' and flight == '{FLIGHT}'"},
+            {**fit, "name": "no-lag", "fix": ["Cm_dw"], "values": {"Cm_dw": 0.0}}]
+    run(work, point_identify, {"fits": fits, "figures": False, "workers": 1})
     est = pd.read_parquet(work.stage_dir("point-identify") / "estimates.parquet")
-    seg = pd.read_parquet(work.stage_dir("point-identify") / "segments.parquet")
-    return est[est.fit == "short-period"].set_index("parameter"), seg[seg.kind == "elevator_3211"].iloc[0]
-
-
-def truth_dimensional(segment) -> dict[str, float]:
-    """The truth's local derivatives in the model's dimensional form at the segment start."""
-    meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
-    d, par = meta["local_derivatives"], meta["parameters"]
-    geo = tomllib.loads((PIPE / "truth.toml").read_text())
-    S, c = geo["geometry"]["S"], geo["geometry"]["c"]
-    km = geo["constants"]["km"]
-    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet")
-    at = tr.iloc[int(np.searchsorted(tr.t.to_numpy(), segment.t0))]
-    qS, V, m, Iyy, a = at.qbar * S, at.v_tas, at.mass, at.iyy, at.alpha
-    out = {
-        "Za": -qS * (d["CL_alpha"] + at.CD) / (m * V),
-        "Zq": -qS * c * d["CL_q"] / (2 * m * V**2),
-        "Zde": -qS * d["CL_de"] / (m * V),
-        "Ma": qS * c * d["Cm_alpha"] / Iyy,
-        "Mq": qS * c**2 * d["Cm_q"] / (2 * V * Iyy),
-        "Mde": qS * c * d["Cm_de"] / Iyy,
-    }
-    deps = par["deps_a0"] + 2 * par["deps_a1"] * a + 3 * par["deps_a2"] * a**2
-    out["Madot"] = -qS * c * at.eta_H * km * par["a_H"] * deps * par["tau_alpha"] / Iyy
+    out = {name: est[est.fit == name].set_index("parameter") for name in (FIT, "3211-only", "no-lag")}
+    summary = json.loads((work.stage_dir("point-identify") / "summary.json").read_text())
+    out["segments"] = {f["fit"]: f["segments"] for f in summary["fits"]}
     return out
 
 
-def equivalent(t: dict[str, float]) -> dict[str, float]:
-    """Moment derivatives of a model without alpha-dot, to first order in the downwash lag."""
-    return {"Ma": t["Ma"] + t["Madot"] * t["Za"], "Mq": t["Mq"] + t["Madot"] * (1 + t["Zq"]),
-            "Mde": t["Mde"] + t["Madot"] * t["Zde"]}
+def truth() -> dict[str, float]:
+    """The truth's local derivatives in the model's terms at the 3-2-1-1's start."""
+    meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
+    d, par = meta["local_derivatives"], meta["parameters"]
+    km = tomllib.loads((PIPE / "truth.toml").read_text())["constants"]["km"]
+    t0 = next(e["t"] for e in meta["events"] if e["event"] == "elevator_3211") - 1.0
+    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet")
+    at = tr.iloc[int(np.searchsorted(tr.t.to_numpy(), t0))]
+    a = at.alpha
+    deps = par["deps_a0"] + 2 * par["deps_a1"] * a + 3 * par["deps_a2"] * a**2
+    tail = at.eta_H * km * par["a_H"]
+    skew = {s["channel"]: s["skew_s"] for s in meta["sensors"]}
+    return {
+        "CN_alpha": d["CL_alpha"] + at.CD, "CN_q": d["CL_q"], "CN_de": d["CL_de"],
+        "Cm_alpha": d["Cm_alpha"], "Cm_q": d["Cm_q"], "Cm_de": d["Cm_de"], "Cm_dw": tail * deps,
+        "Cm_dd": -tail * par["tau_e"] * par["k_de_de"] * (1 - par["k_de_alpha"] * a),
+        "tau_u": 0.5 * (skew["de_l"] + skew["de_r"]),
+    }
 
 
-def check(est: pd.DataFrame, truth: dict[str, float], names: list[str]) -> list[str]:
+def misses(est: pd.DataFrame, ref: dict[str, float], names: list[str]) -> list[str]:
     """Names whose estimate is farther than NSIGMA corrected sigmas from the truth."""
-    return [f"{n}: {est.value[n]:.4f} +- {est.std_corrected[n]:.4f}, truth {truth[n]:.4f}"
-            for n in names if abs(est.value[n] - truth[n]) > NSIGMA * est.std_corrected[n]]
+    return [f"{n}: {est.value[n]:.4f} +- {est.std_corrected[n]:.4f}, truth {ref[n]:.4f}"
+            for n in names if abs(est.value[n] - ref[n]) > NSIGMA * est.std_corrected[n]]
+
+
+def well_excited(est: pd.DataFrame) -> set[str]:
+    return {n for n in COMPARED if est.std_corrected[n] / abs(est.value[n]) < WELL_EXCITED}
 
 
 @pytest.fixture(scope="module")
-def one_flight(tmp_path_factory):
+def fits(tmp_path_factory):
     work = Workspace(tmp_path_factory.mktemp("pi-truth"))
-    return identify(work, [str(LOGS / f"{FLIGHT}.csv.gz")])
+    return identify(work, [str(LOGS / f"{FLIGHT}.csv.gz"), str(LOGS / f"{TURNS}.csv.gz")])
 
 
-def test_well_excited_set_is_the_stated_one(one_flight):
-    est, _ = one_flight
-    well = {n for n in ("Za", "Zq", "Zde", "Ma", "Mq", "Mde")
-            if est.std_corrected[n] / abs(est.value[n]) < WELL_EXCITED}
-    assert well == {"Za", "Ma", "Mq", "Mde"}
+def test_fit_uses_the_3211_and_both_turns(fits):
+    assert fits["segments"][FIT] == [f"{FLIGHT}.01", f"{TURNS}.01", f"{TURNS}.02"]
+    assert fits["segments"]["3211-only"] == [f"{FLIGHT}.01"]
+    est = fits[FIT]
+    assert not est.free["tau"] and est.free[["Cm_dw", "Cm_dd", "tau_u"]].all()
 
 
-def test_lift_derivatives_within_three_sigma_of_the_truth(one_flight):
-    est, seg = one_flight
-    assert check(est, truth_dimensional(seg), ["Za", "Zq", "Zde"]) == []
+def test_well_excited_set_is_the_stated_one(fits):
+    assert well_excited(fits[FIT]) == {"CN_alpha", "Cm_alpha", "Cm_dw", "Cm_q", "Cm_de"}
 
 
-@pytest.mark.xfail(strict=True, reason="structural: the model has no downwash lag (module docstring)")
-def test_moment_derivatives_against_the_first_order_lag_equivalent(one_flight):
-    est, seg = one_flight
-    assert check(est, equivalent(truth_dimensional(seg)), ["Ma", "Mq", "Mde"]) == []
+def test_local_derivatives_within_three_sigma_of_the_truth(fits):
+    assert misses(fits[FIT], truth(), COMPARED) == []
+
+
+def test_the_3211_alone_cannot_separate_the_lag_from_the_pitch_damping(fits):
+    est = fits["3211-only"]
+    assert est.std_corrected["Cm_q"] / abs(est.value["Cm_q"]) > 0.15
+    assert est.std_corrected["Cm_dw"] / abs(est.value["Cm_dw"]) > 0.15
+    assert misses(est, truth(), COMPARED) == []
+
+
+def test_without_the_lag_the_static_stability_and_elevator_power_are_wrong(fits):
+    est, ref = fits["no-lag"], truth()
+    for n in ("Cm_alpha", "Cm_de"):
+        assert abs(est.value[n] - ref[n]) > 5 * est.std_corrected[n], n
 
 
 @pytest.mark.slow
-def test_whole_campaign_pipeline_recovers_the_lift_derivatives(tmp_path):
+def test_whole_campaign_pipeline_recovers_the_local_derivatives(tmp_path):
     logs = [str((PIPE / p).resolve()) for p in load_pipeline(PIPE).logs]
-    est, seg = identify(Workspace(tmp_path), logs)
-    assert check(est, truth_dimensional(seg), ["Za", "Zq", "Zde"]) == []
+    est = identify(Workspace(tmp_path), logs)[FIT]
+    assert well_excited(est) == {"CN_alpha", "Cm_alpha", "Cm_dw", "Cm_q", "Cm_de"}
+    assert misses(est, truth(), COMPARED) == []
