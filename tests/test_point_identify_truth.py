@@ -28,7 +28,7 @@ elevator doublets ... to accurately estimate the downwash parameters"). Without 
 sigma; asserted > 5), and the elevator skew tau_u takes up the lag (51 ms against 10).
 
 The fixture ingests, calibrates (pooled over the two flights) and trims the two flights
-(about 10 s); the slow test runs the whole campaign pipeline.
+(about 12 s); the slow test runs the whole campaign pipeline.
 """
 
 from __future__ import annotations
