@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -246,16 +247,36 @@ def trim(
         sys.stdout.write(json.dumps({"stages": [row], "segments": rows}, indent=2, default=str) + "\n")
         return
     print_outcomes([outcome], False)
-    table = Table(title=f"{len(rows)} segments" + (f" where {where}" if where else ""))
-    for col in ("segment", "kind", "t0 s", "t1 s", "h m", "V m/s", "alpha deg", "flap deg", "c.g. %MAC",
-                "mass kg", "dsb", "gear", "ramp", "load"):
-        table.add_column(col, justify="left" if col in ("segment", "kind", "load") else "right")
+    out.print(f"{len(rows)} segments" + (f" where {where}" if where else ""))
+    flights: dict[str, list[dict]] = {}
     for r in rows:
-        table.add_row(r["segment"], r["kind"], f"{r['t0']:.1f}", f"{r['t1']:.1f}", f"{r['h']:.0f}",
-                      f"{r['v_tas']:.1f}", f"{57.29578 * r['alpha_trim']:.2f}", f"{r['flap_deg']:g}",
-                      f"{r['xcg_mac']:.1f}", f"{r['mass']:.0f}", f"{r['dsb']:.2f}", f"{r['gear']:.2f}",
-                      f"{r['ramp']:.2f}", r["load_state"])
-    out.print(table)
+        flights.setdefault(r["flight"], []).append(r)
+    for flight, segs in flights.items():
+        first = segs[0]
+        table = Table(title=f"{flight}: {first['mass']:.0f} kg, c.g. {first['xcg_mac']:.1f} % MAC",
+                      caption="t s, h m, V m/s (true), alpha deg (trim), flap deg", caption_justify="left",
+                      box=box.SIMPLE_HEAD, title_justify="left", pad_edge=False)
+        for col in ("#", "kind", "t0", "t1", "h", "V", "alpha", "flap", "configuration"):
+            table.add_column(col, justify="left" if col in ("kind", "configuration") else "right",
+                             no_wrap=col != "configuration")
+        for r in segs:
+            table.add_row(r["segment"].rsplit(".", 1)[-1], r["kind"], f"{r['t0']:.1f}", f"{r['t1']:.1f}",
+                          f"{r['h']:.0f}", f"{r['v_tas']:.1f}", f"{57.29578 * r['alpha_trim']:.2f}",
+                          f"{r['flap_deg']:g}", configuration(r))
+        out.print(table)
+
+
+def configuration(r: dict) -> str:
+    """A segment's configuration in words, only what differs from clean: speed brake, gear and
+    ramp in % at the start (and the most within the segment when it moves), the load's state."""
+    parts = []
+    for key, label in (("dsb", "speed brake"), ("gear", "gear"), ("ramp", "ramp")):
+        at, top = 100 * (r.get(key) or 0.0), 100 * max(r.get(key) or 0.0, r.get(f"{key}_max") or 0.0)
+        if top >= 2.0:
+            parts.append(f"{label} {at:.0f}" + (f"-{top:.0f}" if top - at >= 2.0 else "") + "%")
+    if r.get("load_state") not in (None, "", "none"):
+        parts.append(f"load {r['load_state']}")
+    return ", ".join(parts) or "clean"
 
 
 @app.command("point-identify")
