@@ -138,3 +138,14 @@ def test_trim_config_is_checked():
                      ({"post_s": {"loop": 3}}, "'post_s' keys are manoeuvre kinds")):
         with pytest.raises(TsidError, match=msg):
             config_from(bad)
+
+
+def test_configuration_words_for_the_summary_table():
+    from tsid_cli.cli import configuration
+
+    clean = {"dsb": 0.0, "dsb_max": 0.01, "gear": 0.0, "gear_max": 0.01, "ramp": 0.0, "ramp_max": 0.0,
+             "load_state": "none"}
+    assert configuration(clean) == "clean"
+    assert configuration({**clean, "dsb": 0.4, "dsb_max": 0.41}) == "speed brake 40%"
+    assert configuration({**clean, "ramp": 0.29, "ramp_max": 1.0, "load_state": "dropped"}) == \
+        "ramp 29-100%, load dropped"
