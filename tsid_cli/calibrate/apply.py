@@ -6,8 +6,9 @@ accelerometers), where the sensors sit (m, body axes from the datum) and where t
 (`location_m` of `[channels.<name>.sensor]`) from a channel map.
 `fpr_data(cols, setup, segment_s)` cuts the flight into reconstruction segments of about
 `segment_s` seconds (accelerations moved to the c.g. with the measured rates and their
-derivatives). `correct(cols, setup, values)` applies estimated sensor errors (scale factors,
-biases, time skews, position error) and the lever arms, and returns the corrected channels:
+derivatives). `correct(cols, setup, values, varying)` applies estimated sensor errors (scale
+factors, biases, time skews, position error; `varying`: biases and scale factors that change
+over the flight, from `schedule`) and the lever arms, and returns the corrected channels:
 p q r, ax ay az (bias-free, at the accelerometer), ax_cg ay_cg az_cg, alpha and beta at the c.g.,
 phi theta psi (psi continuous, not wrapped), h and v_tas (and mach, qbar, rho, v_cas when the
 position error is estimated), pdot qdot rdot when the flight lacks them, and `<name>_meas` copies
@@ -163,20 +164,35 @@ def adc_temperature(cols: dict[str, np.ndarray], v_tas: np.ndarray, dt: float, w
     return uniform_filter1d(sat, max(1, int(round(window_s / dt))), mode="nearest")
 
 
-def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float]
-            ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Corrected channels (see module doc) and, per written channel, what was applied."""
+def schedule(t: np.ndarray, t_mid: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """A per-segment sensor error over the flight's times t [N] (s): linear between the segments'
+    mid-times t_mid [S] (ascending) through their values [S], held at the first and last value
+    before and after them (continuous: no jump in the corrected channel)."""
+    return np.interp(t, t_mid, value)
+
+
+def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float],
+            varying: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Corrected channels (see module doc) and, per written channel, what was applied. varying:
+    bias_<ch> / scale_<ch> -> value at every sample [N], in place of its value in values."""
     t = cols["t"]
     dt = float(np.median(np.diff(t)))
     out: dict[str, np.ndarray] = {}
     notes: dict[str, str] = {}
+    varying = varying or {}
 
     def fix(ch, data_ch, x):
         k, b, tau = values.get(f"scale_{ch}", 1.0), values.get(f"bias_{ch}", 0.0), values.get(f"skew_{ch}", 0.0)
+        k, b = varying.get(f"scale_{ch}", k), varying.get(f"bias_{ch}", b)
         if tau:
             x = shift(x[None], np.array([-tau / dt]))[0]
-        parts = [f"scale {k:.6g}"] if k != 1.0 else []
-        parts += [f"bias {b:.6g}"] if b else []
+        parts = []
+        for what, v, nominal in (("scale", k, 1.0), ("bias", b, 0.0)):
+            if np.ndim(v):
+                parts.append(f"{what} per segment {np.min(v):.6g} to {np.max(v):.6g} (linear between segment "
+                             "mid-times, held at the ends)")
+            elif v != nominal:
+                parts.append(f"{what} {v:.6g}")
         parts += [f"skew {tau:.4g} s"] if tau else []
         notes[data_ch] = ", ".join(parts) or "none"
         return (x - b) / k

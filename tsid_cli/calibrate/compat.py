@@ -12,12 +12,15 @@ Inputs (INPUTS): specific force at the c.g. ax ay az (m/s^2) and rates p q r (ra
 measured = true + bias_<ch>. Outputs (OUTPUTS): v_tas, alpha, beta seen at the pitot and vane
 positions (lever arms, `levers.flow_at`) and phi theta psi h; each read as
 measured(t) = scale_<ch> * true(t - skew_<ch>) + bias_<ch>. Any channel may carry a time skew
-(s), inputs included. Each segment has its own initial state x0_<state>_<segment>.
+(s), inputs included. Each segment has its own initial state x0_<state>_<segment>, and the
+biases and scale factors named in `per_segment` are one parameter per segment (<name>_<segment>,
+bias drift within a flight) instead of one for all segments.
 
 `FprData` holds the segments; `catalog` lists every sensor-error parameter with its nominal
 value; `fit` runs `estimation.oem.estimate` and returns a `Compatibility` (estimates with
 Cramer-Rao and colored-residual sigmas, reconstructed outputs, residual RMS per channel).
-`correct` applies estimated errors to a flight's channels.
+`segment_errors` lists the per-segment errors with their time spans and flags the segments
+that cannot resolve them.
 """
 
 from __future__ import annotations
@@ -47,8 +50,9 @@ class Param:
     value: float
     free: bool
     unit: str
-    kind: str          # bias | scale | skew | initial
+    kind: str          # bias | scale | skew | position_error | initial
     channel: str       # sensor channel, or state name for initial values
+    segment: str = ""  # the segment of an initial state or per-segment sensor error
 
 
 @dataclass
@@ -116,22 +120,36 @@ def initial_states(data: FprData, shared: list[Param], theta: np.ndarray) -> np.
 class Reconstruction:
     """The FPR model as `simulate(theta[B, P]) -> (y[B, S, N, ny], diverged[B, S])` for oem.
 
-    theta = shared sensor-error parameters, then 7 initial states per segment. Members that share
-    one segment's parameters (the finite-difference perturbations of another segment's initial
-    state) are integrated once.
+    theta = shared sensor-error parameters, then per segment a block of its 7 initial states and
+    its own values of the `per_segment` sensor errors (whose shared entries are placeholders the
+    blocks override). Members that share one segment's parameters (the finite-difference
+    perturbations of another segment's block) are integrated once.
     """
 
-    def __init__(self, data: FprData, shared: list[Param]):
+    def __init__(self, data: FprData, shared: list[Param], per_segment: tuple[str, ...] = ()):
         self.data = data
         self.shared = shared
         self.ns = len(shared)
         self.index = {p.name: i for i, p in enumerate(shared)}
+        self.per_segment = tuple(per_segment)
+        self.local = np.array([self.index[n] for n in self.per_segment], int)
+        self.block = len(STATES) + len(self.per_segment)
         self.skews = [(p.channel, i) for i, p in enumerate(shared) if p.kind == "skew"]
         self.driving = np.array([i for i, p in enumerate(shared) if p.channel in INPUTS], int)
 
     def names(self) -> list[str]:
         seg = self.data.names or [str(s) for s in range(self.data.segments)]
-        return [p.name for p in self.shared] + [f"x0_{x}_{n}" for n in seg for x in STATES]
+        return [p.name for p in self.shared] + [
+            name for n in seg for name in (*(f"x0_{x}_{n}" for x in STATES), *(f"{e}_{n}" for e in self.per_segment))]
+
+    def split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each segment's sensor errors par [B, S, ns] (shared ones with the segment's own
+        per-segment values in place) and initial states x0 [B, S, 7] of a batch theta [B, P]."""
+        nb, ns, S, nx = theta.shape[0], self.ns, self.data.segments, len(STATES)
+        blocks = theta[:, ns:].reshape(nb, S, self.block)
+        par = np.repeat(theta[:, None, :ns], S, axis=1)
+        par[:, :, self.local] = blocks[:, :, nx:]
+        return par, blocks[:, :, :nx]
 
     def simulate(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = self.data
@@ -143,14 +161,14 @@ class Reconstruction:
         return out, bad_row[inverse]
 
     def members(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The distinct (shared parameters, segment initial state) rows [M, ns + 7] of a batch
+        """The distinct (segment sensor errors, segment initial state) rows [M, ns + 7] of a batch
         theta [B, P], their segments [M] and the row of every (member, segment) [B, S]."""
-        nb, ns, S = theta.shape[0], self.ns, self.data.segments
-        x0 = theta[:, ns:].reshape(nb, S, len(STATES))
+        nb, S = theta.shape[0], self.data.segments
+        par, x0 = self.split(theta)
         rows, seg_of, inverse = [], [], np.empty((nb, S), int)
         count = 0
         for s in range(S):
-            key = np.concatenate([theta[:, :ns], x0[:, s]], axis=1)
+            key = np.concatenate([par[:, s], x0[:, s]], axis=1)
             uniq, inv = np.unique(key, axis=0, return_inverse=True)
             inverse[:, s] = count + inv.reshape(-1)
             count += len(uniq)
@@ -320,11 +338,10 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, wk: np.ndarray, c
     `sensitivities` gives them.
     """
     d = model.data
-    ns, S, nx = model.ns, d.segments, len(STATES)
+    S, nx = d.segments, len(STATES)
     k = cols.shape[1]
     seg = np.arange(S)
-    par = np.repeat(theta[None, :ns], S, axis=0)
-    x0 = theta[ns:].reshape(S, nx)
+    par, x0 = (a[0] for a in model.split(theta[None]))
     u = model.inputs(par, seg)                                            # [N, 6, S]
     x = model.integrate(u, x0)                                            # [N, 7, S]
     f0 = _f(x, u)
@@ -393,12 +410,14 @@ class Compatibility:
     converged: bool
     warnings: list[str]
     seconds: float
+    per_segment: tuple[str, ...] = ()
 
     def errors(self) -> list[dict]:
-        """Sensor-error entries (free ones estimated, fixed ones with sigma None)."""
+        """Sensor-error entries of the whole fit (free ones estimated, fixed ones with sigma
+        None); the per-segment errors are in `segment_errors`."""
         out = []
         for i, p in enumerate(self.params):
-            if p.kind == "initial":
+            if p.kind == "initial" or p.segment or p.name in self.per_segment:
                 continue
             out.append({
                 "name": p.name, "channel": p.channel, "kind": p.kind, "value": float(self.value[i]),
@@ -410,11 +429,56 @@ class Compatibility:
         return out
 
     def sensor_values(self) -> dict[str, float]:
-        return {p.name: float(self.value[i]) for i, p in enumerate(self.params) if p.kind != "initial"}
+        """Sensor errors of the whole fit by name (a per-segment error at its start value)."""
+        return {p.name: float(self.value[i]) for i, p in enumerate(self.params) if p.kind != "initial"
+                and not p.segment}
 
 
 def _num(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+WEAK_RATIO = 3.0
+
+
+def segment_errors(res: Compatibility, data: FprData, groups: list[np.ndarray] | None = None,
+                   weak_ratio: float = WEAK_RATIO) -> dict[str, list[dict]]:
+    """Per-segment sensor errors of a fit over `data`: name -> one entry per segment with its
+    time span t0, t1 and the mean time t_mid of its fitted samples (s), value, sigma,
+    sigma_corrected, sigma_total and `identifiable`. A segment does not resolve an error when
+    the fit has no sensitivity to it there (no finite sigma) or when its sigma_total exceeds
+    weak_ratio times the sigma each segment of its group (by default all; one flight's segments)
+    would have if the group's information were shared evenly (a segment without excitation)."""
+    seg = data.names or [str(s) for s in range(data.segments)]
+    at = {p.name: i for i, p in enumerate(res.params)}
+    groups = [np.arange(data.segments)] if groups is None else groups
+    out = {}
+    for name in res.per_segment:
+        idx = np.array([at[f"{name}_{n}"] for n in seg])
+        total = res.std_total[idx]
+        ok = np.isfinite(total) & (total > 0)
+        for g in groups:
+            ok[g] &= resolved(total[g], weak_ratio)
+        rows = []
+        for s in range(data.segments):
+            t = data.t[s][data.mask[s]]
+            i = idx[s]
+            rows.append({"segment": seg[s], "t0": float(t[0]), "t1": float(t[-1]), "t_mid": float(t.mean()),
+                         "value": float(res.value[i]), "sigma": _num(res.std[i]),
+                         "sigma_corrected": _num(res.std_corrected[i]), "sigma_total": _num(total[s]),
+                         "identifiable": bool(ok[s])})
+        out[name] = rows
+    return out
+
+
+def resolved(sigma: np.ndarray, weak_ratio: float) -> np.ndarray:
+    """Segments [S] whose sigma is finite and at most weak_ratio times sqrt(S / sum sigma^-2),
+    the sigma of every segment if the segments' information (sigma^-2) were equal."""
+    ok = np.isfinite(sigma) & (sigma > 0)
+    if not ok.any():
+        return ok
+    even = np.sqrt(sigma.size / np.sum(1.0 / sigma[ok] ** 2))
+    return ok & (sigma <= weak_ratio * even)
 
 
 def concat(parts: list[FprData], prefixes: list[str]) -> FprData:
@@ -444,24 +508,29 @@ def concat(parts: list[FprData], prefixes: list[str]) -> FprData:
     )
 
 
-def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int = 30) -> Compatibility:
-    """Output-error fit of the free sensor errors and every segment's initial state."""
+BOUNDS = {"scale": (0.5, 2.0), "skew": (-1.0, 1.0), "position_error": (-0.2, 0.2)}
+
+
+def fit(data: FprData, shared: list[Param], *, per_segment: tuple[str, ...] = (), tol: float = 1e-4,
+        max_iter: int = 30) -> Compatibility:
+    """Output-error fit of the free sensor errors and every segment's initial state; the errors
+    named in per_segment (names of `shared`, whose values start them) are estimated once per
+    segment, whatever their `free` flag."""
     from ..estimation.oem import estimate
 
-    model = Reconstruction(data, shared)
+    model = Reconstruction(data, shared, per_segment)
     th_shared = np.array([p.value for p in shared])
     x0 = initial_states(data, shared, th_shared)
-    theta0 = np.concatenate([th_shared, x0.reshape(-1)])
-    free = np.concatenate([[p.free for p in shared], np.ones(x0.size, bool)])
-    lower = np.full(theta0.size, -np.inf)
-    upper = np.full(theta0.size, np.inf)
-    for i, p in enumerate(shared):
-        if p.kind == "scale":
-            lower[i], upper[i] = 0.5, 2.0
-        elif p.kind == "skew":
-            lower[i], upper[i] = -1.0, 1.0
-        elif p.kind == "position_error":
-            lower[i], upper[i] = -0.2, 0.2
+    seg = data.names or [str(s) for s in range(data.segments)]
+    local = [shared[i] for i in model.local]
+    blocks = np.concatenate([x0, np.tile([p.value for p in local], (data.segments, 1))], axis=1)
+    theta0 = np.concatenate([th_shared, blocks.reshape(-1)])
+    params = list(shared) + [q for n in seg for q in (
+        *(Param(f"x0_{x}_{n}", 0.0, True, STATE_UNITS[x], "initial", x, n) for x in STATES),
+        *(Param(f"{p.name}_{n}", p.value, True, p.unit, p.kind, p.channel, n) for p in local))]
+    free = np.array([p.free and p.name not in per_segment for p in shared] + [True] * blocks.size)
+    lower = np.array([BOUNDS.get(p.kind, (-np.inf, np.inf))[0] for p in params])
+    upper = np.array([BOUNDS.get(p.kind, (-np.inf, np.inf))[1] for p in params])
     res = estimate(model.simulate, data.z, data.mask, theta0, names=model.names(), free=free, lower=lower,
                    upper=upper, output_names=list(data.outputs), segment_names=data.names or None,
                    tol=tol, max_iter=max_iter)
@@ -473,25 +542,22 @@ def fit(data: FprData, shared: list[Param], *, tol: float = 1e-4, max_iter: int 
     cov = np.nan_to_num(res.cov[np.ix_(idx, idx)])
     total = np.full(res.value.size, np.nan)
     total[idx] = np.sqrt(np.maximum(np.diag(res.cov)[idx] + np.diag(cov @ q @ cov), 0.0))
-    seg = data.names or [str(s) for s in range(data.segments)]
-    params = list(shared) + [Param(f"x0_{x}_{n}", 0.0, True, STATE_UNITS[x], "initial", x)
-                             for n in seg for x in STATES]
     rms = {ch: float(res.rms_total[j]) for j, ch in enumerate(data.outputs)}
     return Compatibility(params=params, value=res.value, std=res.std, std_corrected=res.std_corrected,
                          std_total=total, corr=res.corr, y=res.y, residuals=res.residuals, rms=rms,
                          input_noise=dict(zip(INPUTS, map(float, sigma_u), strict=True)),
                          iterations=res.iterations, converged=res.converged, warnings=list(res.warnings),
-                         seconds=res.seconds)
+                         seconds=res.seconds, per_segment=tuple(per_segment))
 
 
 def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
                   rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Forward-difference output sensitivities of every segment to the parameters theta[idx] it
     sees: sens [S, N, ny, K] and cols [S, K], the position in idx of each column (-1: none; the
-    free shared parameters, then the segment's 7 initial states). One batch member per free shared
-    parameter and one per state, perturbing that state in every segment at once (a segment's
-    outputs depend on its own initial state only)."""
-    ns, S, nx = model.ns, model.data.segments, len(STATES)
+    free shared parameters, then the segment's block: 7 initial states and its per-segment
+    errors). One batch member per free shared parameter and one per block entry, perturbing that
+    entry in every segment at once (a segment's outputs depend on its own block only)."""
+    ns, S, nx = model.ns, model.data.segments, model.block
     h = rel_step * np.maximum(np.abs(theta[idx]), 1e-3)
     sh = np.flatnonzero(idx < ns)
     own = np.flatnonzero(idx >= ns)

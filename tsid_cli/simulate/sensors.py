@@ -7,8 +7,9 @@ true quantity a sensor sees (SI) from the simulated flight: local flow at a vane
 static pressure with position error dp/qc = k0 + k_alpha alpha and the air-data computer outputs
 derived from the indicated pressures, INS/GPS navigation, surfaces, engines, mass and discretes.
 `record` turns measurands into recorded values in the channel's unit:
-    recorded(t) = wrap(clip(quantise(scale * m(t - skew_s) + bias + noise * n(t))))
-with n white N(0, 1) from the test's own generator (in file order of the channels).
+    recorded(t) = wrap(clip(quantise(scale * m(t - skew_s) + bias + bias_rate * t + noise * n(t))))
+with n white N(0, 1) from the test's own generator (in file order of the channels) and t the
+time from the record's start (s; bias_rate, a linear bias drift, is zero unless declared).
 
 truth: dict of [B, N] arrays in SI (names in TRUTH), info: dict of [B] per-test scalars (INFO);
 positions in m from the datum, body axes (x forward, y right, z down).
@@ -42,7 +43,7 @@ F_PEDAL = 25.0 * U.LBF / (4000.0 * U.DEG)
 
 SENSOR_KEYS = {
     "measurand", "noise", "bias", "scale", "skew_s", "lsb", "location_m", "position_error", "wrap",
-    "limits",
+    "limits", "bias_rate",
 }
 
 # Simulated flight handed to the sensors, [B, N] SI each.
@@ -63,7 +64,8 @@ INFO = (
 @dataclass(frozen=True)
 class Sensor:
     """One recorded channel: canonical name, raw column (`source`), engineering unit and its
-    error model (noise, bias in the channel's unit; skew in s; location in m)."""
+    error model (noise, bias in the channel's unit; bias_rate, a linear drift of the bias, in the
+    channel's unit per s from the record's start; skew in s; location in m)."""
 
     channel: str
     source: str
@@ -78,16 +80,19 @@ class Sensor:
     position_error: tuple[float, float] | None = None
     wrap: float | None = None
     limits: tuple[float, float] | None = None
+    bias_rate: float = 0.0
 
     def declared(self) -> dict:
-        """The error model as a JSON-ready dict (for the truth sidecar)."""
+        """The error model as a JSON-ready dict (for the truth sidecar); `bias_rate` only when
+        the sensor drifts (the sidecars of sensors without drift stay as they were)."""
+        drift = {"bias_rate": self.bias_rate} if self.bias_rate else {}
         return {
             "channel": self.channel, "source": self.source, "unit": self.unit.name,
             "measurand": self.measurand, "noise": self.noise, "bias": self.bias,
             "scale": self.scale, "skew_s": self.skew_s, "lsb": self.lsb,
             "location_m": list(self.location) if self.location else None,
             "position_error": list(self.position_error) if self.position_error else None,
-            "wrap": self.wrap, "limits": list(self.limits) if self.limits else None,
+            "wrap": self.wrap, "limits": list(self.limits) if self.limits else None, **drift,
         }
 
 
@@ -118,7 +123,7 @@ def load_sensors(path: Path | str) -> list[Sensor]:
         if MEASURANDS[m][0] == "location" and "location_m" not in spec:
             raise TsidError(f"{where}: measurand '{m}' needs location_m = [x, y, z]")
         num = {}
-        for key in ("noise", "bias", "scale", "skew_s", "lsb", "wrap"):
+        for key in ("noise", "bias", "scale", "skew_s", "lsb", "wrap", "bias_rate"):
             if key in spec:
                 val = spec[key]
                 if not isinstance(val, int | float) or isinstance(val, bool) or not math.isfinite(val):
@@ -518,6 +523,8 @@ def record(sensors: list[Sensor], truth: dict, info: dict, rngs: list[np.random.
         m = measurand(s, truth, info, cache)
         if errors:
             eng = s.scale * to_unit(skewed(t, m, s.skew_s), s.unit) + s.bias
+            if s.bias_rate:
+                eng = eng + s.bias_rate * (t - t[:, :1])
             n = s.noise * draws[j]
             y = eng + n
             if s.lsb > 0:

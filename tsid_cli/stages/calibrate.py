@@ -1,11 +1,12 @@
 """Stage `calibrate`: data compatibility and corrected channels for every ingested flight.
 
 Config (pipeline.toml [calibrate] or `tsid calibrate --config FILE`, every key optional; defaults
-and units in docs/calibrate.md): channels, outputs, estimate, skews, position_error, pool,
-fit_flights, excitation_deg_s, segment_s, decimate, sensors, cg, breaks, break_s, stuck_s, max_rms,
-figures. Reads WORK/ingest/<flight>.parquet. Checks every flight has the reconstruction's
-channels and that no vane or gyro is stuck; fits the flight-path reconstruction (pooled over
-the excited flights, or per flight); checks every flight's residuals against `max_rms`.
+and units in docs/calibrate.md): channels, outputs, estimate, per_segment, skews,
+position_error, pool, fit_flights, excitation_deg_s, segment_s, decimate, sensors, cg, breaks,
+break_s, stuck_s, max_rms, figures. Reads WORK/ingest/<flight>.parquet. Checks every flight has
+the reconstruction's channels and that no vane or gyro is stuck; fits the flight-path
+reconstruction (pooled over the excited flights, or per flight; the biases and scale factors in
+`per_segment` once per reconstruction segment); checks every flight's residuals against `max_rms`.
 Outputs in WORK/calibrate/: <flight>.parquet (the ingest columns with corrections applied, plus
 new channels, and `<name>_meas` copies of the changed ones), compatibility.json and
 figures/<flight>.png. Errors name the flight and the channel.
@@ -16,6 +17,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,7 @@ DEFAULTS: dict[str, Any] = {
     "outputs": list(OUTPUTS),
     "estimate": ["bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",
                  "scale_alpha", "bias_alpha", "scale_beta", "bias_beta"],
+    "per_segment": [],
     "skews": [],
     "position_error": False,
     "pool": False,
@@ -85,6 +88,16 @@ def options(config: dict[str, Any]) -> dict[str, Any]:
             cfg["estimate"], list) else cfg["estimate"]
         raise TsidError(f"[{STAGE}] 'estimate': unknown sensor error {bad!r} (known: {', '.join(sorted(known))}; "
                         "skews need 'skews', pe_* needs position_error = true)")
+    per = cfg["per_segment"]
+    if not isinstance(per, list) or not all(isinstance(e, str) for e in per):
+        raise TsidError(f"[{STAGE}] 'per_segment' must be a list of sensor-error names from 'estimate'")
+    for e in per:
+        if e not in cfg["estimate"]:
+            raise TsidError(f"[{STAGE}] 'per_segment': {e!r} is not in 'estimate' (a per-segment error must be "
+                            "estimated)")
+        if not e.startswith(("bias_", "scale_")):
+            raise TsidError(f"[{STAGE}] 'per_segment': {e!r} cannot vary by segment (biases and scale factors can)")
+    cfg["per_segment"] = list(dict.fromkeys(per))
     for key in ("position_error", "pool", "figures"):
         if not isinstance(cfg[key], bool):
             raise TsidError(f"[{STAGE}] '{key}' must be true or false")
@@ -135,21 +148,27 @@ def run(ctx: StageContext) -> None:
     datas = {name: fpr_data(name, cols, setups[name], cfg) for name, cols, _, _ in flights}
     skews = tuple(cfg["skews"])
     free = set(cfg["estimate"])
+    per = tuple(cfg["per_segment"])
     report: dict[str, Any] = {"mode": "pooled" if cfg["pool"] else "per flight", "flights": {}}
+    if per:
+        report["per_segment"] = list(per)
     values: dict[str, dict[str, float]] = {}
     entries: dict[str, list[dict]] = {}
+    segs: dict[str, dict[str, list[dict]]] = {}
     if cfg["pool"]:
         chosen = fit_flights(flights, cfg)
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
-        res = compat.fit(compat.concat([datas[n] for n in chosen], chosen), shared)
+        parts = [datas[n] for n in chosen]
+        res = compat.fit(compat.concat(parts, chosen), shared, per_segment=per)
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors())
-        for w in res.warnings:
-            if "x0_" not in w:
-                ctx.warn(f"pooled fit: {w}")
+        for w in own_warnings(res):
+            ctx.warn(f"pooled fit: {w}")
         for name, *_ in flights:
             values[name] = res.sensor_values()
             entries[name] = res.errors()
+        if per:
+            segs.update(split_segments(res, compat.concat(parts, chosen), chosen, [p.segments for p in parts]))
     fits: dict[str, Any] = {}
     if cfg["pool"]:
         fits.update(split(res, [datas[n] for n in chosen], chosen))
@@ -159,15 +178,21 @@ def run(ctx: StageContext) -> None:
         if cfg["pool"]:
             fixed = compat.catalog(tuple(cfg["outputs"]), set(), values=values[name], skews=skews,
                                    position_error=cfg["position_error"])
-            res = compat.fit(datas[name], fixed)
+            res = compat.fit(datas[name], fixed, per_segment=per)
+            for w in own_warnings(res) if per else ():
+                ctx.warn(f"{name}: {w}")
         else:
             shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
-            res = compat.fit(datas[name], shared)
+            res = compat.fit(datas[name], shared, per_segment=per)
             values[name], entries[name] = res.sensor_values(), res.errors()
-            for w in res.warnings:
-                if "x0_" not in w:
-                    ctx.warn(f"{name}: {w}")
+            for w in own_warnings(res):
+                ctx.warn(f"{name}: {w}")
+        if per:
+            segs[name] = compat.segment_errors(res, datas[name])
         fits[name] = res
+    for name in segs:
+        for w in segment_warnings(segs[name]):
+            ctx.warn(f"flight {name}: {w}")
     limits = {o: cfg["max_rms"][o] * (math.pi / 180.0 if o in ANGLES else 1.0) for o in cfg["outputs"]}
     failures = []
     for name, *_ in flights:
@@ -182,6 +207,11 @@ def run(ctx: StageContext) -> None:
                          for s in range(data.segments)],
             "iterations": res.iterations, "converged": res.converged, "input_noise": res.input_noise,
         }
+        if per:
+            kinds = {p.name: p for p in compat.catalog(tuple(cfg["outputs"]), set(), skews=skews)}
+            report["flights"][name]["segment_errors"] = [
+                {"name": e, "channel": kinds[e].channel, "kind": kinds[e].kind, "unit": kinds[e].unit,
+                 "segments": segs[name][e]} for e in per]
         worst = max(data.outputs, key=lambda o: res.rms[o] / limits[o])
         if res.rms[worst] > limits[worst]:
             f, unit = (180.0 / math.pi, "deg") if worst in ANGLES else (1.0, "m" if worst == "h" else "m/s")
@@ -191,7 +221,7 @@ def run(ctx: StageContext) -> None:
     if failures:
         raise TsidError(failures[0] + (f" (and {len(failures) - 1} more flight(s))" if len(failures) > 1 else ""))
     for name, cols, meta, fields in flights:
-        write_flight(ctx, name, cols, meta, fields, setups[name], values[name])
+        write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}))
         if cfg["figures"]:
             from ..calibrate.plots import residual_figure
 
@@ -202,6 +232,61 @@ def run(ctx: StageContext) -> None:
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
     ctx.rows("compatibility.json", len(flights))
+
+
+def own_warnings(res) -> list[str]:
+    """The fit's warnings a user acts on: not those about initial states or single per-segment
+    errors (segment_warnings says which segments cannot resolve an error)."""
+    local = [p.name for p in res.params if p.segment]
+    pattern = re.compile(r"(?<![\w/])(" + "|".join(map(re.escape, local)) + r")(?![\w/])") if local else None
+    return [w for w in res.warnings if "x0_" not in w and not (pattern and pattern.search(w))]
+
+
+def split_segments(res, data, names: list[str], counts: list[int]) -> dict[str, dict[str, list[dict]]]:
+    """Per-flight per-segment errors of a fit over concatenated flights (segment names without the
+    flight prefix; each flight's segments judged among themselves)."""
+    from ..calibrate import compat
+
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    groups = [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+    table = compat.segment_errors(res, data, groups)
+    out = {}
+    for name, g in zip(names, groups, strict=True):
+        out[name] = {e: [{**row, "segment": row["segment"].split("/", 1)[-1]} for row in (rows[i] for i in g)]
+                     for e, rows in table.items()}
+    return out
+
+
+def segment_warnings(table: dict[str, list[dict]]) -> list[str]:
+    """One line per per-segment error that some segment of a flight cannot resolve."""
+    from ..calibrate.compat import WEAK_RATIO
+
+    out = []
+    for e, rows in table.items():
+        weak = [r for r in rows if not r["identifiable"]]
+        if not weak:
+            continue
+        where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, sigma "
+                          f"{'none' if r['sigma_total'] is None else format(r['sigma_total'], '.3g')})" for r in weak)
+        then = ("the correction interpolates over it from the other segments" if len(weak) < len(rows)
+                else "no segment resolves it: the channel is not corrected for it")
+        out.append(f"per-segment {e} is not identifiable in segment(s) {where} (no excitation: sigma above "
+                   f"{WEAK_RATIO:g} x an even share of the flight's information); {then}")
+    return out
+
+
+def varying(cols: dict, table: dict[str, list[dict]]) -> dict[str, np.ndarray]:
+    """Per-sample values [N] of the per-segment errors from the segments that resolve them
+    (apply.schedule: linear between mid-times, held at the ends); an error no segment resolves
+    is left out (nominal: no correction)."""
+    from ..calibrate.apply import schedule
+
+    out = {}
+    for e, rows in table.items():
+        ok = [r for r in rows if r["identifiable"]]
+        if ok:
+            out[e] = schedule(cols["t"], np.array([r["t_mid"] for r in ok]), np.array([r["value"] for r in ok]))
+    return out
 
 
 @dataclass
@@ -325,15 +410,19 @@ def fit_flights(flights: list, cfg: dict) -> list[str]:
     return chosen
 
 
-def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: dict, setup, values: dict) -> None:
-    """Corrected flight Parquet: ingest columns with corrections, new channels, *_meas copies."""
+def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: dict, setup, values: dict,
+                 table: dict[str, list[dict]] | None = None) -> None:
+    """Corrected flight Parquet: ingest columns with corrections, new channels, *_meas copies;
+    table: the flight's per-segment errors (compat.segment_errors)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from ..calibrate.apply import correct
 
+    table = table or {}
+    values = {k: v for k, v in values.items() if k not in table}
     try:
-        new, notes = correct(cols, setup, values)
+        new, notes = correct(cols, setup, values, varying(cols, table))
     except TsidError as err:
         raise TsidError(f"flight {name}: {err}") from None
     out = dict(cols)
@@ -351,8 +440,12 @@ def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: d
             f["calibration"] = notes[c]
         pa_fields.append(pa.field(c, pa.float64(), metadata={k: str(v) for k, v in f.items()}))
     md = {k: json.dumps(v) for k, v in meta.items()}
-    md["calibration"] = json.dumps({"sensor_errors": values, "channels": setup.channels,
-                                    "positions": {k: list(v) if v else None for k, v in setup.positions.items()}})
+    cal = {"sensor_errors": values, "channels": setup.channels,
+           "positions": {k: list(v) if v else None for k, v in setup.positions.items()}}
+    if table:
+        cal["segment_errors"] = {e: [{k: r[k] for k in ("t0", "t1", "t_mid", "value", "identifiable")} for r in rows]
+                                 for e, rows in table.items()}
+    md["calibration"] = json.dumps(cal)
     table = pa.Table.from_arrays([pa.array(np.asarray(x, float)) for x in out.values()],
                                  schema=pa.schema(pa_fields, metadata=md))
     path = ctx.out(f"{name}.parquet")
