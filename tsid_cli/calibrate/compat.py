@@ -441,24 +441,26 @@ def _num(x: float) -> float | None:
 WEAK_RATIO = 3.0
 
 
-def segment_errors(res: Compatibility, data: FprData, groups: list[np.ndarray] | None = None,
-                   weak_ratio: float = WEAK_RATIO) -> dict[str, list[dict]]:
-    """Per-segment sensor errors of a fit over `data`: name -> one entry per segment with its
-    time span t0, t1 and the mean time t_mid of its fitted samples (s), value, sigma,
-    sigma_corrected, sigma_total and `identifiable`. A segment does not resolve an error when
-    the fit has no sensitivity to it there (no finite sigma) or when its sigma_total exceeds
-    weak_ratio times the sigma each segment of its group (by default all; one flight's segments)
-    would have if the group's information were shared evenly (a segment without excitation)."""
+def segment_errors(res: Compatibility, data: FprData, even: dict[str, float] | None = None,
+                   weak_ratio: float = WEAK_RATIO) -> dict[str, dict]:
+    """Per-segment sensor errors of a fit over `data`: name -> {"sigma_even", "segments"}, one
+    segment entry each with its time span t0, t1 and the mean time t_mid of its fitted samples
+    (s), value, sigma, sigma_corrected, sigma_total and `identifiable`.
+
+    sigma_even is the sigma every segment would have if the information (sigma_total^-2) were
+    shared evenly among the segments of this fit, or the given one (a pooled fit's, for the
+    flights checked against it). A segment does not resolve an error when the fit has no
+    sensitivity to it there (no finite sigma) or when its sigma_total exceeds weak_ratio times
+    sigma_even: it carries less than 1 / weak_ratio^2 of a typical segment's information (no
+    excitation)."""
     seg = data.names or [str(s) for s in range(data.segments)]
     at = {p.name: i for i, p in enumerate(res.params)}
-    groups = [np.arange(data.segments)] if groups is None else groups
     out = {}
     for name in res.per_segment:
         idx = np.array([at[f"{name}_{n}"] for n in seg])
         total = res.std_total[idx]
-        ok = np.isfinite(total) & (total > 0)
-        for g in groups:
-            ok[g] &= resolved(total[g], weak_ratio)
+        ref = even_share(total) if even is None else even[name]
+        ok = np.isfinite(total) & (total > 0) & (total <= weak_ratio * ref)
         rows = []
         for s in range(data.segments):
             t = data.t[s][data.mask[s]]
@@ -467,18 +469,15 @@ def segment_errors(res: Compatibility, data: FprData, groups: list[np.ndarray] |
                          "value": float(res.value[i]), "sigma": _num(res.std[i]),
                          "sigma_corrected": _num(res.std_corrected[i]), "sigma_total": _num(total[s]),
                          "identifiable": bool(ok[s])})
-        out[name] = rows
+        out[name] = {"sigma_even": _num(ref), "segments": rows}
     return out
 
 
-def resolved(sigma: np.ndarray, weak_ratio: float) -> np.ndarray:
-    """Segments [S] whose sigma is finite and at most weak_ratio times sqrt(S / sum sigma^-2),
-    the sigma of every segment if the segments' information (sigma^-2) were equal."""
+def even_share(sigma: np.ndarray) -> float:
+    """sqrt(S / sum sigma^-2) over segments' sigmas [S] (a segment without a finite sigma adds no
+    information): each segment's sigma if the information were shared evenly; inf without any."""
     ok = np.isfinite(sigma) & (sigma > 0)
-    if not ok.any():
-        return ok
-    even = np.sqrt(sigma.size / np.sum(1.0 / sigma[ok] ** 2))
-    return ok & (sigma <= weak_ratio * even)
+    return float(np.sqrt(sigma.size / np.sum(1.0 / sigma[ok] ** 2))) if ok.any() else float("inf")
 
 
 def concat(parts: list[FprData], prefixes: list[str]) -> FprData:

@@ -154,7 +154,8 @@ def run(ctx: StageContext) -> None:
         report["per_segment"] = list(per)
     values: dict[str, dict[str, float]] = {}
     entries: dict[str, list[dict]] = {}
-    segs: dict[str, dict[str, list[dict]]] = {}
+    segs: dict[str, dict[str, dict]] = {}
+    even = None
     if cfg["pool"]:
         chosen = fit_flights(flights, cfg)
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
@@ -168,7 +169,9 @@ def run(ctx: StageContext) -> None:
             values[name] = res.sensor_values()
             entries[name] = res.errors()
         if per:
-            segs.update(split_segments(res, compat.concat(parts, chosen), chosen, [p.segments for p in parts]))
+            table = compat.segment_errors(res, compat.concat(parts, chosen))
+            even = {e: v["sigma_even"] for e, v in table.items()}
+            segs.update(split_segments(table, chosen, [p.segments for p in parts]))
     fits: dict[str, Any] = {}
     if cfg["pool"]:
         fits.update(split(res, [datas[n] for n in chosen], chosen))
@@ -188,7 +191,7 @@ def run(ctx: StageContext) -> None:
             for w in own_warnings(res):
                 ctx.warn(f"{name}: {w}")
         if per:
-            segs[name] = compat.segment_errors(res, datas[name])
+            segs[name] = compat.segment_errors(res, datas[name], even)
         fits[name] = res
     for name in segs:
         for w in segment_warnings(segs[name]):
@@ -211,7 +214,7 @@ def run(ctx: StageContext) -> None:
             kinds = {p.name: p for p in compat.catalog(tuple(cfg["outputs"]), set(), skews=skews)}
             report["flights"][name]["segment_errors"] = [
                 {"name": e, "channel": kinds[e].channel, "kind": kinds[e].kind, "unit": kinds[e].unit,
-                 "segments": segs[name][e]} for e in per]
+                 **segs[name][e]} for e in per]
         worst = max(data.outputs, key=lambda o: res.rms[o] / limits[o])
         if res.rms[worst] > limits[worst]:
             f, unit = (180.0 / math.pi, "deg") if worst in ANGLES else (1.0, "m" if worst == "h" else "m/s")
@@ -242,48 +245,46 @@ def own_warnings(res) -> list[str]:
     return [w for w in res.warnings if "x0_" not in w and not (pattern and pattern.search(w))]
 
 
-def split_segments(res, data, names: list[str], counts: list[int]) -> dict[str, dict[str, list[dict]]]:
-    """Per-flight per-segment errors of a fit over concatenated flights (segment names without the
-    flight prefix; each flight's segments judged among themselves)."""
-    from ..calibrate import compat
-
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    groups = [np.arange(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
-    table = compat.segment_errors(res, data, groups)
-    out = {}
-    for name, g in zip(names, groups, strict=True):
-        out[name] = {e: [{**row, "segment": row["segment"].split("/", 1)[-1]} for row in (rows[i] for i in g)]
-                     for e, rows in table.items()}
+def split_segments(table: dict[str, dict], names: list[str], counts: list[int]) -> dict[str, dict[str, dict]]:
+    """Per-flight views of the per-segment errors of a fit over concatenated flights (compat.concat
+    order; segment names without the flight prefix)."""
+    out, s0 = {}, 0
+    for name, n in zip(names, counts, strict=True):
+        out[name] = {e: {**v, "segments": [{**r, "segment": r["segment"].split("/", 1)[-1]}
+                                           for r in v["segments"][s0: s0 + n]]} for e, v in table.items()}
+        s0 += n
     return out
 
 
-def segment_warnings(table: dict[str, list[dict]]) -> list[str]:
+def segment_warnings(table: dict[str, dict]) -> list[str]:
     """One line per per-segment error that some segment of a flight cannot resolve."""
     from ..calibrate.compat import WEAK_RATIO
 
     out = []
-    for e, rows in table.items():
+    for e, v in table.items():
+        rows = v["segments"]
         weak = [r for r in rows if not r["identifiable"]]
         if not weak:
             continue
         where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, sigma "
                           f"{'none' if r['sigma_total'] is None else format(r['sigma_total'], '.3g')})" for r in weak)
         then = ("the correction interpolates over it from the other segments" if len(weak) < len(rows)
-                else "no segment resolves it: the channel is not corrected for it")
-        out.append(f"per-segment {e} is not identifiable in segment(s) {where} (no excitation: sigma above "
-                   f"{WEAK_RATIO:g} x an even share of the flight's information); {then}")
+                else "no segment resolves it: it stays at its nominal value (no correction)")
+        even = "no segment has a finite one" if v["sigma_even"] is None else format(v["sigma_even"], ".3g")
+        out.append(f"per-segment {e} is not identifiable in segment(s) {where}: sigma above {WEAK_RATIO:g} x the "
+                   f"sigma of an even share of the fit's information ({even}; no excitation); {then}")
     return out
 
 
-def varying(cols: dict, table: dict[str, list[dict]]) -> dict[str, np.ndarray]:
+def varying(cols: dict, table: dict[str, dict]) -> dict[str, np.ndarray]:
     """Per-sample values [N] of the per-segment errors from the segments that resolve them
     (apply.schedule: linear between mid-times, held at the ends); an error no segment resolves
     is left out (nominal: no correction)."""
     from ..calibrate.apply import schedule
 
     out = {}
-    for e, rows in table.items():
-        ok = [r for r in rows if r["identifiable"]]
+    for e, v in table.items():
+        ok = [r for r in v["segments"] if r["identifiable"]]
         if ok:
             out[e] = schedule(cols["t"], np.array([r["t_mid"] for r in ok]), np.array([r["value"] for r in ok]))
     return out
@@ -411,7 +412,7 @@ def fit_flights(flights: list, cfg: dict) -> list[str]:
 
 
 def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: dict, setup, values: dict,
-                 table: dict[str, list[dict]] | None = None) -> None:
+                 table: dict[str, dict] | None = None) -> None:
     """Corrected flight Parquet: ingest columns with corrections, new channels, *_meas copies;
     table: the flight's per-segment errors (compat.segment_errors)."""
     import pyarrow as pa
@@ -443,8 +444,8 @@ def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: d
     cal = {"sensor_errors": values, "channels": setup.channels,
            "positions": {k: list(v) if v else None for k, v in setup.positions.items()}}
     if table:
-        cal["segment_errors"] = {e: [{k: r[k] for k in ("t0", "t1", "t_mid", "value", "identifiable")} for r in rows]
-                                 for e, rows in table.items()}
+        cal["segment_errors"] = {e: [{k: r[k] for k in ("t0", "t1", "t_mid", "value", "identifiable")}
+                                     for r in v["segments"]] for e, v in table.items()}
     md["calibration"] = json.dumps(cal)
     table = pa.Table.from_arrays([pa.array(np.asarray(x, float)) for x in out.values()],
                                  schema=pa.schema(pa_fields, metadata=md))
