@@ -20,6 +20,7 @@ excitation (the correction interpolates over them, or leaves the channel alone).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from tsid_cli.errors import TsidError
 from tsid_cli.io import read_flight
 from tsid_cli.pipeline import load_pipeline
 from tsid_cli.simulate.run import simulate_campaign
+from tsid_cli.simulate.sensors import load_sensors, record
 from tsid_cli.stages import calibrate as cal
 from tsid_cli.stages import ingest
 from tsid_cli.workspace import Workspace, run_stage
@@ -80,6 +82,21 @@ def truth_bias_q(truth_json: Path, t: float) -> float:
     """The q bias (rad/s) the simulator applied at time t (s)."""
     q = next(s for s in json.loads(truth_json.read_text())["sensors"] if s["channel"] == "q")
     return float(np.deg2rad(q["bias"] + q.get("bias_rate", 0.0) * t))
+
+
+def test_sensor_drift_key(drifting, tmp_path):
+    """bias_rate adds bias_rate * (t - t_start) in the channel unit; sensors without it declare
+    what they did before (no key), and a bad value names the file and the channel."""
+    sensors = {s.channel: s for s in load_sensors(drifting / "channels.toml")}
+    q = dataclasses.replace(sensors["q"], noise=0.0, lsb=0.0)
+    t = 10.0 + np.arange(0.0, 20.0, 0.02)[None]
+    cols, _ = record([q], {"t": t, "q": np.zeros_like(t)}, {}, [np.random.default_rng(0)])
+    assert np.allclose(cols["Q"], -0.02 + RATE * (t - 10.0), atol=1e-12)
+    assert sensors["q"].declared()["bias_rate"] == RATE and "bias_rate" not in sensors["p"].declared()
+    bad = drifting / "channels.toml"
+    (tmp_path / "channels.toml").write_text(bad.read_text().replace(f"bias_rate = {RATE}", 'bias_rate = "fast"'))
+    with pytest.raises(TsidError, match=r"\[channels.q.sensor\]: 'bias_rate' must be a number"):
+        load_sensors(tmp_path / "channels.toml")
 
 
 @pytest.fixture(scope="module")
