@@ -216,6 +216,17 @@ def calibrate(
             table.add_row(e["name"], f"{e['value']:.5g}", f"{e['sigma']:.2g}" if e["sigma"] is not None else "",
                           f"{e['sigma_total']:.2g}" if e["sigma_total"] is not None else "", e["unit"])
     out.print(table)
+    if report.get("per_segment"):
+        table = Table(title="per-segment sensor errors (sigma with input noise)")
+        for col in ("flight", "error", "segment", "t (s)", "value", "sigma", "unit", "identifiable"):
+            table.add_column(col, justify="right" if col in ("value", "sigma") else "left")
+        for flight, f in report["flights"].items():
+            for e in f["segment_errors"]:
+                for r in e["segments"]:
+                    sig = f"{r['sigma_total']:.2g}" if r["sigma_total"] is not None else ""
+                    table.add_row(flight, e["name"], r["segment"], f"{r['t0']:.1f}-{r['t1']:.1f}",
+                                  f"{r['value']:.5g}", sig, e["unit"], "yes" if r["identifiable"] else "[red]no[/]")
+        out.print(table)
     table = Table(title="compatibility per flight (residual RMS; angles in deg)")
     table.add_column("flight")
     table.add_column("result")
