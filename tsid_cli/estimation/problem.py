@@ -23,7 +23,7 @@ INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
 START_MODES = ("given", "equation-error")
 FIT_KEYS = {
     "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
-    "free", "x0_states", "horizon",
+    "free", "x0_states", "horizon", "input_noise", "input_noise_members",
 }
 
 
@@ -39,7 +39,10 @@ class FitOptions:
     parameter names to hold or release; x0_states: states whose initial value is estimated
     (default all, with 'estimated'); horizon: fractions of each segment's length fitted first,
     in turn, before the whole (a continuation that widens the region of convergence from poor
-    starts; each short fit stops at det R change < max(tol, 1e-3))."""
+    starts; each short fit stops at det R change < max(tol, 1e-3)); input_noise: True (noise std
+    of every recorded input channel estimated from the data), False (inputs taken as exact, no
+    input-noise term), or channel -> std in channel units (SI; 0: exact), the others estimated;
+    input_noise_members: Monte-Carlo members of the input-noise covariance (inputnoise.py)."""
 
     name: str = "fit"
     initial_state: str | None = None
@@ -53,6 +56,8 @@ class FitOptions:
     free: list[str] = field(default_factory=list)
     x0_states: list[str] | None = None
     horizon: list[float] = field(default_factory=list)
+    input_noise: bool | dict[str, float] = True
+    input_noise_members: int = 256
 
 
 def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None = None) -> FitOptions:
@@ -92,6 +97,17 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
                 or any(b <= a for a, b in zip(h, h[1:], strict=False))):
             raise TsidError(f"{where}: 'horizon' must be an increasing list of fractions between 0 and 1")
         opt.horizon = [float(x) for x in h]
+    if "input_noise" in merged:
+        v = merged["input_noise"]
+        if not (isinstance(v, bool) or isinstance(v, dict) and all(_is_number(x) and x >= 0 for x in v.values())):
+            raise TsidError(f"{where}: 'input_noise' must be true, false or a table of input channel = noise std "
+                            "(channel units, >= 0)")
+        opt.input_noise = v if isinstance(v, bool) else {str(k): float(x) for k, x in v.items()}
+    if "input_noise_members" in merged:
+        v = merged["input_noise_members"]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 2:
+            raise TsidError(f"{where}: 'input_noise_members' must be an integer >= 2")
+        opt.input_noise_members = v
     if "max_iter" in merged:
         if not isinstance(merged["max_iter"], int) or isinstance(merged["max_iter"], bool) or merged["max_iter"] < 1:
             raise TsidError(f"{where}: 'max_iter' must be a positive integer")
@@ -141,6 +157,10 @@ class Fit:
     initial_state: str
     warnings: list[str] = field(default_factory=list)
     equation_error: np.ndarray | None = None   # start values from equation error, when used
+    x0: np.ndarray | None = None               # [S, nx] initial states at the estimate (None: the model's)
+    x0_index: list[tuple[int, int]] = field(default_factory=list)  # (segment, state) of each 'x0' parameter
+    bias_index: np.ndarray | None = None       # [nb, 2] (segment, output) of each 'bias' parameter
+    input_noise: Any = None                    # inputnoise.InputNoise, when computed
 
 
 def _output_names(model) -> list[str]:
@@ -273,11 +293,15 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     u = np.asarray(data.u, float)
     in_names = _input_names(model)
     warnings = stats.excitation_warnings(u, mask, in_names) if u.size else []
+    x0_final = None if x0_fixed is None else x0_fixed.copy()
+    for j, (s, k) in enumerate(x0_idx):
+        x0_final[s, k] = result.value[p + j]
     return Fit(
         options=options, result=result, kinds=kinds, units=units, descriptions=descr, start=start,
         output_names=outputs, segment_names=list(segment_names), input_names=in_names,
         t=np.asarray(data.t, float), u=u, z=z, mask=mask, initial_state=initial,
         warnings=warnings + result.warnings, equation_error=ee_start,
+        x0=x0_final, x0_index=list(x0_idx), bias_index=biased,
     )
 
 

@@ -4,8 +4,8 @@ Config (pipeline.toml `[point-identify]` or CLI): `model` (model file, relative 
 folder), optional `segments = [{flight, t0, t1, name}]` (default: every ingested flight whole, or
 the trim stage's manoeuvre table when that stage has run), `where` (filter over the segment
 table, a safe expression), `fits = [{name, model, where, initial_state, biases, start, tol, max_iter,
-values, fix, free}]` (default one fit named 'fit'; keys at the top level, `model` and `where`
-included, are defaults for every fit),
+values, fix, free, input_noise, ...}]` (default one fit named 'fit'; keys at the top level, `model`
+and `where` included, are defaults for every fit),
 `source` (the stage whose flights are read: "calibrate" when it has run, else "ingest"),
 `group` ("all": every selected segment in one fit, the default; "segment": one fit per
 segment, labelled '<fit>/<segment>'; or a segment-table column: one fit per value), `workers`
@@ -13,11 +13,13 @@ segment, labelled '<fit>/<segment>'; or a segment-table column: one fit per valu
 (s: treat samples as spaced by dt whatever `t` says, for records that join manoeuvres with time
 gaps, as the published ATTAS files do).
 Outputs in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value, std,
-std_corrected, rel_std, start, unit, free, flags, description), `fits.parquet` (fit, segment,
-output, n, rms, theil, r: per output and segment, plus segment 'all'), `residuals.parquet` (fit,
-segment, t s, output, measured, model, residual; output units), `correlation.parquet` (fit,
-parameter, other, corr), `segments.parquet` (the segments used), `summary.json` (per fit:
-convergence, iterations, det R, history, warnings) and `figures/<fit>_<segment>.png`.
+std_corrected, std_input, std_total, rel_std, start, unit, free, flags, description; std_input
+from white noise on the recorded input channels, estimation/inputnoise.py), `fits.parquet` (fit,
+segment, output, n, rms, theil, r: per output and segment, plus segment 'all'),
+`residuals.parquet` (fit, segment, t s, output, measured, model, residual; output units),
+`correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments used),
+`summary.json` (per fit: convergence, iterations, det R, history, warnings, input-noise std per
+channel) and `figures/<fit>_<segment>.png`.
 """
 
 from __future__ import annotations
@@ -195,13 +197,22 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
 
 
 def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str):
-    """One independent fit (a work unit for a worker process): load, prepare, estimate."""
+    """One independent fit (a work unit for a worker process): load, prepare, estimate, and the
+    input-noise covariance unless the fit's `input_noise` is false."""
     from ..estimation.problem import run_fit
     from ..model import load_model
 
     model = load_model(model_path)
     data = model.prepare(segments, names=names, dt=dt)
-    return run_fit(model, data, options, names, where=f"fit '{label}'", segments=segments)
+    fit = run_fit(model, data, options, names, where=f"fit '{label}'", segments=segments)
+    if options.input_noise is not False:
+        from ..estimation.inputnoise import propagate
+
+        given = options.input_noise if isinstance(options.input_noise, dict) else None
+        fit.input_noise = propagate(model, data, fit, segments, given=given, members=options.input_noise_members,
+                                    where=f"fit '{label}'")
+        fit.warnings += fit.input_noise.warnings
+    return fit
 
 
 def groups_of(table, group: str) -> list[tuple[str, list[int]]]:
@@ -269,10 +280,14 @@ def run(ctx: StageContext) -> None:
         names = fit.segment_names
         for w in fit.warnings:
             ctx.warn(f"fit '{label}': {w}")
+        noise = fit.input_noise
+        std_input = noise.std if noise is not None else np.full(len(r.names), np.nan)
+        std_total = noise.total(r.std_corrected) if noise is not None else r.std_corrected
         for j, name in enumerate(r.names):
             est_rows.append({
                 "fit": label, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
-                "std": r.std[j], "std_corrected": r.std_corrected[j], "rel_std": r.rel_std[j],
+                "std": r.std[j], "std_corrected": r.std_corrected[j], "std_input": std_input[j],
+                "std_total": std_total[j], "rel_std": r.rel_std[j],
                 "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
                 "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
             })
@@ -301,6 +316,7 @@ def run(ctx: StageContext) -> None:
             "det_r": r.det_r, "seconds": round(r.seconds, 4), "initial_state": fit.initial_state,
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
+            **_noise_summary(noise),
         })
         if p["figures"]:
             _figures(ctx, fit, label)
@@ -318,6 +334,16 @@ def run(ctx: StageContext) -> None:
                                        encoding="utf-8")
     ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
     ctx.record("workers", workers)
+
+
+def _noise_summary(noise) -> dict[str, Any]:
+    """summary.json entries of a fit's input-noise term (false when switched off)."""
+    if noise is None:
+        return {"input_noise": False}
+    err = noise.mc_error[np.isfinite(noise.mc_error)]
+    return {"input_noise": noise.sigma_of(), "input_noise_given": noise.given,
+            "input_noise_members": noise.members, "input_noise_mc_error": float(err.max()) if len(err) else 0.0,
+            "input_noise_seconds": round(noise.seconds, 4)}
 
 
 def _json_default(o: Any) -> Any:
