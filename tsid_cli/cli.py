@@ -315,12 +315,13 @@ def point_identify(
         table = Table(title=f"{fit['fit']}: {'converged' if fit['converged'] else 'NOT converged'} in "
                             f"{fit['iterations']} iterations, det R {fit['det_r']:.5g}")
         for col, just in (("parameter", "left"), ("estimate", "right"), ("sigma", "right"),
-                          ("sigma %", "right"), ("unit", "left"), ("flags", "left")):
+                          ("sigma %", "right"), ("sigma total", "right"), ("unit", "left"), ("flags", "left")):
             table.add_column(col, justify=just)
         for p in fit["estimates"]:
             rel = "" if p["std"] is None else f"{100 * p['rel_std']:.2f}"
+            total = "" if p.get("std_total") is None else f"{p['std_total']:.3g}"
             table.add_row(p["parameter"], f"{p['value']:.6g}", "" if p["std"] is None else f"{p['std']:.3g}",
-                          rel, p["unit"], f"[yellow]{p['flags']}[/]" if p["flags"] else "")
+                          rel, total, p["unit"], f"[yellow]{p['flags']}[/]" if p["flags"] else "")
         out.print(table)
 
 
