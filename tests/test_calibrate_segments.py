@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -197,3 +198,29 @@ def test_pooled_fit_with_per_segment_errors_and_unexcited_segments(drifting):
 def test_bad_per_segment_names_the_entry(extra, message):
     with pytest.raises(TsidError, match=message):
         cal.options(extra)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (LOGS / "truth").is_dir(), reason="sample_logs/ campaign not present")
+def test_per_segment_rate_biases_over_the_sample_campaign(tmp_path):
+    """The twelve sample logs (constant gyro biases), the pipeline's pooled fit with per-segment
+    p and q biases (about 1 to 3 minutes): 34 segments, every one identifiable, every flight
+    passes. Measured: 64 of the 68 values within 2 sigma_total of the truth (94.1 %; a Gaussian
+    scatter puts 3.1 beyond on average), the largest -3.9 (bias_p in the last segment of
+    ramp_h08_v130_f00) and -3.2 (bias_q, first segment of gearup_h16_v140_f00)."""
+    logs = sorted(LOGS.glob("*.csv.gz"))
+    cfg = {**load_pipeline(PIPE).config["calibrate"], "per_segment": ["bias_q", "bias_p"]}
+    shutil.copy(PIPE / "channels.toml", tmp_path / "channels.toml")
+    _, report, _ = calibrated(tmp_path, "w", cfg, logs)
+    truth = LOGS / "truth" / "sysid_h08_v190_f00_cg28.json"
+    sensors = {s["channel"]: s for s in json.loads(truth.read_text())["sensors"]}
+    dev = []
+    for f in report["flights"].values():
+        assert f["pass"]
+        for e in f["segment_errors"]:
+            value = np.deg2rad(sensors[e["channel"]]["bias"])
+            assert all(r["identifiable"] for r in e["segments"])
+            dev += [(r["value"] - value) / r["sigma_total"] for r in e["segments"]]
+    dev = np.abs(dev)
+    assert len(dev) == 68
+    assert np.mean(dev <= 2.0) >= 0.9 and dev.max() < 4.5, np.round(np.sort(dev)[-6:], 2)

@@ -160,7 +160,8 @@ def run(ctx: StageContext) -> None:
         chosen = fit_flights(flights, cfg)
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
         parts = [datas[n] for n in chosen]
-        res = compat.fit(compat.concat(parts, chosen), shared, per_segment=per)
+        pooled = compat.concat(parts, chosen)
+        res = compat.fit(pooled, shared, per_segment=per)
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors())
         for w in own_warnings(res):
@@ -169,7 +170,7 @@ def run(ctx: StageContext) -> None:
             values[name] = res.sensor_values()
             entries[name] = res.errors()
         if per:
-            table = compat.segment_errors(res, compat.concat(parts, chosen))
+            table = compat.segment_errors(res, pooled)
             even = {e: v["sigma_even"] for e, v in table.items()}
             segs.update(split_segments(table, chosen, [p.segments for p in parts]))
     fits: dict[str, Any] = {}
