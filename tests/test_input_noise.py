@@ -225,3 +225,87 @@ def test_stage_writes_std_input_and_std_total(tmp_path):
         got = est.loc[name]
         np.testing.assert_array_equal(got.std_total.to_numpy(), got.std_corrected.to_numpy())
     assert summary["exact"]["input_noise"] == {"de": 0.0} and summary["exact"]["input_noise_given"] == ["de"]
+
+
+CONTROLS = ["da_l", "da_r", "dr", "sp_l", "sp_r"]
+LATERAL_FLIGHT = "sysid_h08_v190_f00_cg28"
+
+
+def rerecord(truth: pd.DataFrame, sensors: dict, seed: int) -> dict[str, np.ndarray]:
+    """The control channels recorded again from the truth sidecar with the recorder's error model
+    (scale, skew, bias, fresh white noise, quantisation, limits), in SI as ingest gives them."""
+    from tsid_cli.simulate.sensors import skewed, to_unit
+
+    rng = np.random.default_rng(seed)
+    t = truth.t.to_numpy()[None]
+    out = {}
+    for ch in CONTROLS:
+        s = sensors[ch]
+        eng = s.scale * to_unit(skewed(t, truth[ch].to_numpy()[None], s.skew_s), s.unit) + s.bias
+        eng = eng + s.noise * rng.standard_normal(eng.shape)
+        if s.lsb > 0:
+            eng = np.round(eng / s.lsb) * s.lsb
+        if s.limits:
+            eng = np.clip(eng, *s.limits)
+        out[ch] = (eng * s.unit.scale + s.unit.offset)[0]
+    out["da"] = (out["da_r"] - out["da_l"]) / 2
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (ROOT / "sample_logs" / "truth").is_dir(), reason="sample_logs/ campaign not present")
+def test_lateral_transall_scatter_of_rerecorded_controls(tmp_path):
+    """The lateral Transall fit (pipelines/transall/point-lateral.toml, the bank-to-bank and rudder
+    segments of sysid_h08_v190_f00_cg28, one-flight calibration) on 40 copies of the flight whose
+    control channels are recorded again from the truth with fresh noise (everything else as
+    recorded). The scatter of the 40 estimates against std_input with only the controls noisy:
+    mean ratio 1.06 over the 25 model parameters (0.84-1.36; one ratio's sampling error 0.11).
+    Against std_corrected the scatter is 2.0-2.2 for Cl_p, Cl_r, Cl_da, 3.4 for Cl_beta_alpha;
+    std_total (every input noisy) / std_corrected is 2.1-2.3 for those three, 3.7 for the slope.
+    About 3 min."""
+    from tsid_cli.model import load_model
+    from tsid_cli.pipeline import load_pipeline
+    from tsid_cli.simulate.sensors import load_sensors
+    from tsid_cli.stages import calibrate, ingest, trim
+    from tsid_cli.workspace import Workspace, run_stage
+
+    pipe = PIPES / "transall"
+    ws = Workspace(tmp_path)
+    cfg = load_pipeline(pipe).config
+    for module, conf in ((ingest, {**cfg["ingest"], "logs": [str(ROOT / "sample_logs" / f"{LATERAL_FLIGHT}.csv.gz")]}),
+                         (calibrate, {**cfg["calibrate"], "figures": False}), (trim, cfg["trim"])):
+        with ws.lock():
+            run_stage(ws, module.plan(ws, conf, pipe), module.run)
+    cal = pd.read_parquet(ws.stage_dir("calibrate") / f"{LATERAL_FLIGHT}.parquet")
+    truth = pd.read_parquet(ROOT / "sample_logs" / "truth" / f"{LATERAL_FLIGHT}.parquet")
+    table = pd.read_parquet(ws.stage_dir("trim") / "segments.parquet")
+    sel = table[table.kind.isin(["bank_to_bank", "rudder_doublet"]) & (table.flight == LATERAL_FLIGHT)]
+    names = list(sel.segment)
+    model = load_model(pipe / "point-lateral.toml")
+    t = cal.t.to_numpy()
+    cuts = [(t >= a - 1e-9) & (t <= b + 1e-9) for a, b in zip(sel.t0, sel.t1, strict=True)]
+
+    def fit(df: pd.DataFrame):
+        segs = [{c: df[c].to_numpy(float)[k] for c in df.columns} for k in cuts]
+        data = model.prepare(segs, names=names)
+        return run_fit(model, data, fit_options({}, "lateral"), names, segments=segs), data, segs
+
+    base, data, segs = fit(cal)
+    others = {c: 0.0 for c in inputnoise.recorded_channels(model) if c not in ("da", "dr", "sp_l", "sp_r")}
+    controls = inputnoise.propagate(model, data, base, segs, given=others)
+    every = inputnoise.propagate(model, data, base, segs)
+    sensors = {s.channel: s for s in load_sensors(pipe / "channels.toml") if s.channel in CONTROLS}
+    values = []
+    for k in range(40):
+        df = cal.copy()
+        for ch, v in rerecord(truth, sensors, 100 + k).items():
+            df[ch] = v
+        values.append(fit(df)[0].result.value)
+    scatter = np.std(values, axis=0, ddof=1)
+    r = base.result
+    model_par = np.array(base.kinds) == "model"
+    ratio = (scatter / controls.std)[model_par]
+    assert 0.9 < ratio.mean() < 1.2 and np.all((ratio > 0.65) & (ratio < 1.5)), ratio
+    roll = [r.names.index(n) for n in ("Cl_p", "Cl_r", "Cl_da", "Cl_beta_alpha")]
+    assert np.all(scatter[roll] / r.std_corrected[roll] > 1.7)
+    assert np.all(every.total(r.std_corrected)[roll] > 0.85 * scatter[roll])

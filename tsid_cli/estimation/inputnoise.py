@@ -62,7 +62,7 @@ class InputNoise:
     cov: np.ndarray              # [P, P]
     std: np.ndarray              # [P] parameter units
     mc_error: np.ndarray         # [P] relative standard error of std from the K members
-    seen: np.ndarray             # [P] variance of the input-noise residual in std_corrected^2
+    seen: np.ndarray             # [P] the part of std_corrected^2 the input noise's residual makes
     members: int
     seconds: float
     warnings: list[str] = field(default_factory=list)
@@ -126,7 +126,7 @@ def channel_jacobian(model, data, segments: list[dict], channels: list[str], whi
         d = (model.prepare(moved, names=data.names, dt=data.dt).E - base) / h
         for j in range(d.shape[-1]):
             col = np.where(data.mask, d[..., j], 0.0)
-            if np.any(np.abs(col) > 1e-9):
+            if np.any(col != 0.0):          # columns that do not read the channel are unchanged
                 pairs.append((j, int(c), col))
     return pairs
 
