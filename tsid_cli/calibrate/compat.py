@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..estimation.oem import Rows
 from . import airdata, levers
 
 G = 9.80665
@@ -118,7 +119,8 @@ def initial_states(data: FprData, shared: list[Param], theta: np.ndarray) -> np.
 
 
 class Reconstruction:
-    """The FPR model as `simulate(theta[B, P]) -> (y[B, S, N, ny], diverged[B, S])` for oem.
+    """The FPR model as `simulate(theta[B, P]) -> (y, diverged[B, S])` for oem, y as oem's `Rows`
+    (the distinct output histories [M, N, ny] and the row of every member and segment [B, S]).
 
     theta = shared sensor-error parameters, then per segment a block of its 7 initial states and
     its own values of the `per_segment` sensor errors (whose shared entries are placeholders the
@@ -151,14 +153,12 @@ class Reconstruction:
         par[:, :, self.local] = blocks[:, :, nx:]
         return par, blocks[:, :, :nx]
 
-    def simulate(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d = self.data
-        nb, ns, S = theta.shape[0], self.ns, d.segments
+    def simulate(self, theta: np.ndarray) -> tuple[Rows, np.ndarray]:
+        d, ns = self.data, self.ns
         rows, seg_of, inverse = self.members(theta)
         y = self._run(rows[:, :ns], rows[:, ns:], seg_of)          # [M, N, ny]
         bad_row = ~np.isfinite(np.where(d.mask[seg_of][..., None], y, 0.0)).all(axis=(1, 2))
-        out = np.take(y, inverse.reshape(-1), axis=0).reshape((nb, S) + y.shape[1:])
-        return out, bad_row[inverse]
+        return Rows(y, inverse), bad_row[inverse]
 
     def members(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The distinct (segment sensor errors, segment initial state) rows [M, ns + 7] of a batch
@@ -570,6 +570,6 @@ def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
     step = np.ones(cols.shape)
     step[:, : sh.size] = h[sh]
     step[seg, sh.size + state] = h[own]
-    y, _ = model.simulate(batch)
+    y = model.simulate(batch)[0].dense()
     sens = np.moveaxis(y[1:] - y[0], 0, -1) / step[:, None, None, :]
     return sens * (cols >= 0)[:, None, None, :], cols

@@ -1,8 +1,10 @@
 """Output-error maximum likelihood: Gauss-Newton with Levenberg-Marquardt damping and bounds.
 
 Input: `simulate(theta[B,P]) -> (y[B,S,N,ny], diverged[B,S])`, the model outputs for B parameter
-vectors over S segments of N samples; measured z[S,N,ny] in the same units; mask[S,N] (True where
-a sample counts). Optional per-segment output biases (in output units) are estimated here, added
+vectors over S segments of N samples (or y as `Rows`: distinct output histories and the row of
+every member and segment, which lets a model whose parameters each touch few segments, such as
+per-segment initial states, skip the identical ones); measured z[S,N,ny] in the same units;
+mask[S,N] (True where a sample counts). Optional per-segment output biases (in output units) are estimated here, added
 to the simulated outputs with analytic sensitivities.
 Output: `OemResult`: estimates, Cramer-Rao and colored-residual sigmas, correlation, R, per output
 RMS and Theil coefficient, convergence history and warnings.
@@ -25,6 +27,31 @@ from ..errors import FitFailed
 from . import stats
 
 Simulate = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class Rows:
+    """Outputs of a batch as distinct histories: member b's segment s is rows[index[b, s]]."""
+
+    rows: np.ndarray       # [M, N, ny]
+    index: np.ndarray      # [B, S] int
+
+    def dense(self, members=slice(None)) -> np.ndarray:
+        return self.rows[self.index[members]]
+
+
+@dataclass
+class Blocks:
+    """Sensitivities per segment over only the parameters it sees: segment s has the columns
+    cols[s] (indices into the free parameters) and dy/dtheta blocks[s] [N, ny, len(cols[s])]."""
+
+    cols: list[np.ndarray]
+    blocks: list[np.ndarray]
+    p: int
+
+    def weighted(self, m3: np.ndarray, r: np.ndarray) -> Blocks:
+        """The blocks times mask / R (zero where a sample does not count)."""
+        return Blocks(self.cols, [b * (m3[s] / r)[..., None] for s, b in enumerate(self.blocks)], self.p)
 
 LAMBDA_START = 1e-3
 LAMBDA_MAX = 1e8
@@ -109,14 +136,28 @@ class _Problem:
         self.idx = np.flatnonzero(free)
         self.idx_model = self.idx[self.idx < n_model]
 
-    def outputs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def outputs(self, thetas: np.ndarray, rows: bool = False) -> tuple[np.ndarray | Rows, np.ndarray]:
+        """Outputs [B,S,N,ny] (or, with `rows` and a simulate that gives them, as Rows) and
+        divergence [B,S] of a batch of parameter vectors (model parameters, then biases)."""
         y, diverged = self.simulate(np.ascontiguousarray(thetas[:, : self.n_model]))
+        if isinstance(y, Rows):
+            if rows and not len(self.bias_at):
+                ok = np.isfinite(np.where(self.m3[self._seg_of(y)], y.rows, 0.0)).all(axis=(1, 2))
+                return y, np.asarray(diverged, bool) | ~ok[y.index]
+            y = y.dense()
         y = np.array(y, dtype=float)
         if len(self.bias_at):
             s, k = self.bias_at[:, 0], self.bias_at[:, 1]
             y[:, s, :, k] += thetas[:, self.n_model :].T[:, :, None]
         bad = np.asarray(diverged, bool) | ~np.isfinite(np.where(self.m3, y, 0.0)).all(axis=(2, 3))
         return y, bad
+
+    @staticmethod
+    def _seg_of(y: Rows) -> np.ndarray:
+        """The segment of every row of y (rows are never shared between segments)."""
+        seg = np.zeros(len(y.rows), int)
+        seg[y.index] = np.broadcast_to(np.arange(y.index.shape[1]), y.index.shape)
+        return seg
 
     def evaluate(self, theta: np.ndarray, y: np.ndarray | None = None) -> _Eval | None:
         if y is None:
@@ -128,16 +169,16 @@ class _Problem:
         r = np.maximum((e * e).sum(axis=(0, 1)) / self.n, 1e-300)
         return _Eval(theta, y, e, r, float(np.log(r).sum()))
 
-    def sensitivities(self, theta: np.ndarray, strict: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
-        """dy/dtheta[S,N,ny,n_free] for the free parameters, and y at theta (None when the
-        simulation at theta itself diverges and not strict)."""
+    def sensitivities(self, theta: np.ndarray, strict: bool = True) -> tuple[Blocks, np.ndarray] | None:
+        """dy/dtheta per segment over the free parameters it sees, and y [S,N,ny] at theta (None
+        when the simulation at theta itself diverges and not strict)."""
         idx = self.idx_model
         d = self.rel_step * np.abs(theta[idx])
         d[d == 0] = self.rel_step
         d = np.where(theta[idx] + d > self.upper[idx], -d, d)
         batch = np.repeat(theta[None], 1 + len(idx), axis=0)
         batch[1 + np.arange(len(idx)), idx] += d
-        y, bad = self.outputs(batch)
+        y, bad = self.outputs(batch, rows=True)
         if bad[0].any():
             if not strict:
                 return None
@@ -147,39 +188,52 @@ class _Problem:
             d[again] = -d[again]
             batch2 = np.repeat(theta[None], len(again), axis=0)
             batch2[np.arange(len(again)), idx[again]] += d[again]
-            y2, bad2 = self.outputs(batch2)
+            y2, bad2 = self.outputs(batch2, rows=True)
             if bad2.any():
                 raise FitFailed(f"simulation diverges for a {self.rel_step:g} relative perturbation of "
                                 f"parameter {self.names[idx[again[bad2.any(axis=1)][0]]]}")
-            y[1 + again] = y2
-        with np.errstate(invalid="ignore"):
-            sens = np.moveaxis((y[1:] - y[0]) / d[:, None, None, None], 0, -1)
-        sens = np.where(self.m3[..., None], sens, 0.0)  # y is NaN past a shorter segment's end
-        nb = len(self.idx) - len(idx)
-        if nb:
-            sb = np.zeros(sens.shape[:-1] + (nb,))
-            for j, (s, k) in enumerate(self.bias_at[self.idx[len(idx):] - self.n_model]):
-                sb[s, :, k, j] = 1.0
-            sens = np.concatenate([sens, sb], axis=-1)
-        return sens, y[0]
+            y = _replace_members(y, 1 + again, y2)
+        y0 = y.dense(0) if isinstance(y, Rows) else y[0]
+        cols, blocks = [], []
+        bias_cols = {s: [] for s in range(self.z.shape[0])}
+        for j, (s, k) in enumerate(self.bias_at[self.idx[len(idx):] - self.n_model]):
+            bias_cols[s].append((len(idx) + j, k))
+        for s in range(self.z.shape[0]):
+            if isinstance(y, Rows):
+                c = np.flatnonzero(y.index[1:, s] != y.index[0, s])
+                diff = y.rows[y.index[1 + c, s]] - y.rows[y.index[0, s]][None]
+            else:
+                diff = y[1:, s] - y[0, s][None]
+                c = np.flatnonzero(np.any(np.where(self.m3[s][None], diff, 0.0) != 0.0, axis=(1, 2)))
+                diff = diff[c]
+            with np.errstate(invalid="ignore"):
+                blk = np.moveaxis(diff / d[c, None, None], 0, -1)
+            blk = np.where(self.m3[s][..., None], blk, 0.0)  # y is NaN past a shorter segment's end
+            if bias_cols[s]:
+                extra = np.zeros(blk.shape[:-1] + (len(bias_cols[s]),))
+                for i, (_, k) in enumerate(bias_cols[s]):
+                    extra[:, k, i] = 1.0
+                blk = np.concatenate([blk, extra], axis=-1)
+                c = np.concatenate([c, [col for col, _ in bias_cols[s]]])
+            cols.append(np.asarray(c, int))
+            blocks.append(blk)
+        return Blocks(cols, blocks, len(self.idx)), y0
 
     def where(self, bad: np.ndarray) -> str:
         return ", ".join(self.segments[i] for i in np.flatnonzero(bad))
 
-    def normal(self, sens: np.ndarray, ev: _Eval) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Information matrix, gradient and weighted sensitivities w = mask dy/dtheta / R.
-
-        Per segment only over the parameters it is sensitive to (shared ones plus its own initial
-        states and biases), so many segments with their own initial states stay cheap.
-        """
-        w = sens * (self.m3 / ev.r)[..., None]
-        p = sens.shape[-1]
-        info = np.zeros((p, p))
-        grad = np.zeros(p)
-        for s in range(sens.shape[0]):
-            cols = np.flatnonzero(np.any(w[s] != 0.0, axis=(0, 1)))
-            ws = w[s][..., cols].reshape(-1, len(cols))
-            info[np.ix_(cols, cols)] += ws.T @ sens[s][..., cols].reshape(-1, len(cols))
+    def normal(self, sens: Blocks, ev: _Eval) -> tuple[np.ndarray, np.ndarray, Blocks]:
+        """Information matrix, gradient and weighted sensitivities w = mask dy/dtheta / R, per
+        segment over only the parameters it sees (shared ones plus its own initial states and
+        biases), so many segments with their own initial states stay cheap."""
+        w = sens.weighted(self.m3, ev.r)
+        info = np.zeros((sens.p, sens.p))
+        grad = np.zeros(sens.p)
+        for s, cols in enumerate(sens.cols):
+            if not len(cols):
+                continue
+            ws = w.blocks[s].reshape(-1, len(cols))
+            info[np.ix_(cols, cols)] += ws.T @ sens.blocks[s].reshape(-1, len(cols))
             grad[cols] += ws.T @ ev.e[s].reshape(-1)
         return info, grad, w
 
@@ -206,6 +260,20 @@ class _Problem:
         full = np.zeros_like(theta)
         full[self.idx] = delta
         return full
+
+
+def _replace_members(y, members: np.ndarray, y2):
+    """y with the outputs of `members` replaced by those of the batch y2 (dense or Rows)."""
+    if isinstance(y, Rows):
+        dense2 = y2 if not isinstance(y2, Rows) else None
+        rows2 = y2.rows if dense2 is None else dense2.reshape((-1,) + dense2.shape[2:])
+        idx2 = y2.index if dense2 is None else np.arange(rows2.shape[0]).reshape(dense2.shape[:2])
+        index = y.index.copy()
+        index[members] = idx2 + len(y.rows)
+        return Rows(np.concatenate([y.rows, rows2]), index)
+    y = y.copy()
+    y[members] = y2.dense() if isinstance(y2, Rows) else y2
+    return y
 
 
 def estimate(

@@ -54,8 +54,9 @@ def residual_lags(v: np.ndarray, n: int) -> int:
     return int(min(3 * k0, n - 1))
 
 
-def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | None = None) -> np.ndarray:
-    """Middle factor of Morelli's colored-residual covariance, summed over segments [P,P].
+def colored_info(w, v: np.ndarray, mask: np.ndarray, lags: int | None = None) -> np.ndarray:
+    """Middle factor of Morelli's colored-residual covariance, summed over segments [P,P]; w the
+    weighted sensitivities [S,N,ny,P] or oem's per-segment `Blocks` of them.
 
     Q = sum_s sum_i sum_j w_i^T Rvv_s(i-j) w_j (per segment only over the parameters it is
     sensitive to, e.g. shared ones plus its own initial states), with Rvv_s(k) = 1/N_s sum_t v(t+k) v(t)^T the
@@ -64,16 +65,19 @@ def colored_info(w: np.ndarray, v: np.ndarray, mask: np.ndarray, lags: int | Non
     positive semi-definite and stops the noisy long lags from cancelling the low-frequency
     content). Evaluated in the frequency domain: Q = 1/L sum_f W(f)^H S(f) W(f).
     """
-    s_count, n, ny, p = w.shape
-    q = np.zeros((p, p))
-    for s in range(s_count):
+    q = np.zeros((w.p, w.p) if hasattr(w, "blocks") else (w.shape[-1],) * 2)
+    for s in range(mask.shape[0]):
         m = int(mask[s].sum())
         if m < 2:
             continue
-        cols = np.flatnonzero(np.any(w[s] != 0.0, axis=(0, 1)))
+        if hasattr(w, "blocks"):
+            cols, ws = w.cols[s], w.blocks[s]
+        else:
+            cols = np.flatnonzero(np.any(w[s] != 0.0, axis=(0, 1)))
+            ws = w[s][..., cols]
         if not len(cols):
             continue
-        ws, vs = w[s][..., cols], v[s]
+        n, vs = ws.shape[0], v[s]
         half = residual_lags(vs, m) if lags is None else int(min(lags, m - 1))
         length = 1 << int(np.ceil(np.log2(n + half + 1)))
         vf = np.fft.fft(vs, n=length, axis=0)
