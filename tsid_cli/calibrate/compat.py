@@ -570,6 +570,7 @@ def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
     step = np.ones(cols.shape)
     step[:, : sh.size] = h[sh]
     step[seg, sh.size + state] = h[own]
-    y = model.simulate(batch)[0].dense()
+    y = model.simulate(batch)[0]
+    y = y.dense() if isinstance(y, Rows) else y
     sens = np.moveaxis(y[1:] - y[0], 0, -1) / step[:, None, None, :]
     return sens * (cols >= 0)[:, None, None, :], cols
