@@ -36,8 +36,10 @@ Not usable, or poorly excited:
   7 %, but the manoeuvres move alpha by 0.4 deg only, and the control-position noise, which the
   output-error sigmas ignore, scatters it by 3-4 of its corrected sigmas (measured: 8
   realisations of the recorder's noise and quantisation on the truth's controls give -0.24 with
-  a scatter of 0.14). A nuisance parameter that keeps Cl_p and Cl_da unbiased; its comparison is
-  a strict xfail. The same input noise makes the scatter of Cl_p, Cl_r, Cl_da, Cl_sp_l 1.9-2.2
+  a scatter of 0.14). A nuisance parameter that keeps Cl_p and Cl_da unbiased. The input-noise
+  sigma (std_total) accounts for it: the estimate is outside 3 corrected sigmas and within 3
+  total sigmas (asserted; std_total is 3.7 times std_corrected here). The same input noise
+  makes the scatter of Cl_p, Cl_r, Cl_da, Cl_sp_l 1.9-2.2
   times their corrected sigma, of Cn_r 1.7 (others 0.6-1.5); the estimates are within 3 sigma.
 - d_alpha (relative sigma 23 % and 77 %): within 3 sigma of the data's actual alpha error.
 Calibration residuals recovered (asserted): tau_u against the sidecar's control skews, k_beta
@@ -209,10 +211,14 @@ def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
     assert abs(value["tau_u"]) < 1e-5 and abs(value["k_beta"] - 1) < 1e-5 and abs(value["d_alpha"]) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="input noise: the dihedral's alpha slope scatters 3-4 corrected "
-                   "sigmas (module docstring)")
-def test_dihedral_alpha_slope_within_three_sigma(one_flight):
-    assert check(one_flight["est"], truth_local(one_flight), ["Cl_beta_alpha"]) == []
+def test_dihedral_alpha_slope_is_within_three_sigma_once_input_noise_counts(one_flight):
+    """Outside 3 corrected sigmas (the output-error sigma ignores the control-position noise),
+    within 3 total sigmas (std_total: colored residuals and input noise, estimation/inputnoise.py)."""
+    est, ref = one_flight["est"], truth_local(one_flight)
+    assert check(est, ref, ["Cl_beta_alpha"]) != []
+    dev = abs(est.value["Cl_beta_alpha"] - ref["Cl_beta_alpha"])
+    assert dev < NSIGMA * est.std_total["Cl_beta_alpha"]
+    assert est.std_total["Cl_beta_alpha"] > 2.5 * est.std_corrected["Cl_beta_alpha"]
 
 
 @pytest.mark.slow
