@@ -146,6 +146,20 @@ def test_cli_where_selects_segments_and_json_summary(elv):
     assert r.returncode == 2 and "unknown column 'durration'" in r.stderr
 
 
+def test_cli_config_file_gives_the_pipeline_fits(elv, tmp_path):
+    """--config takes the [point-identify] table of a pipeline.toml (model files relative to it),
+    from any working folder; --where overrides every fit's; neither --model nor --config: exit 2."""
+    r = tsid("point-identify", "--work", elv, "--config", PIPES / "attas-tc11" / "pipeline.toml",
+             "--where", "flight == 'fAttasElv1' or flight == 'fAttasElv2'", "--no-figures", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    fits = {f["fit"]: f for f in json.loads(r.stdout)["fits"]}
+    assert set(fits) == {"published", "own-start"}
+    est = {e["parameter"]: e["value"] for e in fits["published"]["estimates"]}
+    assert max(abs(est[k] / v - 1) for k, v in TC11.items()) < 1e-4
+    r = tsid("point-identify", "--work", elv, "--no-figures")
+    assert r.returncode == 2 and "give --model" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_cli_divergent_start_is_exit_4(elv, tmp_path):
     text = (PIPES / "attas-tc11" / "model.toml").read_text()
     bad = tmp_path / "unstable.toml"

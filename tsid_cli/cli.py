@@ -54,15 +54,16 @@ def _root(
         os.environ["TSID_DEBUG"] = "1"
 
 
-def run_one(name: str, work: Path, config: dict, force: bool):
-    """Plan and run one stage under the workspace lock: (workspace, stage module, outcome)."""
+def run_one(name: str, work: Path, config: dict, force: bool, base: Path | None = None):
+    """Plan and run one stage under the workspace lock: (workspace, stage module, outcome);
+    relative file names in `config` are taken from `base` (default: the current folder)."""
     from . import stages
     from .workspace import Workspace, run_stage
 
     ws = Workspace(work)
     stage = stages.get(name)
     with ws.lock():
-        outcome = run_stage(ws, stage.plan(ws, config, Path.cwd()), stage.run, force=force)
+        outcome = run_stage(ws, stage.plan(ws, config, base or Path.cwd()), stage.run, force=force)
     return ws, stage, outcome
 
 
@@ -292,8 +293,12 @@ def configuration(r: dict) -> str:
 
 @app.command("point-identify")
 def point_identify(
-    model: Annotated[Path, typer.Option("--model", "-m", help="Model file (TOML), see docs/models.md.")],
+    model: Annotated[Path | None, typer.Option(
+        "--model", "-m", help="Model file (TOML), see docs/models.md; overrides the config's.")] = None,
     work: WorkOpt = DEFAULT_WORK,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="TOML file with the stage's settings (its [point-identify] table: fits, models, "
+                         "where; a pipeline.toml works); model files are relative to it.")] = None,
     where: Annotated[str | None, typer.Option(
         "--where", help="Filter over the segment table, e.g. \"flight == 'fAttasElv1'\" or \"duration > 20\".")] = None,
     dt: Annotated[float | None, typer.Option(
@@ -303,8 +308,18 @@ def point_identify(
     as_json: JsonOpt = False,
 ) -> None:
     """Output-error estimates of a model's parameters from the workspace's segments."""
-    config = {"model": str(model.resolve()), "where": where, "figures": figures, "dt": dt}
-    ws, stage, outcome = run_one("point-identify", work, config, force)
+    settings = dict(_stage_config(config, "point-identify"))
+    if model is None and config is None:
+        raise TsidError("point-identify: give --model MODEL.toml or --config FILE with a [point-identify] table")
+    given = {"model": str(model.resolve()) if model else None, "where": where, "dt": dt}
+    settings.update({k: v for k, v in given.items() if v is not None})
+    if model is not None:
+        settings["fits"] = [{k: v for k, v in f.items() if k != "model"} for f in settings.get("fits", [{}])]
+    if where is not None:
+        settings["fits"] = [{k: v for k, v in f.items() if k != "where"} for f in settings.get("fits", [{}])]
+    settings["figures"] = figures and settings.get("figures", True)
+    base = config.resolve().parent if config else None
+    ws, stage, outcome = run_one("point-identify", work, settings, force, base)
     summary = stage.summary(ws)
     if as_json:
         row = outcome_row(outcome)
