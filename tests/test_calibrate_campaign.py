@@ -134,6 +134,11 @@ def test_corrected_channels_match_the_truth(campaign, flight):
     m, _ = err(cols["qbar"], tr["qbar"])
     raw, _ = err(cols["qbar_meas"], tr["qbar"])
     assert m < 0.003 * np.mean(tr["qbar"]) and m < 0.5 * raw, (m, raw)
+    # and no slow error following the manoeuvres: std of 1 s means 0.019-0.031 % of qbar (it was
+    # 0.034-0.083 %, the 16,000 ft flight worst, while the ADC temperature took the skew-corrected V
+    # over the recorded Mach)
+    slow = np.convolve(cols["qbar"] - tr["qbar"], np.ones(50) / 50, mode="valid")
+    assert np.std(slow) < 4e-4 * np.mean(tr["qbar"]), np.std(slow) / np.mean(tr["qbar"])
     # the measured channels are kept, and they were off: the correction mattered
     assert abs(np.mean(cols["alpha_vane"] - tr["alpha"])) > 0.3 * deg
     assert abs(np.mean(cols["h_meas"] - tr["h"])) > 1.0

@@ -147,8 +147,11 @@ def measured(cols: dict[str, np.ndarray], setup: Setup, output: str) -> np.ndarr
 
 def adc_temperature(cols: dict[str, np.ndarray], v_tas: np.ndarray, dt: float, window_s: float = 5.0):
     """Static air temperature (K) the air-data computer used, from its own true airspeed and Mach
-    ((V / M)^2 / (gamma R), smoothed over window_s); None (ISA) without a mach channel. The SAT
-    probe channel is not used: its own bias would leak into every corrected air-data channel."""
+    as recorded ((V / M)^2 / (gamma R), smoothed over window_s); None (ISA) without a mach channel.
+    v_tas must be the recorded channel, not the corrected one: both come from the ADC with one
+    time skew, and a skew-corrected V over the recorded M makes a temperature error that follows
+    every speed change (0.1 % of qbar in the manoeuvres at 16,000 ft). The SAT probe channel is
+    not used: its own bias would leak into every corrected air-data channel."""
     from scipy.ndimage import uniform_filter1d
 
     from ..model.atmosphere import GAMMA, R_AIR
@@ -228,7 +231,7 @@ def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float],
         out["h"] = sensed["h"]
     if "pe_k0" in values and "v_tas" in sensed and "h" in sensed:
         air = airdata.correct(out["h"], out["v_tas"], out.get("alpha", alpha_s), values["pe_k0"],
-                              values["pe_kalpha"], adc_temperature(cols, out["v_tas"], dt))
+                              values["pe_kalpha"], adc_temperature(cols, measured(cols, setup, "v_tas"), dt))
         pe = f"position error dp/qc = {values['pe_k0']:.5g} + {values['pe_kalpha']:.5g} alpha"
         for c in ("h", "v_tas", "mach", "qbar", "rho", "v_cas"):
             if c in ("h", "v_tas") or c in cols:
