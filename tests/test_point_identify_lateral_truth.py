@@ -12,16 +12,16 @@ model's alpha_ref with Clb1 of truth.toml (sidecar value + Clb1 (alpha_ref - tri
 comparison is made in dimensional form, as the longitudinal test does: the fit measures
 qbar_cal C (qbar_cal / V_cal C for the rate derivatives) from the motion, so the truth's C is
 scaled by the truth's qbar and V over the calibrated ones (means over the fitted samples:
-qbar_true / qbar_cal = 1.0017 with the one-flight calibration, which leaves qbar 0.17 % low,
-1.0002 with the pooled campaign calibration; V_cal / V_true 0.9991 and 0.9999). Against the
-unscaled sidecar values every derivative is within 2.7 sigma as well (worst Cn_r, -2.5 and -2.6).
+qbar_true / qbar_cal = 1.0008 with the one-flight calibration, which leaves qbar 0.08 % low,
+0.99995 with the pooled campaign calibration; V_cal / V_true within 1e-4 of 1). Against the
+unscaled sidecar values every derivative is within 2.8 sigma as well (worst Cn_r, -2.7 and -2.8).
 
 Well excited (colored-residual corrected relative sigma < 10 %): all 18 derivatives of the
 sidecar's lateral list, CY_beta CY_p CY_r CY_dr, Cl_beta Cl_p Cl_r Cl_da Cl_dr Cl_sp_l Cl_sp_r,
 Cn_beta Cn_p Cn_r Cn_da Cn_dr Cn_sp_l Cn_sp_r (worst CY_r, 2.1 %): the large bank-to-bank reaches
 22 deg/s of roll rate and 21 deg of bank, the doublet 3.7 deg of sideslip, and the lateral
 accelerometer pins the side-force derivatives. Each lies within 3 corrected sigmas of the truth
-(asserted; largest deviations Cn_r -2.0 sigma, one flight, and -2.6 sigma, campaign). What had
+(asserted; largest deviations Cn_r -2.2 sigma, one flight, and -2.8 sigma, campaign). What had
 to be in the model for that (each measured by refitting):
 - the control-position skew: the recorder's 10 ms on da_l, da_r, dr, sp_l, sp_r (not calibrated)
   makes Cl_p, Cl_da and the spoilers' Cl 3-4 % too large (9-13 sigma) when ignored (asserted);

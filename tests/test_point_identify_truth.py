@@ -13,12 +13,12 @@ sysid_h08_v190_f00_cg28 and the two level turns with elevator doublets of turn_h
     Cm_dd = -eta_H km a_H tau_e k_de_de (1 - k_de_alpha alpha), the elevator's curvature.
 
 Well excited (colored-residual corrected relative sigma < 10 %): CN_alpha, Cm_alpha, Cm_dw,
-Cm_q, Cm_de. Each lies within 3 sigma of the truth (measured: -2.1, -2.5, +2.5, +2.2, +1.3;
+Cm_q, Cm_de. Each lies within 3 sigma of the truth (measured: -2.1, -2.6, +2.5, +2.2, +1.3;
 the same fit on the noise-free truth states lands at -2.2, -1.8, +2.1, +1.9, +1.9 sigma, so
 what is left is structure the local model does not carry: the downwash gradient's and the
 slipstream's change with alpha and speed over the turns' range, alpha +1.3 deg, V -3 m/s).
 Poorly excited, asserted within 3 sigma all the same: CN_q (57 %) and CN_de (18 %), small
-beside CN_alpha alpha, Cm_dd (15 %) and the elevator channel's skew tau_u (73 %).
+beside CN_alpha alpha, Cm_dd (15 %) and the elevator channel's skew tau_u (74 %).
 
 Why the turns: on wings-level manoeuvres alpha-dot ~ q, so the lag, Cm_q and Cm_alpha are
 nearly collinear (the 3-2-1-1 alone: Cm_q and Cm_dw at 22 % sigma; asserted > 15 %). A steady
