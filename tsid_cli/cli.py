@@ -175,7 +175,7 @@ def simulate(
 
 
 ConfigOpt = Annotated[Path | None, typer.Option(
-    "--config", help="TOML file with the stage's settings: its [calibrate] / [trim] table, or top-level keys.")]
+    "--config", help="TOML file with the stage's settings: its \\[calibrate] / \\[trim] table, or top-level keys.")]
 
 
 def _stage_config(path: Path | None, stage: str) -> dict:
@@ -297,7 +297,7 @@ def point_identify(
         "--model", "-m", help="Model file (TOML), see docs/models.md; overrides the config's.")] = None,
     work: WorkOpt = DEFAULT_WORK,
     config: Annotated[Path | None, typer.Option(
-        "--config", help="TOML file with the stage's settings (its [point-identify] table: fits, models, "
+        "--config", help="TOML file with the stage's settings (its \\[point-identify] table: fits, models, "
                          "where; a pipeline.toml works); model files are relative to it.")] = None,
     where: Annotated[str | None, typer.Option(
         "--where", help="Filter over the segment table, e.g. \"flight == 'fAttasElv1'\" or \"duration > 20\".")] = None,
