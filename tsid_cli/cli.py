@@ -312,11 +312,9 @@ def point_identify(
     if model is None and config is None:
         raise TsidError("point-identify: give --model MODEL.toml or --config FILE with a [point-identify] table")
     given = {"model": str(model.resolve()) if model else None, "where": where, "dt": dt}
-    settings.update({k: v for k, v in given.items() if v is not None})
-    if model is not None:
-        settings["fits"] = [{k: v for k, v in f.items() if k != "model"} for f in settings.get("fits", [{}])]
-    if where is not None:
-        settings["fits"] = [{k: v for k, v in f.items() if k != "where"} for f in settings.get("fits", [{}])]
+    given = {k: v for k, v in given.items() if v is not None}
+    settings["fits"] = [{k: v for k, v in f.items() if k not in given} for f in settings.get("fits", [{}])]
+    settings.update(given)
     settings["figures"] = figures and settings.get("figures", True)
     base = config.resolve().parent if config else None
     ws, stage, outcome = run_one("point-identify", work, settings, force, base)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..estimation.oem import Rows
+from ..estimation.oem import Rows, dense
 from . import airdata, levers
 
 G = 9.80665
@@ -570,7 +570,6 @@ def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
     step = np.ones(cols.shape)
     step[:, : sh.size] = h[sh]
     step[seg, sh.size + state] = h[own]
-    y = model.simulate(batch)[0]
-    y = y.dense() if isinstance(y, Rows) else y
+    y = dense(model.simulate(batch)[0])
     sens = np.moveaxis(y[1:] - y[0], 0, -1) / step[:, None, None, :]
     return sens * (cols >= 0)[:, None, None, :], cols

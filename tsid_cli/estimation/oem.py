@@ -263,17 +263,20 @@ class _Problem:
 
 
 def _replace_members(y, members: np.ndarray, y2):
-    """y with the outputs of `members` replaced by those of the batch y2 (dense or Rows)."""
+    """y with the outputs of `members` replaced by those of the batch y2 (both dense or both Rows:
+    they come from one simulate)."""
     if isinstance(y, Rows):
-        dense2 = y2 if not isinstance(y2, Rows) else None
-        rows2 = y2.rows if dense2 is None else dense2.reshape((-1,) + dense2.shape[2:])
-        idx2 = y2.index if dense2 is None else np.arange(rows2.shape[0]).reshape(dense2.shape[:2])
         index = y.index.copy()
-        index[members] = idx2 + len(y.rows)
-        return Rows(np.concatenate([y.rows, rows2]), index)
+        index[members] = y2.index + len(y.rows)
+        return Rows(np.concatenate([y.rows, y2.rows]), index)
     y = y.copy()
-    y[members] = y2.dense() if isinstance(y2, Rows) else y2
+    y[members] = y2
     return y
+
+
+def dense(y) -> np.ndarray:
+    """Outputs [B,S,N,ny] of a simulate's result, dense or Rows."""
+    return y.dense() if isinstance(y, Rows) else np.asarray(y)
 
 
 def estimate(
