@@ -162,6 +162,7 @@ STAGE = Stage(
 
 
 def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list[str] | None = None) -> StageRequest:
+    from ..model import model_files
     from . import check, inputs
 
     cfg = check(NAME, config, base=Path(base or Path.cwd()))
@@ -169,7 +170,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     models, plans = [], []
     for f in cfg["fits"]:
         model = abspath(Path(base or Path.cwd()) / f.get("model", cfg.get("model")))
-        models.append(model)
+        models += model_files(model)
         plans.append({**{k: v for k, v in f.items() if k not in PER_FIT}, "model": recorded(work, base, model)[1],
                       "where": f.get("where", cfg.get("where"))})
     found = inputs(work, NAME, chain, cfg)
@@ -242,9 +243,13 @@ def select(table, where: str | None) -> Any:
 
 
 def load_segments(table) -> list[dict[str, np.ndarray]]:
-    """Each segment's samples t0 <= t <= t1 as a dict of channel -> array (SI units)."""
+    """Each segment's samples t0 <= t <= t1 as a dict of channel -> array (SI units); a segment
+    of the trim stage's table also carries its row (under `TRIM_ROW`, for the model's [references])."""
     import pandas as pd
 
+    from ..model import TRIM_ROW
+
+    trim_row = bool(set(table.columns) - {"segment", "flight", "t0", "t1", "duration", "parquet"})
     cache: dict[str, Any] = {}
     out = []
     for row in table.itertuples(index=False):
@@ -257,6 +262,8 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
             raise TsidError(f"segment {row.segment}: fewer than 3 samples between t0 = {row.t0:g} s and "
                             f"t1 = {row.t1:g} s in flight {row.flight}")
         out.append({c: df[c].to_numpy(dtype=float)[keep] for c in df.columns})
+        if trim_row:
+            out[-1][TRIM_ROW] = {k: v for k, v in row._asdict().items() if k != "parquet"}
     return out
 
 
