@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-G0 = 9.80665  # m/s^2, standard gravity
+from ..common.physics import G0  # m/s^2, standard gravity
+
 FT = 0.3048  # m
 LB = 0.45359237  # kg
 LBF = LB * G0  # N
