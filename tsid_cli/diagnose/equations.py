@@ -122,7 +122,7 @@ def trajectory(model, data, segments: list[dict], simulated: np.ndarray | None) 
     for s, seg in enumerate(segments):
         n = int(data.n[s])
 
-        def channel(name, default=None):
+        def channel(name, default=None, seg=seg, n=n):
             if name in seg:
                 return np.asarray(seg[name], float)[:n]
             return default

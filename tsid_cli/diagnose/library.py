@@ -101,7 +101,8 @@ def _candidate(name: str, c, label: str) -> Candidate:
             fail(f"values.{k}: expected constant(NAME), mean(CHANNEL), rise(CHANNEL), drop(CHANNEL, EVENT) or dt()")
         fn, arg, event = m.group(1), m.group(2), m.group(3) or ""
         if (fn == "dt") != (arg == "") or (fn == "drop") != bool(event):
-            fail(f"values.{k}: '{v}': {fn}() takes {'no argument' if fn == 'dt' else 'CHANNEL, EVENT' if fn == 'drop' else 'one name'}")
+            takes = {"dt": "no argument", "drop": "CHANNEL, EVENT"}.get(fn, "one name")
+            fail(f"values.{k}: '{v}': {fn}() takes {takes}")
         values[k] = (fn, arg, event)
     model = {}
     for k, v in _table(c, "model", fail).items():

@@ -382,7 +382,7 @@ def html(doc: dict, figs: list[tuple[str, Path, str]]) -> str:
     w = doc["where"]
     parts.append("<h2>Where: gap per output (model as given, fit segments)</h2>")
     parts.append(_table(["output", "unit", "rms", "noise floor", "rms / floor", "Theil"],
-                        [[o["output"], "deg" if o["output"] in ANGLES else ("deg/s" if o["output"] in RATES else o["unit"]),
+                        [[o["output"], _unit_shown(o["output"], o["unit"]),
                           _num(_show(o["output"], o["rms"])), _num(_show(o["output"], o["floor"])), _num(o["ratio"]),
                           _num(o["theil"])] for o in w["outputs"]]))
     parts.append("<h2>Where: equations (measured minus model along the measured trajectory)</h2>")
@@ -443,6 +443,10 @@ def html(doc: dict, figs: list[tuple[str, Path, str]]) -> str:
              "font-size:12px;text-align:right}th{background:#eee}img{max-width:100%}figcaption{font-size:12px}")
     return ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>tsid diagnose</title>"
             f"<style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
+
+
+def _unit_shown(output: str, unit: str) -> str:
+    return "deg" if output in ANGLES else "deg/s" if output in RATES else unit
 
 
 def _pct(v) -> str:

@@ -58,7 +58,7 @@ class Tested:
 
     candidate: str
     step: int
-    status: str                      # not applicable | not testable | screened out | not significant | refit failed | accepted
+    status: str      # not applicable, not testable, screened out, not significant, refit failed, significant, accepted
     reason: str = ""
     method: str = ""                 # equations | outputs
     screen: dict | None = None
@@ -239,7 +239,7 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
         for t, _, _ in survivors[settings.max_refits:]:
             t.status, t.reason = "screened out", f"p {t.screen['p']:.2g}: not among the {settings.max_refits} smallest"
         jobs = []
-        for t, b, sc in chosen:
+        for _, b, sc in chosen:
             start = {}
             for n, v in zip(b.free, sc.value, strict=True):
                 if np.isfinite(v):
@@ -273,7 +273,8 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
                 t.status = "not significant"
                 e = t.evidence
                 if "effect" in e:
-                    t.reason = f"effect {e['effect']:.2g} noise floors on {e['effect_output']} < {settings.min_effect:g}"
+                    t.reason = (f"effect {e['effect']:.2g} noise floors on {e['effect_output']} "
+                                f"< {settings.min_effect:g}")
                 else:
                     t.reason = f"LR p {e['p_lr']:.2g}, Wald p {e['p_wald']:.2g}: not both < {settings.alpha:g}"
         step = Step(k, current, gap_now, tested)
