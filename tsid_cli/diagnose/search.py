@@ -12,7 +12,9 @@ shrinks once it is added, on the fit segments and on holdout segments the estima
    equation residuals, or, when it acts on the output equations only, on the fit's output
    residuals. Survivors (p < alpha_screen; the `max_refits` smallest p) are re-estimated by
    output error, their parameters and those of effects already added free, the rest fixed, the
-   nuisance parameters free; `fit.evidence` decides (p < alpha) and ranks (corrected AIC).
+   nuisance parameters free; `fit.evidence` decides (p < alpha, an effect of at least
+   `min_effect` noise floors) and ranks (corrected AIC). A candidate whose refit leaves a larger
+   excess over the noise floor, or puts a tested parameter on a bound, is not accepted.
 3. The winner is added and the search repeats on the new model until nothing is significant or
    `max_steps` effects are in.
 4. The final model, with the added parameters fixed at their fit-segment estimates, and the
@@ -168,6 +170,12 @@ def _refit_job(args):
         return F.run(b_model, segs, names, settings, free=free, values=fallback, dt=dt, label=label, x0=x0)
 
 
+def _on_bound(b: B.Built, e: dict) -> bool:
+    p = b.model.parameters[b.model.param_names.index(e["name"])]
+    span = max(abs(p.upper - p.lower), 1.0) if np.isfinite(p.upper - p.lower) else 1.0
+    return bool(min(abs(e["value"] - p.lower), abs(e["value"] - p.upper)) <= 1e-9 * span)
+
+
 def estimates_of(b: B.Built, r: F.Run) -> list[dict]:
     res = r.fit.result
     out = []
@@ -265,6 +273,13 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
             t.estimates = estimates_of(b, r)
             per, tot = F.closed(gap_now, F.gap(r, floor))
             t.share, t.share_outputs = tot, [None if not np.isfinite(x) else float(x) for x in per]
+            on_bound = [e["parameter"] for e in t.estimates if e["tested"] and _on_bound(b, e)]
+            if t.evidence["significant"] and not tot > 0:
+                t.evidence["significant"] = False
+                t.evidence["reason"] = f"the excess over the noise floor grows ({tot:.0%} closed)"
+            elif t.evidence["significant"] and on_bound:
+                t.evidence["significant"] = False
+                t.evidence["reason"] = f"{', '.join(on_bound)} on a bound"
             if t.evidence["significant"]:
                 t.status = "significant"
                 if best is None or t.evidence["aic_corrected"] < best[0].evidence["aic_corrected"]:
@@ -272,7 +287,9 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
             else:
                 t.status = "not significant"
                 e = t.evidence
-                if "effect" in e:
+                if "reason" in e:
+                    t.reason = e["reason"]
+                elif "effect" in e:
                     t.reason = (f"effect {e['effect']:.2g} noise floors on {e['effect_output']} "
                                 f"< {settings.min_effect:g}")
                 else:
