@@ -49,10 +49,10 @@ class Equations:
 
 
 def named_delays(model):
-    """The model with every `delay(expr, tau)` written as a definition `dly<k>` with
-    `dly<k>_arg = expr` and `dly<k>_tau = tau` beside it (the same equations; `Model.evaluate`
-    then reads the delayed values as variables that can be overridden). Returns (model, [(name,
-    arg, tau)]); the model itself when it has no delay."""
+    """The model with every `delay(expr, tau)` read from a signal `dly<k>` (a data channel
+    `Model.evaluate` takes like any other), with definitions `dly<k>_arg = expr` and
+    `dly<k>_tau = tau` beside it, so that the delayed values can be supplied exactly. Returns
+    (model, [(name, arg, tau)]); the model itself when it has no delay."""
     doc = tomllib.loads(model.spec.source)
     taken = set(model.variables) | set(model.spec.constants)
     found: list[tuple[str, str, str]] = []
@@ -95,9 +95,9 @@ def named_delays(model):
         return model, []
     defs = doc.setdefault("definitions", {})
     for name, arg, tau in found:
-        defs[name] = f"{name}_arg"
         defs[f"{name}_arg"] = arg
         defs[f"{name}_tau"] = tau
+    doc["signals"] = list(dict.fromkeys([*doc.get("signals", []), *(n for n, _, _ in found)]))
     return model_from_text(toml_text(doc), f"{model.spec.path} (delays named)"), found
 
 
@@ -147,27 +147,30 @@ def trajectory(model, data, segments: list[dict], simulated: np.ndarray | None) 
     return x
 
 
-def evaluate_along(model, theta: np.ndarray, data, states: np.ndarray, delays=None, measured: bool = True):
+def evaluate_along(model, theta: np.ndarray, data, states: np.ndarray, delays, exo: list[str],
+                   measured: bool = True):
     """`Model.evaluate` at every valid sample (states [S, N, nx], the data's exogenous channels
-    and times), with the named delays of `delays` (from `named_delays`) exact; `measured`: the
-    states' u, v, w are the measured air-relative velocities (aircraft kind; the model's wind is
-    added), else the model's own (ground-relative) states. Returns (Point, index of the valid
-    samples)."""
+    `exo` (the names of data.E's columns) and times), with the delays of `delays` (from
+    `named_delays`) exact: their arguments' histories shifted by tau. `measured`: the states' u,
+    v, w are the measured air-relative velocities (aircraft kind; the model's wind is added),
+    else the model's own (ground-relative) states. Returns (Point, index of the valid samples)."""
     mask = data.mask
     flat = np.flatnonzero(mask.reshape(-1))
     x = states.reshape(-1, states.shape[-1])[flat]
-    w = data.E.reshape(-1, data.E.shape[-1])[flat]
+    E = data.E.reshape(-1, data.E.shape[-1])[flat]
+    w = {name: E[:, j] for j, name in enumerate(exo)}
     t = data.t.reshape(-1)[flat]
+    for name, _, _ in delays or []:
+        w[name] = np.zeros(len(flat))
     if model.kind == "aircraft" and measured:
         x = _air_relative(model, theta, x, w, t)
-    point = model.evaluate(theta, np.ascontiguousarray(x), np.ascontiguousarray(w), t=t)
+    point = model.evaluate(theta, np.ascontiguousarray(x), w, t=t)
     if delays:
-        over = {}
         for name, _, _ in delays:
             arg = _grid(point[f"{name}_arg"], flat, mask.shape)
             tau = _grid(point[f"{name}_tau"], flat, mask.shape)
-            over[name] = shifted(arg, data.t, mask, tau).reshape(-1)[flat]
-        point = model.evaluate(theta, np.ascontiguousarray(x), np.ascontiguousarray(w), t=t, overrides=over)
+            w[name] = shifted(arg, data.t, mask, tau).reshape(-1)[flat]
+        point = model.evaluate(theta, np.ascontiguousarray(x), w, t=t)
     return point, flat
 
 
@@ -264,7 +267,7 @@ def equations(model, theta: np.ndarray, data, segments: list[dict], states: np.n
     """Equation residuals of `model` at `theta` along the measured trajectory `states`
     (`trajectory`); `scale` (aircraft kind) from a base model keeps candidates comparable."""
     named, delays = named_delays(model)
-    point, flat = evaluate_along(named, theta, data, states, delays)
+    point, flat = evaluate_along(named, theta, data, states, delays, model.exo)
     mnames, units, meas = measured_part(model, data, segments)
     mod = model_part(named, point, flat, data.mask.shape, mnames)
     m3 = data.mask[..., None]
@@ -287,7 +290,7 @@ def regressors(model, theta: np.ndarray, columns: list[int], steps: np.ndarray, 
     mnames, _, _ = measured_part(model, data, segments)
 
     def part(th):
-        point, flat = evaluate_along(named, th, data, states, delays)
+        point, flat = evaluate_along(named, th, data, states, delays, model.exo)
         mod = model_part(named, point, flat, data.mask.shape, mnames)
         return to_coefficients(mod, scale) if model.kind == "aircraft" else mod
 
@@ -308,7 +311,7 @@ def output_regressors(model, theta: np.ndarray, columns: list[int], steps: np.nd
     shape = data.mask.shape
 
     def outputs(th):
-        point, flat = evaluate_along(named, th, data, states, delays, measured=False)
+        point, flat = evaluate_along(named, th, data, states, delays, model.exo, measured=False)
         y = np.zeros((int(np.prod(shape)), len(model.outputs)))
         for k, o in enumerate(model.outputs):
             y[flat, k] = point.output(o)

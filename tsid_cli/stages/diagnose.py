@@ -88,11 +88,11 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     model = abspath(base / cfg["model"])
     configs = [model]
     params = {k: v for k, v in cfg.items() if k not in ("model", "candidates")}
-    params["model"] = recorded(work, base, model)[1]
+    params["model"] = list(recorded(work, base, model))
     if cfg.get("candidates"):
         cand = abspath(base / cfg["candidates"])
         configs.append(cand)
-        params["candidates"] = recorded(work, base, cand)[1]
+        params["candidates"] = list(recorded(work, base, cand))
     found = inputs(work, NAME, chain, cfg)
     flights = found["flights"]
     params["source"] = flights.stage
@@ -135,8 +135,13 @@ def run(ctx: StageContext) -> None:
     from .point_identify import load_segments, segment_table, select
 
     p = ctx.params
-    model = load_model(ctx.path(p["model"]))
-    library = load_library(ctx.path(p["candidates"]) if p.get("candidates") else None)
+
+    def file_of(entry):
+        kind, name = entry
+        return ctx.work.root / name if kind == "workspace" else ctx.path(name)
+
+    model = load_model(file_of(p["model"]))
+    library = load_library(file_of(p["candidates"]) if p.get("candidates") else None)
     if p.get("only"):
         unknown = [c for c in p["only"] if c not in library]
         if unknown:
@@ -166,7 +171,7 @@ def run(ctx: StageContext) -> None:
                         max_refits=p["max_refits"], max_steps=p["max_steps"], x0_states=p.get("x0_states"),
                         biases=p.get("biases"), colored=p["colored"], workers=p["workers"])
     diag = diagnose(model, selection(~flags), selection(flags), library, settings)
-    meta = {"model": {"file": p["model"], "name": model.name, "kind": model.kind},
+    meta = {"model": {"file": p["model"][1], "name": model.name, "kind": model.kind},
             "filters": {"where": p.get("where"), "holdout": p.get("holdout")}}
     doc = document(diag, meta, library)
     figs = figures(diag, lambda name: ctx.out(f"figures/{name}"), library) if p["figures"] else []

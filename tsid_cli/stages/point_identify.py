@@ -19,7 +19,9 @@ flags, description; std_input from white noise on the recorded input channels, e
 'all'), `residuals.parquet` (fit, segment, t s, output, measured, model, residual; output
 units), `correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments
 used), `summary.json` (per fit: model file as the manifest names it, convergence, iterations,
-det R, colored, history, warnings, input-noise std per channel) and `figures/<fit>_<segment>.png`.
+det R, colored, history, warnings, input-noise std per channel), `figures/<fit>_<segment>.png` and
+`models/<fit>.toml` (the fit's model file with the estimates filled in as values, their
+colored-residual sigmas as `std` and an [identified] table; `tsid diagnose --model` takes it).
 """
 
 from __future__ import annotations
@@ -108,6 +110,8 @@ ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, wit
     "summary": Part("summary.json", "per fit: model, convergence, iterations, det R, history, warnings, input "
                     "noise"),
     "figures": Part("figures/*.png", "figures/<fit>_<segment>.png: time histories"),
+    "models": Part("models/*.toml", "models/<fit>.toml: the fit's model file with the estimates as values, their "
+                   "colored-residual sigmas as std and an [identified] table (docs/models.md)"),
 })
 
 
@@ -320,6 +324,8 @@ def run(ctx: StageContext) -> None:
         for label, rows in groups:
             name = opt.name if len(groups) == 1 else f"{opt.name}/{label}"
             units.append((name, opt, [rows_of[j] for j in rows], str(ctx.path(raw["model"])), raw["model"]))
+    unit_of = {name: model for name, _, _, model, _ in units}
+    rows_of_unit = {name: rows for name, _, rows, _, _ in units}
     workers = min(p["workers"] or os.cpu_count() or 1, len(units))
     fits = []
     try:
@@ -383,6 +389,9 @@ def run(ctx: StageContext) -> None:
         })
         if p["figures"]:
             _figures(ctx, fit, label)
+        ctx.out(f"models/{_file_name(label)}.toml").write_text(
+            identified_model(unit_of[label], fit, label, [segments[j] for j in rows_of_unit[label]]),
+            encoding="utf-8")
     tables = {
         "estimates.parquet": pd.DataFrame(est_rows),
         "fits.parquet": pd.DataFrame(fit_rows),
@@ -397,6 +406,35 @@ def run(ctx: StageContext) -> None:
                                        encoding="utf-8")
     ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
     ctx.record("workers", workers)
+
+
+RANGE_CHANNELS = ("alpha", "mach", "flap", "h", "v_tas")
+
+
+def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> str:
+    """The fit's model file with the estimated values and their colored-residual sigmas (`std`)
+    filled in and an [identified] table: stage, fit, which sigma `std` holds, the segments and
+    the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample)."""
+    from ..model import load_model
+
+    model = load_model(model_path)
+    r = fit.result
+    est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
+    values = {r.names[j]: float(r.value[j]) for j in est}
+    std = {r.names[j]: float(r.std_corrected[j]) for j in est}
+    ranges = {}
+    for ch in RANGE_CHANNELS:
+        cols = [np.asarray(s[ch], float) for s in segments if ch in s]
+        if cols:
+            v = np.concatenate(cols)
+            ranges[ch] = [float(np.min(v)), float(np.max(v))]
+    ident = {"stage": NAME, "fit": label, "std": "std_corrected", "colored": r.colored,
+             "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
+    return model.with_values(values, std, ident).spec.source
+
+
+def _file_name(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
 
 
 def _noise_summary(noise) -> dict[str, Any]:
