@@ -296,3 +296,35 @@ def test_identified_values_round_trip_and_bad_keys_are_refused(flown):
         model_from_text(AIRCRAFT + '\n[identified]\nrange = { alpha = [1] }\n', "x.toml")
     ext = model.with_terms({"mass.xcg": {"dx": "0.1 * gear"}, "mass.zcg": {"dz": "0.0"}})
     assert 'xcg = "(0.0) + dx"' in ext.spec.source and 'zcg = "(0.0) + dz"' in ext.spec.source
+
+
+# -- the stage's settings and its default split ----------------------------------------------------
+@pytest.mark.parametrize("table, message", [
+    ({"model": "m.toml", "alhpa": 0.01}, "unknown key 'alhpa'"),
+    ({"model": "m.toml", "alpha": 2.0}, "'alpha'"),
+    ({"model": "m.toml", "max_steps": 0}, "'max_steps'"),
+    ({}, "'model'"),
+])
+def test_stage_settings_are_checked(tmp_path, table, message):
+    from tsid_cli import stages
+
+    (tmp_path / "m.toml").write_text(AIRCRAFT, encoding="utf-8")
+    with pytest.raises(TsidError, match=message):
+        stages.check("diagnose", table, "[diagnose]", tmp_path)
+
+
+def test_default_holdout_is_every_other_segment_of_each_kind():
+    import pandas as pd
+
+    from tsid_cli.stages.diagnose import split
+
+    table = pd.DataFrame({"flight": ["dn", "dn", "dn", "up", "up", "up"], "t0": [0.0, 10, 20, 0, 10, 20],
+                          "kind": ["trim", "elevator_3211", "rudder_doublet"] * 2, "segment": list("abcdef")})
+    flags = split(table, None)
+    # each kind has one segment in each set, and each set holds segments of both flights
+    for kind in set(table["kind"]):
+        assert sorted(flags[table["kind"] == kind]) == [False, True]
+    for flight in ("dn", "up"):
+        assert sorted(set(flags[table["flight"] == flight])) == [False, True]
+    assert not split(table, "none").any()
+    assert split(table, "flight == 'up'").tolist() == [False, False, False, True, True, True]

@@ -23,7 +23,9 @@ from . import where as W
 from .search import Diagnosis
 
 SCHEMA = "tsid-diagnose/1"
-FIGURES_PER_SET = 6
+FIGURES_PER_SET = 3           # segments drawn per step, for the holdout and for the equations
+PANELS = 6                    # outputs drawn: those the effect moves most (in noise floors)
+DPI = 72
 DEG = 180.0 / math.pi
 ANGLES = {"alpha", "beta", "theta", "phi", "psi"}
 RATES = {"p", "q", "r"}
@@ -243,8 +245,18 @@ def compare_plot(path: Path, title: str, t: np.ndarray, names: list[str], flight
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90, format="png")
+    fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)
+
+
+def _moved(before: np.ndarray, after: np.ndarray, mask: np.ndarray, floor: np.ndarray, names: list[str]) -> list[int]:
+    """Indices of the outputs the change moves most, in noise floors (at most PANELS, file order)."""
+    d = np.where(mask[..., None], np.nan_to_num(after - before), 0.0)
+    rms = np.sqrt((d**2).sum(axis=(0, 1)) / max(int(mask.sum()), 1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        units = np.nan_to_num(np.where(floor > 0, rms / floor, rms))
+    keep = sorted(np.argsort(-units)[:PANELS])
+    return [int(k) for k in keep]
 
 
 def _signals_of(r: F.Run, s: int, n: int, extra: list[str]) -> list[tuple[str, np.ndarray]]:
@@ -256,7 +268,7 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
     """Write the figures, each to `path_of(name)`; returns (name, path, caption) in reading order."""
     out = []
     outs = list(diag.model.outputs)
-    config = [c for c in ("dsb", "gear", "ramp", "load_release", "de", "da", "dr") if True]
+    config = ["dsb", "gear", "ramp", "load_release", "de", "da", "dr"]
     prev = diag.base
     for st in diag.steps:
         a = st.accepted
@@ -268,18 +280,21 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
         if contrib is not None:
             acts = np.abs(contrib).reshape(len(diag.fit.names), -1).max(axis=1) > 0
         order = list(np.flatnonzero(acts)) + list(np.flatnonzero(~acts))
+        cols = [a.run.model.outputs.index(o) for o in outs]
+        y_after = a.run.y[..., cols]
+        shown = _moved(prev.y, y_after, prev.data.mask, F.floor_of(prev.data), outs)
         for s in order[:FIGURES_PER_SET]:
             n = int(diag.fit.data.segments[s]["t"].shape[0])
             m = prev.data.mask[s]
             t = prev.data.t[s, m]
-            k_out = [o for o in outs if o in a.run.model.outputs]
-            fz = np.nan_to_num(prev.data.z[s, m])
-            y0 = prev.y[s, m]
-            y1 = a.run.y[s, m][:, [a.run.model.outputs.index(o) for o in k_out]]
+            fz = np.nan_to_num(prev.data.z[s, m])[:, shown]
+            y0 = prev.y[s, m][:, shown]
+            y1 = y_after[s, m][:, shown]
             name = f"step{st.index}_{a.candidate}_{_safe(diag.fit.names[s])}.png"
             path = path_of(name)
             sigs = [c for c in cand.signals if c not in outs] + [c for c in config if c not in cand.signals][:2]
-            compare_plot(path, f"step {st.index}: {a.candidate}, segment {diag.fit.names[s]} (fit)", t, outs, fz,
+            compare_plot(path, f"step {st.index}: {a.candidate}, segment {diag.fit.names[s]} (fit)", t,
+                         [outs[k] for k in shown], fz,
                          [("neglecting", y0, "tab:red", "--"), ("accounting for", y1, "tab:blue", "-")],
                          _signals_of(prev, s, n, sigs))
             out.append((name, path, f"Step {st.index}, segment {diag.fit.names[s]} (fit): flight, the model "
@@ -287,28 +302,27 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
         prev = a.run
     if diag.hold_before is not None and diag.hold_after is not None:
         hb, ha = diag.hold_before, diag.hold_after
+        y_after = ha.y[..., [ha.model.outputs.index(o) for o in outs]]
+        shown = _moved(hb.y, y_after, hb.data.mask, F.floor_of(hb.data), outs)
         for s in range(min(len(diag.hold.names), FIGURES_PER_SET)):
             m = hb.data.mask[s]
             n = int(m.sum())
             name = f"holdout_{_safe(diag.hold.names[s])}.png"
             path = path_of(name)
             compare_plot(path, f"holdout segment {diag.hold.names[s]}: model as given and with the added effects",
-                         hb.data.t[s, m], outs, np.nan_to_num(hb.data.z[s, m]),
-                         [("model as given", hb.y[s, m], "tab:red", "--"),
+                         hb.data.t[s, m], [outs[k] for k in shown], np.nan_to_num(hb.data.z[s, m])[:, shown],
+                         [("model as given", hb.y[s, m][:, shown], "tab:red", "--"),
                           ("with " + (", ".join(a.candidate for a in diag.accepted) or "no effect"),
-                           ha.y[s, m][:, [ha.model.outputs.index(o) for o in outs]], "tab:blue", "-")],
+                           y_after[s, m][:, shown], "tab:blue", "-")],
                          _signals_of(hb, s, n, ["dsb", "gear", "ramp", "load_release"]))
             out.append((name, path, f"Holdout segment {diag.hold.names[s]} (never fitted): flight, the model as "
                         "given and with the added effects at their fit-segment estimates"))
-    eq = diag.equations_before
     for s in range(min(len(diag.fit.names), FIGURES_PER_SET)):
-        m = eq.mask[s]
         name = f"equations_{_safe(diag.fit.names[s])}.png"
         path = path_of(name)
         _equation_plot(path, diag, s)
         out.append((name, path, f"Equation residuals of the model as given (measured minus model along the "
                     f"measured trajectory), segment {diag.fit.names[s]}"))
-        del m
     return out
 
 
@@ -336,7 +350,7 @@ def _equation_plot(path: Path, diag: Diagnosis, s: int) -> None:
     fig.suptitle(f"equation residuals, segment {diag.fit.names[s]}", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90, format="png")
+    fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)
 
 
