@@ -1,12 +1,15 @@
 """The `tsid` command line: one thin typer command per stage; parse, call the library, print.
 
-Exit codes: 0 success, 1 internal error (a bug: rerun with --debug for the traceback),
-2 bad input (one line on stderr naming the file, line or channel), 3 workspace locked.
-Heavy libraries are imported inside the commands so `tsid --help` starts fast.
+Exit codes (README's table): 0 success, 1 internal error (a bug: rerun with --debug for the
+traceback), 2 bad input (one line on stderr naming the file, line or channel; a usage error, an
+unreadable input, an unusable or read-only workspace and a full disk too), 3 workspace locked,
+4 an estimation failed, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM). Heavy libraries are
+imported inside the commands so `tsid --help` starts fast.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -20,7 +23,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
-from .errors import TsidError, WorkspaceLocked
+from .errors import BAD_INPUT, BUG, INTERRUPTED, TsidError, WorkspaceLocked, fault
 
 app = typer.Typer(
     name="tsid",
@@ -167,11 +170,14 @@ def simulate(
     """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from .common.files import writable_dir
     from .simulate.run import simulate_campaign
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=err_console, transient=True,
-                  disable=as_json or not err_console.is_terminal) as bar:
+    made = writable_dir(out_dir, "output folder (--out)")  # before minutes of simulation
+    with _removed_if_empty(made), Progress(
+            TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+            TimeElapsedColumn(), console=err_console, transient=True,
+            disable=as_json or not err_console.is_terminal) as bar:
         tasks: dict[str, int] = {}
 
         def report(stage: str, i: int, n: int) -> None:
@@ -198,6 +204,18 @@ def simulate(
               f"{summary['wall_s']:.1f} s ({summary['sim_s_per_wall_s']} x real time)")
 
 
+@contextlib.contextmanager
+def _removed_if_empty(folders: list[Path]):
+    """Remove the folders a command created (innermost first) if it fails leaving them empty."""
+    try:
+        yield
+    except BaseException:
+        for p in reversed(folders):
+            with contextlib.suppress(OSError):
+                p.rmdir()
+        raise
+
+
 ConfigOpt = Annotated[Path | None, typer.Option(
     "--config", help="TOML file with the stage's settings: its \\[calibrate] / \\[trim] table, or top-level keys.")]
 
@@ -206,7 +224,7 @@ def _stage_config(path: Path | None, stage: str) -> dict | None:
     """Settings of `stage` from a TOML file (its [stage] table when it has one), checked with
     messages naming the file; None without a file."""
     from . import stages
-    from .tomlfile import read_toml
+    from .common.files import read_toml
 
     if path is None:
         return None
@@ -235,6 +253,8 @@ def calibrate(
     as_json: JsonOpt = False,
 ) -> None:
     """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
+    from .common.channels import display
+
     ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     report = stage.summary(ws)
@@ -272,8 +292,7 @@ def calibrate(
     for n in names:
         table.add_column(n, justify="right")
     for flight, f in report.get("flights", {}).items():
-        cells = [f"{v * (57.29578 if n in ('alpha', 'beta', 'phi', 'theta', 'psi') else 1.0):.3g}"
-                 for n, v in f["residual_rms"].items()]
+        cells = [f"{v * display(n)[0]:.3g}" for n, v in f["residual_rms"].items()]
         table.add_row(flight, "[green]pass[/]" if f["pass"] else "[red]fail[/]", *cells)
     out.print(table)
     out.print(f"residual figures: {ws.stage_dir('calibrate') / 'figures'}")
@@ -290,6 +309,8 @@ def trim(
     as_json: JsonOpt = False,
 ) -> None:
     """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
+    from .common.channels import display
+
     ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     rows = stage.summary(ws, where)
@@ -312,7 +333,7 @@ def trim(
                              no_wrap=col != "configuration")
         for r in segs:
             table.add_row(r["segment"].rsplit(".", 1)[-1], r["kind"], f"{r['t0']:.1f}", f"{r['t1']:.1f}",
-                          f"{r['h']:.0f}", f"{r['v_tas']:.1f}", f"{57.29578 * r['alpha_trim']:.2f}",
+                          f"{r['h']:.0f}", f"{r['v_tas']:.1f}", f"{display('alpha')[0] * r['alpha_trim']:.2f}",
                           f"{r['flap_deg']:g}", configuration(r))
         out.print(table)
 
@@ -363,18 +384,46 @@ def point_identify(
         sys.stdout.write(json.dumps({"stages": [row], **summary}, indent=2, default=str) + "\n")
         return
     print_outcomes([outcome], False)
+    print_estimates(summary)
+
+
+def print_estimates(summary: dict) -> None:
+    """One table per fit: parameter, estimate, sigmas, unit, flags, and with a reference file
+    the reference value and the deviation in sigmas (std_total, column 'total') in place of sigma %."""
     for fit in summary["fits"]:
-        table = Table(title=f"{fit['fit']}: {'converged' if fit['converged'] else 'NOT converged'} in "
-                            f"{fit['iterations']} iterations, det R {fit['det_r']:.5g}")
-        for col, just in (("parameter", "left"), ("estimate", "right"), ("sigma", "right"),
-                          ("sigma %", "right"), ("sigma total", "right"), ("unit", "left"), ("flags", "left")):
-            table.add_column(col, justify=just)
+        ref = fit.get("reference")
+        flags = any(p["flags"] for p in fit["estimates"])
+        title = (f"{fit['fit']}: {'converged' if fit['converged'] else 'NOT converged'} in "
+                 f"{fit['iterations']} iterations, det R {fit['det_r']:.5g}")
+        if fit.get("regression") is not None:
+            fitted = ", ".join(f"{e['equation']} {e['r2']:.4f}" for g in fit["regression"] for e in g["equations"])
+            title = f"{fit['fit']}: {fit['method']}, R^2 {fitted}"
+        table = Table(title=title,
+                      box=box.SIMPLE_HEAD if ref else box.HEAVY_HEAD, pad_edge=not ref)
+        cols = [("parameter", "left"), ("estimate", "right"), ("sigma", "right")]
+        cols += ([("total", "right"), ("reference", "right"), ("dev/sigma", "right")] if ref
+                 else [("sigma %", "right"), ("sigma total", "right")])
+        cols += [("unit", "left")] + ([("flags", "left")] if flags or not ref else [])
+        for col, just in cols:
+            table.add_column(col, justify=just, no_wrap=col != "flags")
         for p in fit["estimates"]:
             rel = "" if p["std"] is None else f"{100 * p['rel_std']:.2f}"
             total = "" if p.get("std_total") is None else f"{p['std_total']:.3g}"
-            table.add_row(p["parameter"], f"{p['value']:.6g}", "" if p["std"] is None else f"{p['std']:.3g}",
-                          rel, total, p["unit"], f"[yellow]{p['flags']}[/]" if p["flags"] else "")
+            cells = [p["parameter"], f"{p['value']:.6g}", "" if p["std"] is None else f"{p['std']:.{2 if ref else 3}g}"]
+            if ref:
+                cells += ["" if p.get("std_total") is None else f"{p['std_total']:.2g}",
+                          "" if p.get("reference") is None else f"{p['reference']:.6g}",
+                          "" if p.get("deviation_sigma") is None else f"{p['deviation_sigma']:+.2g}"]
+            else:
+                cells += [rel, total]
+            cells.append(p["unit"])
+            if flags or not ref:
+                cells.append(f"[yellow]{p['flags']}[/]" if p["flags"] else "")
+            table.add_row(*cells)
         out.print(table)
+        if ref and ref["max_abs_deviation_sigma"] is not None:
+            out.print(f"reference: {escape(ref['source'])}; largest deviation {ref['max_abs_deviation_sigma']:.2g} "
+                      f"sigma (std_total), {ref['max_rel_deviation']:.2g} relative", soft_wrap=True)
 
 
 FAIL_ON = ("effect", "part60")
@@ -468,6 +517,10 @@ def run(
         raise
     print_notes(ws)
     print_outcomes(outcomes, as_json)
+    if not as_json and any(o.stage == "point-identify" and o.status != "failed" for o in outcomes):
+        from .stages import point_identify as stage
+
+        print_estimates(stage.summary(ws))
 
 
 @app.command()
@@ -482,6 +535,7 @@ def status(
     from .workspace import Workspace
 
     ws = Workspace(work)
+    ws.refuse_file()
     doc = check(ws, pipeline)
     rows, lock = doc["stages"], doc["lock"]
     if as_json:
@@ -544,39 +598,102 @@ for _name in _stage_modules():
         _generic(_name)
 
 
+TERMINATED = 143  # 128 + SIGTERM
+
+
+class Stopped(BaseException):
+    """SIGINT (Ctrl-C) or SIGTERM received: unwinds the run (the lock is released, temporary
+    files and worker processes go) past typer, which would turn a KeyboardInterrupt into a
+    silent exit."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _on_signal(signum, frame) -> None:
+    raise Stopped(signum)
+
+
 def main() -> None:
     """Console entry point: maps errors to exit codes, one line on stderr, no traceback."""
+    import signal
+
     debug = "--debug" in sys.argv[1:] or os.environ.get("TSID_DEBUG") == "1"
     if debug and "--debug" in sys.argv[2:]:
         sys.argv.remove("--debug")
         sys.argv.insert(1, "--debug")
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(ValueError):  # not the main thread (tests calling main in a thread)
+            previous[sig] = signal.signal(sig, _on_signal)
+    try:
+        _dispatch(debug)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _dispatch(debug: bool) -> None:
+    """Run the app; every exception becomes its exit code and one line (README's table)."""
     try:
         rc = app(standalone_mode=False)
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except (typer.Abort, KeyboardInterrupt):
-        err_console.print("tsid: interrupted")
-        sys.exit(130)
-    except WorkspaceLocked as e:
-        _fail(e, 3, debug)
+        _stop("tsid: interrupted", INTERRUPTED, debug)
+    except Stopped as e:
+        import signal
+
+        terminated = e.signum == signal.SIGTERM
+        _stop("tsid: terminated" if terminated else "tsid: interrupted", TERMINATED if terminated else INTERRUPTED,
+              debug)
     except TsidError as e:
-        _fail(e, getattr(e, "exit_code", 2), debug)
-    except typer.TyperException as e:
-        if hasattr(e, "show"):
-            e.show()
-        sys.exit(getattr(e, "exit_code", 2))
+        _fail(e, e.exit_code, debug)
+    except OSError as e:  # a file-system fault no boundary named: the errno's meaning and the path
+        _fail(fault(e), BAD_INPUT, debug)
     except Exception as e:
+        if _is_a(e, "Exit"):
+            sys.exit(e.exit_code)
+        if _is_a(e, "Abort"):
+            _stop("tsid: interrupted", INTERRUPTED, debug)
+        if _is_a(e, "NoArgsIsHelpError"):  # bare `tsid`: the help text
+            e.show()
+            sys.exit(e.exit_code)
+        if _is_a(e, "ClickException"):
+            _fail(usage_line(e), e.exit_code, debug)
         if debug:
             raise
         print(f"tsid: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", file=sys.stderr)
-        sys.exit(1)
+        sys.exit(BUG)
+    if rc == INTERRUPTED:  # a KeyboardInterrupt that typer turned into an exit code
+        _stop("tsid: interrupted", INTERRUPTED, False)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 
-def _fail(e: Exception, code: int, debug: bool) -> None:
+def _is_a(e: Exception, name: str) -> bool:
+    """`e` is click's exception `name` (click's own, or the copy typer >= 0.2x ships)."""
+    return any(c.__name__ == name and c.__module__.endswith("exceptions") for c in type(e).__mro__)
+
+
+def usage_line(e) -> str:
+    """A typer/click usage error in one line: the command, the problem and where help is."""
+    ctx = getattr(e, "ctx", None)
+    command = ctx.command_path if ctx is not None else "tsid"
+    text = " ".join(e.format_message().split())
+    return f"{command}: {text} (see '{command} --help')" if _is_a(e, "UsageError") else text
+
+
+def _stop(line: str, code: int, debug: bool) -> None:
     if debug:
         import traceback
 
         traceback.print_exc()
-    print(f"tsid: error: {e}", file=sys.stderr)
+    print(line, file=sys.stderr)
     sys.exit(code)
+
+
+def _fail(e: Exception | str, code: int, debug: bool) -> None:
+    """One line `tsid: error: ...` on stderr (after the handled exception's traceback with
+    --debug), then exit with `code`."""
+    _stop(f"tsid: error: {e}", code, debug)

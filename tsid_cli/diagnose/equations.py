@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.coeffs import rate_derivative
+from ..common.signals import rate_derivative
 from ..model import model_from_text, toml_text
 
 AIRCRAFT_EQUATIONS = ("CL", "CD", "CY", "Cl", "Cm", "Cn")
@@ -217,10 +217,10 @@ def measured_part(model, data, segments: list[dict]) -> tuple[list[str], list[st
                 elif name.endswith("_cg") and name[:2] in seg:
                     v = np.asarray(seg[name[:2]], float)[:n]
                 else:
-                    v = rate_derivative(np.asarray(seg[name[0]], float)[:n], data.dt, RATE_WINDOW_S)
+                    v = rate_derivative(np.asarray(seg[name[0]], float)[:n], data.dt, RATE_WINDOW_S, 2)
             else:
                 ch = dict(model.spec.estimation.get("measured", {})).get(name, name)
-                v = rate_derivative(np.asarray(seg[ch], float)[:n], data.dt, RATE_WINDOW_S)
+                v = rate_derivative(np.asarray(seg[ch], float)[:n], data.dt, RATE_WINDOW_S, 2)
             out[s, :n, j] = v
     return names, units, out
 

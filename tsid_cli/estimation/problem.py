@@ -15,16 +15,23 @@ from typing import Any
 
 import numpy as np
 
+from ..common import channels
 from ..errors import TsidError
 from . import stats
 from .oem import OemResult, Rows, estimate
 
+MIN_SAMPLES_PER_PARAMETER = 5  # samples of each output per free parameter (docs/estimation.md)
 INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
 START_MODES = ("given", "equation-error")
+METHODS = ("output-error", "equation-error", "stepwise")
+TRIM_MODES = ("segment", "none")
+REGRESSION_KEYS = {"equations", "trim", "f_in", "f_out"}     # regression.py; refused by an output-error fit
 FIT_KEYS = {
     "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
     "free", "x0_states", "horizon", "input_noise", "input_noise_members", "colored", "tol_sigma",
+    "method", *REGRESSION_KEYS,
 }
+F_FLIGHT = 20.0   # partial F to enter and to stay (stepwise) for flight data with colored residuals
 
 
 @dataclass
@@ -46,8 +53,15 @@ class FitOptions:
     colored: the colored-residual definition of std_corrected, 'bartlett' (lag window) or
     'all-lags' (Morelli & Klein, SIDPAC m_colores; stats.colored_info); tol_sigma: with tol,
     stop only once a step moves every free parameter by less than tol_sigma Cramer-Rao sigmas
-    (None: the det R test alone); x0_start: with 'estimated', start values [S, nx] of the
-    initial states (state units; default the model's initial state, e.g. the first sample)."""
+    (None: the det R test alone); method: 'output-error' (oem.py), 'equation-error' or
+    'stepwise' (regression.py: the model's equations regressed on measured derivatives, outputs
+    or coefficients; the output-error options initial_state, biases, start, tol, tol_sigma,
+    horizon, rel_step and input_noise do not apply); equations: what a regression fits (None:
+    the defaults of regression.equations), a list of model quantities or a table model quantity
+    -> measured quantity; trim: 'segment' (one constant per segment and equation: the trim values
+    removed) or 'none'; f_in, f_out: partial F to enter and to stay (stepwise); x0_start: with
+    'estimated', start values [S, nx] of the initial states (state units; default the model's
+    initial state, e.g. the first sample)."""
 
     name: str = "fit"
     initial_state: str | None = None
@@ -65,6 +79,11 @@ class FitOptions:
     input_noise_members: int = 256
     colored: str = "bartlett"
     tol_sigma: float | None = None
+    method: str = "output-error"
+    equations: list[str] | dict[str, str] | None = None
+    trim: str = "segment"
+    f_in: float = F_FLIGHT
+    f_out: float = F_FLIGHT
     x0_start: np.ndarray | None = None
 
 
@@ -84,6 +103,31 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
         opt.start = _choice(merged["start"], START_MODES, f"{where}: 'start'")
     if "colored" in merged:
         opt.colored = _choice(merged["colored"], stats.COLORED, f"{where}: 'colored'")
+    if "method" in merged:
+        opt.method = _choice(merged["method"], METHODS, f"{where}: 'method'")
+    if opt.method == "output-error":
+        given = sorted(REGRESSION_KEYS & set(raw))
+        if given:
+            raise TsidError(f"{where}: '{given[0]}' applies to method = \"equation-error\" or \"stepwise\" only "
+                            "(this fit is output error)")
+    if "trim" in merged:
+        opt.trim = _choice(merged["trim"], TRIM_MODES, f"{where}: 'trim'")
+    if "equations" in merged:
+        v = merged["equations"]
+        ok = (isinstance(v, list) and v and all(isinstance(x, str) and x for x in v)
+              or isinstance(v, dict) and v and all(isinstance(x, str) and x for x in v.values()))
+        if not ok:
+            raise TsidError(f"{where}: 'equations' must be a non-empty list of model quantities or a table of "
+                            "model quantity = measured quantity")
+        opt.equations = list(v) if isinstance(v, list) else {str(k): x for k, x in v.items()}
+    for key in ("f_in", "f_out"):
+        if key in merged:
+            if not _is_number(merged[key]) or not float(merged[key]) > 0:
+                raise TsidError(f"{where}: '{key}' must be a positive number")
+            setattr(opt, key, float(merged[key]))
+    if opt.f_out > opt.f_in:
+        raise TsidError(f"{where}: 'f_out' ({opt.f_out:g}) must not exceed 'f_in' ({opt.f_in:g}): a regressor "
+                        "could enter and leave at every step")
     if "biases" in merged:
         opt.biases = _names(merged["biases"], f"{where}: 'biases'")
     for key in ("fix", "free"):
@@ -171,6 +215,7 @@ class Fit:
     x0_index: list[tuple[int, int]] = field(default_factory=list)  # (segment, state) of each 'x0' parameter
     bias_index: np.ndarray | None = None       # [nb, 2] (segment, output) of each 'bias' parameter
     input_noise: Any = None                    # inputnoise.InputNoise, when computed
+    regression: list[dict] | None = None       # regression fits: per group of equations, its statistics
 
 
 def _output_names(model) -> list[str]:
@@ -203,26 +248,17 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     outputs = _output_names(model)
     states = _state_names(model)
 
-    for n in list(options.values) + options.fix + options.free:
-        if n not in pnames:
-            raise TsidError(f"{where}: unknown parameter '{n}' (model parameters: {', '.join(pnames)})")
+    theta0, free, lower, upper = start_parameters(model, options, where)
     for n in bias_outputs:
         if n not in outputs:
             raise TsidError(f"{where}: bias on unknown output '{n}' (outputs: {', '.join(outputs)})")
-    theta0 = np.array([options.values.get(p.name, p.value) for p in params], float)
-    free = np.array([(p.free or p.name in options.free) and p.name not in options.fix for p in params])
-    lower = np.array([p.lower for p in params], float)
-    upper = np.array([p.upper for p in params], float)
-    bad = (theta0 < lower) | (theta0 > upper)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise TsidError(f"{where}: start value {theta0[i]:g} of parameter '{pnames[i]}' lies outside "
-                        f"its bounds [{lower[i]:g}, {upper[i]:g}]")
 
     z = np.asarray(data.z, float)
     mask = np.asarray(data.mask, bool)
     _check_measurements(z, mask, outputs, segment_names)
     s_count = z.shape[0]
+    x0_count = len(options.x0_states if options.x0_states is not None else states) if initial == "estimated" else 0
+    enough_samples(int(mask.sum()), int(free.sum()), s_count * x0_count, s_count * len(bias_outputs), where)
 
     ee_start = None
     if start_mode == "equation-error":
@@ -356,6 +392,39 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
     rows = np.asarray(res.y).reshape(len(thetas) * stacked_count, *res.y.shape[2:])
     index = t_inv[:, None] * stacked_count + at
     return Rows(rows, index), np.asarray(res.diverged).reshape(-1)[index]
+def enough_samples(n: int, n_model: int, n_x0: int, n_bias: int, where: str) -> None:
+    """Refuse a fit whose `n` samples of each output (all segments) are fewer than
+    MIN_SAMPLES_PER_PARAMETER times its free parameters (model parameters, estimated initial
+    states, output biases): its estimates and sigmas would mean nothing."""
+    k = n_model + n_x0 + n_bias
+    if n >= MIN_SAMPLES_PER_PARAMETER * k:
+        return
+    parts = [f"{c} {what}" for c, what in ((n_model, "model"), (n_x0, "initial-state"), (n_bias, "bias")) if c]
+    raise TsidError(
+        f"{where}: {n} samples per output for {k} free parameters ({', '.join(parts)}): a fit needs at least "
+        f"{MIN_SAMPLES_PER_PARAMETER} samples per free parameter ({MIN_SAMPLES_PER_PARAMETER * k}); give it longer "
+        "or more segments, or fix parameters")
+
+
+def start_parameters(model, options: FitOptions, where: str) -> tuple[np.ndarray, ...]:
+    """Start values, free mask, lower and upper bounds over the model's parameters with the fit's
+    `values`, `fix` and `free` applied; unknown names and start values off their bounds are
+    errors naming `where`."""
+    params = list(model.parameters)
+    pnames = [p.name for p in params]
+    for n in list(options.values) + options.fix + options.free:
+        if n not in pnames:
+            raise TsidError(f"{where}: unknown parameter '{n}' (model parameters: {', '.join(pnames)})")
+    theta0 = np.array([options.values.get(p.name, p.value) for p in params], float)
+    free = np.array([(p.free or p.name in options.free) and p.name not in options.fix for p in params])
+    lower = np.array([p.lower for p in params], float)
+    upper = np.array([p.upper for p in params], float)
+    bad = (theta0 < lower) | (theta0 > upper)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise TsidError(f"{where}: start value {theta0[i]:g} of parameter '{pnames[i]}' lies outside "
+                        f"its bounds [{lower[i]:g}, {upper[i]:g}]")
+    return theta0, free, lower, upper
 
 
 def shorten(data, fraction: float):
@@ -378,8 +447,6 @@ def _check_measurements(z: np.ndarray, mask: np.ndarray, outputs: list[str], seg
         raise TsidError(f"segment {segments[s]}: output channel '{outputs[k]}' is {what}")
 
 
-ANGLE_STATES = {"alpha", "beta", "theta", "phi", "psi", "gamma"}
-RATE_STATES = {"p", "q", "r"}
 
 
 def _state_units(model, states: list[str]) -> list[str]:
@@ -390,25 +457,10 @@ def _output_units(model, outputs: list[str]) -> list[str]:
     return [_unit_of(n) for n in outputs]
 
 
-SURFACES = ("de", "da", "dr", "flap", "sp_l", "sp_r")
+MODEL_UNITS = {"u": "m/s", "v": "m/s", "w": "m/s", "V": "m/s", "gamma": "rad", "thrust_total": "N"}
 
 
 def _unit_of(name: str) -> str:
-    """SI unit of a canonical channel name (CONVENTIONS.md); '' when not canonical."""
-    if name in ANGLE_STATES or name in SURFACES or name.startswith(("de_", "da_", "dr_")):
-        return "rad"
-    if name in RATE_STATES:
-        return "rad/s"
-    if name in ("pdot", "qdot", "rdot"):
-        return "rad/s^2"
-    if name in ("ax", "ay", "az") or name.endswith(("_cg",)) and name[:2] in ("ax", "ay", "az"):
-        return "m/s^2"
-    if name in ("v_tas", "V", "u", "v", "w"):
-        return "m/s"
-    if name == "h":
-        return "m"
-    if name == "qbar":
-        return "Pa"
-    if name.startswith("thrust"):
-        return "N"
-    return ""
+    """SI unit of a canonical channel (common.channels) or of a model state that is not one;
+    '' otherwise."""
+    return channels.unit(name) or MODEL_UNITS.get(name, "")

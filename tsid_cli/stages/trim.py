@@ -20,6 +20,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from ..common import channels
+from ..common.files import write_parquet
 from ..errors import TsidError
 from ..schema import Key
 from ..segment.find import POST_S, ROLES
@@ -51,10 +53,10 @@ DOCS = {  # default in docs/trim.md
     "vdot_max": "|airspeed rate| below", "min_s": "shortest trim point", "smooth_s": "smoothing window",
     "guard_s": "kept clear of an input",
 }
-UNITS = {"t0": "s", "t1": "s", "t_input0": "s", "t_input1": "s", "duration": "s", "h": "m", "v_tas": "m/s",
-         "mach": "1", "qbar": "Pa", "alpha_trim": "rad", "flap": "rad", "flap_deg": "deg", "xcg_mac": "%",
-         "mass": "kg", "dsb": "1", "gear": "1", "ramp": "1", "dsb_max": "1", "gear_max": "1", "ramp_max": "1",
-         "pulses": "1"}
+# segment-table columns that are not channels, or not in the channel's SI unit (xcg_mac in %)
+UNITS = {"t0": "s", "t1": "s", "t_input0": "s", "t_input1": "s", "duration": "s", "alpha_trim": "rad",
+         "flap_deg": "deg", "xcg_mac": "%", "dsb_max": "1", "gear_max": "1", "ramp_max": "1", "pulses": "1",
+         **{c: channels.unit(c) for c in ("h", "v_tas", "mach", "qbar", "flap", "mass", "dsb", "gear", "ramp")}}
 SEGMENTS = Artefact("segments", "the manoeuvre table: one row per trim point or manoeuvre", {
     "table": Part("segments.parquet", "flight, segment, kind, channel (text); times, flight condition and "
                   "configuration at the start; trim_<channel> (SI) the trim values; units in the field metadata",
@@ -135,7 +137,6 @@ def config_from(raw: dict[str, Any]):
 
 def run(ctx: StageContext) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from ..io import read_flight
     from ..segment.find import find_segments
@@ -159,17 +160,14 @@ def run(ctx: StageContext) -> None:
     if not rows:
         raise TsidError("no segment found in any flight")
     names = list(dict.fromkeys(k for r in rows for k in r))
-    fields, arrays = [], []
+    columns, types = {}, {}
     for k in names:
         vals = [r.get(k) for r in rows]
         text = isinstance(next(v for v in vals if v is not None), str)
-        unit = units.get(k, "")
-        meta = {"unit": unit} if unit else {}
-        fields.append(pa.field(k, pa.string() if text else pa.float64(), metadata=meta or None))
-        arrays.append(pa.array([v if v is not None else (None if text else float("nan")) for v in vals]))
-    table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata={"stage": NAME}))
+        types[k] = pa.string() if text else pa.float64()
+        columns[k] = [v if v is not None else (None if text else float("nan")) for v in vals]
     out = ctx.out("segments.parquet")
-    pq.write_table(table, out)
+    write_parquet(out, columns, units, types=types, metadata={"stage": NAME}, encode=False)
     ctx.rows("segments.parquet", len(rows))
     kinds: dict[str, int] = {}
     for r in rows:
