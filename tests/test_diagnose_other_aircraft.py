@@ -206,3 +206,32 @@ def test_no_configuration_change_no_configuration_effect(campaign):
     assert "speedbrake" not in doc["verdict"]["significant_effects"]
     tested = {t["candidate"]: t for t in doc["which"]["steps"][0]["tested"]}
     assert tested["speedbrake"]["status"] == "not testable" and "dsb" in tested["speedbrake"]["reason"]
+
+
+def test_user_candidate_figures_and_a_self_contained_report(campaign):
+    """A candidate from the user's file (`--candidates`), tested alone (`--only`), found and
+    drawn: the report embeds its figures and loads nothing from the network."""
+    (campaign / "mine.toml").write_text(
+        '[candidates.brake_pitch]\ndescription = "speed-brake pitching moment only"\nsignals = ["dsb"]\n'
+        'parameters = { dCm = { value = 0.0, lower = -1.0, upper = 1.0 } }\nterms = { Cm = { sbp = "dCm * dsb" } }\n',
+        encoding="utf-8")
+    r = tsid("diagnose", "--work", "ws", "--model", "ws/point-identify/models/fit.toml", "--holdout",
+             "flight == 'brake2'", "--candidates", "mine.toml", "--only", "brake_pitch", "--force", cwd=campaign)
+    assert r.returncode == 0, r.stderr
+    assert "brake_pitch" in r.stdout and "report.html" in r.stdout
+    out = campaign / "ws" / "diagnose"
+    doc = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert doc["verdict"]["significant_effects"] == ["brake_pitch"]
+    import pandas as pd
+
+    cands = pd.read_parquet(out / "candidates.parquet")
+    assert set(cands["candidate"]) == {"brake_pitch"} and "accepted" in set(cands["status"])
+    assert doc["figures"] and all((out / f).is_file() for f in doc["figures"])
+    assert any(f.startswith("figures/step1_brake_pitch_") for f in doc["figures"])
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert page.count("data:image/png;base64,") == len(doc["figures"])
+    assert "http://" not in page and "https://" not in page and "<script" not in page
+    assert len(page) < 5e6
+    final = tomllib.loads((out / "model.toml").read_text(encoding="utf-8"))
+    assert final["identified"]["effects"] == ["brake_pitch"]
+    assert "brake_pitch_dCm" in final["parameters"]
