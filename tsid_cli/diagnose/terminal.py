@@ -37,11 +37,42 @@ def _pct(v) -> str:
     return "" if v is None else f"{100 * v:.0f} %"
 
 
-def _table(title: str, cols: list[tuple[str, str]]) -> Table:
+def _first(n: int) -> str:
+    return f"first {WINDOWS_SHOWN} of {n}" if n > WINDOWS_SHOWN else str(n)
+
+
+def _table(title: str, cols: list[tuple[str, str]], keep: int = 0) -> Table:
+    """A table; its first `keep` columns are never wrapped or cut (names)."""
     t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
-    for c, j in cols:
-        t.add_column(c, justify=j)
+    for i, (c, j) in enumerate(cols):
+        t.add_column(c, justify=j, no_wrap=i < keep)
     return t
+
+
+def _step(st: dict) -> list:
+    """One search step: a table of the candidates re-estimated by output error (with why each
+    stands or falls), then one line per other status naming its candidates."""
+    t = _table(f"which: step {st['step']} -> {st['accepted'] or 'nothing significant'}",
+               [("candidate", "left"), ("status", "left"), ("screen p", "right"), ("LR p", "right"),
+                ("Wald p", "right"), ("effect", "right"), ("closed", "right"), ("why", "left")], keep=2)
+    rest: dict[str, list[str]] = {}
+    for c in st["tested"]:
+        sc, ev = c["screen"] or {}, c["evidence"] or {}
+        if not ev:
+            shown = c["candidate"] + (f" (p {sc['p']:.2g})" if sc.get("p") is not None else "")
+            rest.setdefault(c["status"], []).append(shown)
+            continue
+        style = {"accepted": "bold green", "significant": "green", "not significant": "yellow"}.get(c["status"], "")
+        t.add_row(c["candidate"], Text(c["status"], style=style), _g(sc.get("p"), "{:.2g}"),
+                  _g(ev.get("p_lr"), "{:.2g}"), _g(ev.get("p_wald"), "{:.2g}"),
+                  _g(ev.get("effect"), "{:.1f}"), _pct(c["share"]), "" if c["status"] == "accepted" else c["reason"])
+    out: list = [t] if t.row_count else [Text(t.title)]
+    for status in ("screened out", "refit failed", "not testable", "not applicable"):
+        if status in rest:
+            out.append(Text.assemble((f"  {status}: ", "bold"), ", ".join(rest.pop(status))))
+    for status, names in rest.items():
+        out.append(Text.assemble((f"  {status}: ", "bold"), ", ".join(names)))
+    return out
 
 
 def tables(doc: dict) -> list:
@@ -70,26 +101,15 @@ def tables(doc: dict) -> list:
         t.add_row(e["equation"], _g(e["mean"]), _g(e["rms"]), _g(e["noise"]))
     out.append(t)
     if w["windows"]:
-        t = _table(f"where: windows outside the band (first {WINDOWS_SHOWN} of {len(w['windows'])})",
+        t = _table(f"where: windows outside the band ({_first(len(w['windows']))})",
                    [("segment", "left"), ("equation", "left"), ("t s", "right"), ("peak", "right"),
-                    ("manoeuvre", "left"), ("events", "left")])
+                    ("manoeuvre", "left"), ("events", "left")], keep=1)
         for x in w["windows"][:WINDOWS_SHOWN]:
             t.add_row(x["segment"], x["series"], f"{x['t0']:.1f}-{x['t1']:.1f}", _g(x["peak"]),
                       f"{x['kind']} ({x['phase']})", "; ".join(x["events"]))
         out.append(t)
     for st in doc["which"]["steps"]:
-        t = _table(f"which: step {st['step']} -> {st['accepted'] or 'nothing significant'}",
-                   [("candidate", "left"), ("status", "left"), ("screen p", "right"), ("LR p", "right"),
-                    ("Wald p", "right"), ("effect", "right"), ("closed", "right"), ("why", "left")])
-        for c in st["tested"]:
-            if c["status"] == "not applicable":
-                continue
-            sc, ev = c["screen"] or {}, c["evidence"] or {}
-            style = {"accepted": "bold green", "significant": "green", "not significant": "yellow"}.get(c["status"], "")
-            t.add_row(c["candidate"], Text(c["status"], style=style), _g(sc.get("p"), "{:.2g}"),
-                      _g(ev.get("p_lr"), "{:.2g}"), _g(ev.get("p_wald"), "{:.2g}"),
-                      _g(ev.get("effect"), "{:.1f}"), _pct(c["share"]), c["reason"])
-        out.append(t)
+        out += _step(st)
     hf = doc["how_far"]
     for e in hf["effects"]:
         t = _table(f"how far: {e['candidate']} (step {e['step']}): {e['description']}",
@@ -111,7 +131,7 @@ def tables(doc: dict) -> list:
         out.append(t)
     if doc["part60"]:
         t = _table("Part 60 Table A2A", [("set", "left"), ("segment", "left"), ("test", "left"), ("before", "left"),
-                                         ("after", "left"), ("after: error / allowed", "left")])
+                                         ("after", "left"), ("after: error / allowed", "left")], keep=2)
         for r in doc["part60"]:
             mark = {True: Text("pass", style="green"), False: Text("FAIL", style="bold red"), None: Text("n/a")}
             errs = "; ".join(f"{c['quantity']}{'' if c['measure'] == 'trace' else ' ' + c['measure']} "
