@@ -20,7 +20,7 @@ import numpy as np
 from . import fit as F
 from . import part60 as P60
 from . import where as W
-from .search import Diagnosis
+from .search import Diagnosis, varies
 
 SCHEMA = "tsid-diagnose/1"
 FIGURES_PER_SET = 3           # segments drawn per step, for the holdout and for the equations
@@ -259,9 +259,13 @@ def _moved(before: np.ndarray, after: np.ndarray, mask: np.ndarray, floor: np.nd
     return [int(k) for k in keep]
 
 
-def _signals_of(r: F.Run, s: int, n: int, extra: list[str]) -> list[tuple[str, np.ndarray]]:
+def _signals_of(r: F.Run, s: int, n: int, extra: list[str], keep: tuple = ()) -> list[tuple[str, np.ndarray]]:
+    """The segment's signals in `keep`, then at most 3 more among `extra` that vary in it
+    (search.varies: a configuration channel's noise is not drawn)."""
     seg = r.segments[s]
-    return [(c, np.asarray(seg[c], float)[:n]) for c in extra if c in seg]
+    dt = float(np.median(np.diff(seg["t"]))) if len(seg["t"]) > 1 else 1.0
+    more = [c for c in extra if c in seg and c not in keep and varies([seg], c, dt)[0]][:3]
+    return [(c, np.asarray(seg[c], float)[:n]) for c in extra if c in seg and (c in keep or c in more)]
 
 
 def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, str]]:
@@ -292,11 +296,11 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
             y1 = y_after[s, m][:, shown]
             name = f"step{st.index}_{a.candidate}_{_safe(diag.fit.names[s])}.png"
             path = path_of(name)
-            sigs = [c for c in cand.signals if c not in outs] + [c for c in config if c not in cand.signals][:2]
+            sigs = [c for c in cand.signals if c not in outs] + [c for c in config if c not in cand.signals]
             compare_plot(path, f"step {st.index}: {a.candidate}, segment {diag.fit.names[s]} (fit)", t,
                          [outs[k] for k in shown], fz,
                          [("neglecting", y0, "tab:red", "--"), ("accounting for", y1, "tab:blue", "-")],
-                         _signals_of(prev, s, n, sigs))
+                         _signals_of(prev, s, n, sigs, tuple(cand.signals)))
             out.append((name, path, f"Step {st.index}, segment {diag.fit.names[s]} (fit): flight, the model "
                         f"neglecting and accounting for {a.candidate}"))
         prev = a.run
