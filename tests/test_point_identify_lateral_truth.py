@@ -63,6 +63,7 @@ from conftest import LOGS
 from conftest import TRANSALL as PIPE
 from conftest import run_stage_in as run
 
+from tsid_cli.model import load_model
 from tsid_cli.pipeline import load_pipeline
 from tsid_cli.stages import calibrate, ingest, point_identify, trim
 from tsid_cli.workspace import Workspace
@@ -117,10 +118,10 @@ def alpha_ref(segments: pd.DataFrame) -> float:
 
 def sidecar_local(alpha_ref: float) -> dict[str, float]:
     """The sidecar's local derivatives, Cl_beta at the model's alpha_ref (rad), and the dihedral's
-    alpha slope Clb1 (truth.toml table at the flight's flap)."""
+    alpha slope Clb1 (the truth's table at the flight's flap; truth.toml includes it)."""
     meta = json.loads((LOGS / "truth" / f"{FLIGHT}.json").read_text())
     d, par = meta["local_derivatives"], meta["parameters"]
-    tab = tomllib.loads((PIPE / "truth.toml").read_text())["tables"]["Clb1"]
+    tab = tomllib.loads(load_model(PIPE / "truth.toml").spec.source)["tables"]["Clb1"]
     clb1 = par["k_clb_alpha"] * float(np.interp(meta["condition"]["flap"], tab["x"], tab["y"]))
     out = {n: d[n] for n in DERIVATIVES if n != "Cl_beta"}
     out["Cl_beta"] = d["Cl_beta"] + clb1 * (alpha_ref - meta["trim"]["alpha"])
