@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_order_follows_the_needs():
-    assert stages.names() == ["ingest", "calibrate", "trim", "point-identify"]
+    assert stages.names() == ["ingest", "calibrate", "trim", "diagnose", "point-identify"]
     assert stages.order(["point-identify", "trim", "ingest"]) == ["ingest", "trim", "point-identify"]
     assert stages.order(["trim", "calibrate", "ingest"]) == ["ingest", "calibrate", "trim"]
     assert stages.makers("flights") == ["calibrate", "ingest"]
@@ -89,10 +89,11 @@ def test_a_provider_that_has_not_run_is_named(tmp_path):
 
 
 def test_unknown_and_planned_stages():
-    with pytest.raises(TsidError, match="unknown stage 'trimm'; stages are: ingest, calibrate, trim, point-identify"):
+    built = "ingest, calibrate, trim, diagnose, point-identify"
+    with pytest.raises(TsidError, match=f"unknown stage 'trimm'; stages are: {built}"):
         stages.get("trimm")
-    with pytest.raises(TsidError, match="stage 'diagnose' is not built yet"):
-        stages.get("diagnose")
+    with pytest.raises(TsidError, match="stage 'multipoint-identify' is not built yet"):
+        stages.get("multipoint-identify")
 
 
 def test_outputs_are_the_declared_artefacts_with_their_columns(tmp_path):
