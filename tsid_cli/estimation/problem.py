@@ -18,7 +18,7 @@ import numpy as np
 from ..common import channels
 from ..errors import TsidError
 from . import stats
-from .oem import OemResult, estimate
+from .oem import OemResult, Rows, estimate
 
 MIN_SAMPLES_PER_PARAMETER = 5  # samples of each output per free parameter (docs/estimation.md)
 INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
@@ -59,7 +59,9 @@ class FitOptions:
     horizon, rel_step and input_noise do not apply); equations: what a regression fits (None:
     the defaults of regression.equations), a list of model quantities or a table model quantity
     -> measured quantity; trim: 'segment' (one constant per segment and equation: the trim values
-    removed) or 'none'; f_in, f_out: partial F to enter and to stay (stepwise)."""
+    removed) or 'none'; f_in, f_out: partial F to enter and to stay (stepwise); x0_start: with
+    'estimated', start values [S, nx] of the initial states (state units; default the model's
+    initial state, e.g. the first sample)."""
 
     name: str = "fit"
     initial_state: str | None = None
@@ -82,6 +84,7 @@ class FitOptions:
     trim: str = "segment"
     f_in: float = F_FLIGHT
     f_out: float = F_FLIGHT
+    x0_start: np.ndarray | None = None
 
 
 def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None = None) -> FitOptions:
@@ -280,6 +283,8 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
                     raise TsidError(f"{where}: x0_states names unknown state '{n}' (states: {', '.join(states)})")
             x0_idx = [(s, states.index(n)) for s in range(s_count) for n in which]
             x0_fixed = x_start.copy()
+            if options.x0_start is not None:
+                x0_fixed = np.array(options.x0_start, dtype=float).reshape(s_count, nx)
     elif initial != mopts.get("initial_state", "first-sample"):
         raise TsidError(f"{where}: initial_state '{initial}' differs from the model file's "
                         f"[options] initial_state = \"{mopts.get('initial_state', 'first-sample')}\"; "
@@ -297,6 +302,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
                     si = np.array([s for s, _ in x0_idx])
                     ki = np.array([k for _, k in x0_idx])
                     x0[:, si, ki] = theta[:, p:]
+                    return simulate_rows(model, d, theta[:, :p], x0)
             with np.errstate(all="ignore"):
                 res = model.simulate(theta[:, :p], d, x0=x0, detail=False)
             return res.y, res.diverged
@@ -349,6 +355,43 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     )
 
 
+def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
+    """Outputs of members b = 0..B-1 (model parameters theta [B, P], initial states x0 [B, S, nx])
+    on every segment, simulating each distinct history once: the distinct parameter vectors
+    times the segments repeated once per distinct initial state they are started from, in one
+    batched call. With estimated initial states most members of a sensitivity batch differ from
+    the nominal one in a single segment, so (1 + n_model) S + n_x0 histories replace
+    (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those of the
+    dense batch (every history is the same computation)."""
+    import dataclasses
+
+    b, s_count, nx = x0.shape
+    thetas, t_inv = np.unique(theta, axis=0, return_inverse=True)
+    t_inv = np.asarray(t_inv).reshape(-1)
+    seg_of, starts = [], []
+    at = np.empty((b, s_count), int)
+    for s in range(s_count):
+        xs, x_inv = np.unique(x0[:, s], axis=0, return_inverse=True)
+        at[:, s] = len(seg_of) + np.asarray(x_inv).reshape(-1)
+        seg_of += [s] * len(xs)
+        starts.append(xs)
+    stacked_count = len(seg_of)
+    if len(thetas) * stacked_count >= b * s_count:
+        with np.errstate(all="ignore"):
+            res = model.simulate(theta, data, x0=x0, detail=False)
+        return res.y, res.diverged
+    idx = np.array(seg_of)
+    stacked = dataclasses.replace(
+        data, t=data.t[idx], u=data.u[idx], z=data.z[idx], mask=data.mask[idx], n=data.n[idx], E=data.E[idx],
+        names=[data.names[i] for i in idx], first={k: v[idx] for k, v in data.first.items()},
+        has_z=None if data.has_z is None else data.has_z[idx],
+    )
+    x0s = np.broadcast_to(np.concatenate(starts)[None], (len(thetas), stacked_count, nx)).copy()
+    with np.errstate(all="ignore"):
+        res = model.simulate(thetas, stacked, x0=x0s, detail=False)
+    rows = np.asarray(res.y).reshape(len(thetas) * stacked_count, *res.y.shape[2:])
+    index = t_inv[:, None] * stacked_count + at
+    return Rows(rows, index), np.asarray(res.diverged).reshape(-1)[index]
 def enough_samples(n: int, n_model: int, n_x0: int, n_bias: int, where: str) -> None:
     """Refuse a fit whose `n` samples of each output (all segments) are fewer than
     MIN_SAMPLES_PER_PARAMETER times its free parameters (model parameters, estimated initial
