@@ -18,10 +18,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_order_follows_the_needs():
-    assert stages.names() == ["ingest", "calibrate", "trim", "diagnose", "point-identify"]
+    assert stages.names() == ["ingest", "calibrate", "trim", "point-identify", "diagnose"]
     assert stages.order(["point-identify", "trim", "ingest"]) == ["ingest", "trim", "point-identify"]
     assert stages.order(["trim", "calibrate", "ingest"]) == ["ingest", "calibrate", "trim"]
-    assert stages.makers("flights") == ["calibrate", "ingest"]
+    assert stages.makers("flights") == ["ingest", "calibrate"]
     stages.check_order(["ingest", "calibrate", "trim", "point-identify"], "p.toml")
     stages.check_order(["ingest", "point-identify"], "p.toml")
     with pytest.raises(TsidError, match=r"p.toml: 'stages': calibrate reads 'flights', which ingest makes"):
@@ -68,7 +68,7 @@ def test_feeds_come_from_the_pipeline_not_from_what_exists(everything):
 def test_without_a_pipeline_the_workspace_record_decides(everything):
     work = everything
     assert stages.chain_of(work, "point-identify") == ["point-identify"]
-    with pytest.raises(TsidError, match="point-identify needs 'flights', made by calibrate or ingest; this workspace "
+    with pytest.raises(TsidError, match="point-identify needs 'flights', made by ingest or calibrate; this workspace "
                                         "has none of them before point-identify: run one of them first"):
         stages.inputs(work, "point-identify")
     for s in ("trim", "ingest", "calibrate"):  # as the stage commands record them, in any order
@@ -89,7 +89,7 @@ def test_a_provider_that_has_not_run_is_named(tmp_path):
 
 
 def test_unknown_and_planned_stages():
-    built = "ingest, calibrate, trim, diagnose, point-identify"
+    built = "ingest, calibrate, trim, point-identify, diagnose"
     with pytest.raises(TsidError, match=f"unknown stage 'trimm'; stages are: {built}"):
         stages.get("trimm")
     with pytest.raises(TsidError, match="stage 'multipoint-identify' is not built yet"):

@@ -208,7 +208,7 @@ def test_config_errors_of_any_stage_come_before_ingest_runs(pipe, tmp_path, text
 @pytest.mark.parametrize("stages, message", [
     ('["trim", "ingest"]', "'stages': trim reads 'flights', which ingest makes: list ingest before trim"),
     ('["ingest", "point-identify", "trim"]', "point-identify reads 'segments', which trim makes: list trim before"),
-    ('["trim"]', "'stages': trim needs 'flights', made by calibrate or ingest: list one of them before trim"),
+    ('["trim"]', "'stages': trim needs 'flights', made by ingest or calibrate: list one of them before trim"),
     ('["ingest", "ingest"]', "'stages' lists 'ingest' twice"),
     ('["ingest", "multipoint-identify"]', "stage 'multipoint-identify' is not built yet"),
 ])

@@ -28,6 +28,10 @@ from .. import schema
 from ..errors import TsidError
 
 PLANNED = ("multipoint-identify", "increment-identify")  # named in the docs, not built yet
+# the process's order where the needs leave it open (diagnose reads any model, so no need puts
+# it after the identification stages); stages not named here follow by name
+PROCESS = ("ingest", "calibrate", "trim", "point-identify", "multipoint-identify", "increment-identify",
+           "diagnose")
 
 
 @dataclass(frozen=True)
@@ -128,7 +132,8 @@ def makers(artefact: str) -> list[str]:
 
 
 def _all() -> list[str]:
-    return sorted(m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+    built = (m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+    return sorted(built, key=lambda s: (PROCESS.index(s) if s in PROCESS else len(PROCESS), s))
 
 
 def _before(a: str, b: str) -> bool:
