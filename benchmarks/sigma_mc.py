@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PIPE = ROOT / "pipelines" / "transall"
 FLIGHT = "sysid_h08_v190_f00_cg28"
 TURNS = "turn_h08_v190_f00"
-SIGMAS = ["std", "std_corrected", "std_input", "std_calibration", "std_total", "std_total_calibration"]
+SIGMAS = ["std", "std_corrected", "std_input", "std_calibration", "std_total", "std_total_cal"]
 COLORED = ("bartlett", "all-lags")
 
 
@@ -86,14 +86,14 @@ def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.
     _stage(work, ingest, {**cfg["ingest"], "logs": [str(logs / f"{FLIGHT}.csv"), str(logs / f"{TURNS}.csv")]})
     _stage(work, calibrate, {**cfg["calibrate"], "figures": False})
     _stage(work, trim, cfg["trim"])
-    fits = [{**f, "name": f"{f['name']}~{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]]
+    fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]]
     _stage(work, point_identify, {**cfg["point-identify"], "fits": fits, "figures": False, "workers": 1})
     out = work.stage_dir("point-identify")
     est = pd.read_parquet(out / "estimates.parquet")
     segments = pd.read_parquet(out / "segments.parquet")
     truth = {"short-period": short_period_truth(logs), "lateral": lateral_truth(logs, segments)}
     est = est[est.kind == "model"].copy()
-    est[["fit", "colored"]] = est.fit.str.split("~", expand=True).to_numpy()
+    est[["fit", "colored"]] = est.fit.str.split(".", n=1, expand=True).to_numpy()
     est["truth"] = [truth[f].get(p, np.nan) for f, p in zip(est.fit, est.parameter, strict=True)]
     est["seed"] = seed
     comp = json.loads((work.stage_dir("calibrate") / "compatibility.json").read_text())

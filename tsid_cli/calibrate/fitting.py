@@ -41,6 +41,8 @@ class Compatibility:
     seconds: float
     per_segment: tuple[str, ...] = ()
     term_shifts: dict[str, dict[str, float]] | None = None   # left-out earth term -> {error: shift}
+    cov_corrected: np.ndarray | None = None   # [P, P] colored-residual covariance (NaN: not estimated)
+    cov_total: np.ndarray | None = None       # [P, P] Cramer-Rao plus measured-input noise (std_total's)
 
     def errors(self) -> list[dict]:
         """Sensor-error entries of the whole fit (free ones estimated, fixed ones with sigma
@@ -57,6 +59,20 @@ class Compatibility:
                 "unit": p.unit, "estimated": p.free,
             })
         return out
+
+    def covariance(self) -> dict | None:
+        """Covariance of the whole fit's estimated sensor errors (compatibility.json `covariance`):
+        names, units, and the matrices `corrected` (colored residuals: sigma_corrected's) and
+        `total` (Cramer-Rao plus measured-input noise: sigma_total's), in the errors' units
+        (rad, s, 1, m/s^2, ...). None when nothing is estimated."""
+        keep = [i for i, p in enumerate(self.params) if p.free and p.kind != "initial" and not p.segment
+                and p.name not in self.per_segment]
+        if not keep or self.cov_corrected is None or self.cov_total is None:
+            return None
+        ix = np.ix_(keep, keep)
+        return {"names": [self.params[i].name for i in keep], "units": [self.params[i].unit for i in keep],
+                "corrected": np.nan_to_num(self.cov_corrected[ix]).tolist(),
+                "total": np.nan_to_num(self.cov_total[ix]).tolist()}
 
     def sensor_values(self) -> dict[str, float]:
         """Sensor errors of the whole fit by name (a per-segment error at its start value)."""
@@ -99,12 +115,16 @@ def fit(data: FprData, shared: list[Param], *, per_segment: tuple[str, ...] = ()
     shifts = term_shifts(model, res, idx, w, cols) if data.terms else {}
     total = np.full(res.value.size, np.nan)
     total[idx] = linear_total(res.cov[np.ix_(idx, idx)], q)
+    cov_total = np.full((res.value.size,) * 2, np.nan)
+    c = np.nan_to_num(res.cov[np.ix_(idx, idx)])
+    cov_total[np.ix_(idx, idx)] = c + c @ q @ c
     rms = {ch: float(res.rms_total[j]) for j, ch in enumerate(data.outputs)}
     return Compatibility(params=params, value=res.value, std=res.std, std_corrected=res.std_corrected,
                          std_total=total, corr=res.corr, y=res.y, residuals=res.residuals, rms=rms,
                          input_noise=dict(zip(INPUTS, map(float, sigma_u), strict=True)),
                          iterations=res.iterations, converged=res.converged, warnings=list(res.warnings),
-                         seconds=res.seconds, per_segment=tuple(per_segment), term_shifts=shifts)
+                         seconds=res.seconds, per_segment=tuple(per_segment), term_shifts=shifts,
+                         cov_corrected=res.cov_corrected, cov_total=cov_total)
 
 
 def term_shifts(model: Reconstruction, res, idx: np.ndarray, w: np.ndarray, cols: np.ndarray

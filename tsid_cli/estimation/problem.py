@@ -215,6 +215,7 @@ class Fit:
     x0_index: list[tuple[int, int]] = field(default_factory=list)  # (segment, state) of each 'x0' parameter
     bias_index: np.ndarray | None = None       # [nb, 2] (segment, output) of each 'bias' parameter
     input_noise: Any = None                    # inputnoise.InputNoise, when computed
+    calibration: Any = None                    # calibration.Calibration, when the flights carry one
     regression: list[dict] | None = None       # regression fits: per group of equations, its statistics
 
 

@@ -68,7 +68,8 @@ SENSOR_ROLES = ("alpha", "beta", "pitot", "accel")
 
 COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals per flight, figures", {
     "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, sigma, sigma_total, unit, "
-                   "estimated}], flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
+                   "estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
+                   "when not pooled), flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
                    "channels_failed, segments [[t0, t1] s], iterations, converged}}"),
     "figures": Part("figures/*.png", "figures/<flight>.png: measured and reconstructed outputs"),
 })
@@ -202,7 +203,8 @@ def run(ctx: StageContext) -> None:
         pooled = compat.concat(parts, chosen)
         res = pooled_res = compat.fit(pooled, shared, per_segment=per)
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
-                      warnings=res.warnings, input_noise=res.input_noise, errors=res.errors())
+                      warnings=res.warnings, input_noise=res.input_noise, errors=res.errors(),
+                      covariance=res.covariance())
         for w in own_warnings(res):
             ctx.warn(f"pooled fit: {w}")
         for name, *_ in flights:
@@ -257,6 +259,8 @@ def run(ctx: StageContext) -> None:
                          for s in range(data.segments)],
             "iterations": res.iterations, "converged": res.converged, "input_noise": res.input_noise,
         }
+        if not cfg["pool"]:
+            report["flights"][name]["covariance"] = res.covariance()
         if per:
             kinds = {p.name: p for p in compat.catalog(tuple(cfg["outputs"]), set(), skews=skews)}
             report["flights"][name]["segment_errors"] = [
@@ -271,7 +275,8 @@ def run(ctx: StageContext) -> None:
     if failures:
         raise TsidError(failures[0] + (f" (and {len(failures) - 1} more flight(s))" if len(failures) > 1 else ""))
     for name, cols, meta, fields in flights:
-        write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}))
+        cov = report["covariance"] if cfg["pool"] else report["flights"][name].get("covariance")
+        write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}), cov)
         if cfg["figures"]:
             from ..calibrate.plots import residual_figure
 
@@ -493,9 +498,10 @@ def fit_flights(flights: list, cfg: dict) -> list[str]:
 
 
 def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: dict, setup, values: dict,
-                 table: dict[str, dict] | None = None) -> None:
+                 table: dict[str, dict] | None = None, covariance: dict | None = None) -> None:
     """Corrected flight Parquet: ingest columns with corrections, new channels, *_meas copies;
-    table: the flight's per-segment errors (compat.segment_errors)."""
+    table: the flight's per-segment errors (compat.segment_errors); covariance: of the errors
+    applied (`Compatibility.covariance`, for estimation/calibration.py)."""
     from ..calibrate.apply import correct
 
     table = table or {}
@@ -518,7 +524,9 @@ def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: d
         out_fields[c] = f
     md = {k: json.dumps(v) for k, v in meta.items()}
     cal = {"sensor_errors": values, "channels": setup.channels,
-           "positions": {k: list(v) if v else None for k, v in setup.positions.items()}}
+           "positions": {k: list(v) if v else None for k, v in setup.positions.items()}, "cg": list(setup.cg)}
+    if covariance:
+        cal["covariance"] = covariance
     if table:
         cal["segment_errors"] = {e: [{k: r[k] for k in ("t0", "t1", "t_mid", "value", "identifiable")}
                                      for r in v["segments"]] for e, v in table.items()}

@@ -115,6 +115,7 @@ ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, wit
     "estimates": Part("estimates.parquet", "one row per fit and parameter; value, std .. std_total in the "
                       "parameter's unit", columns={"fit": "", "parameter": "", "kind": "", "value": "", "std": "",
                                                    "std_corrected": "", "std_input": "", "std_total": "",
+                                                   "std_calibration": "", "std_total_cal": "",
                                                    "rel_std": "1", "start": "", "unit": "", "free": "",
                                                    "flags": "", "description": "", "reference": "",
                                                    "deviation_sigma": "1"}),
@@ -329,9 +330,63 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
     return out
 
 
-def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str):
-    """One independent fit (a work unit for a worker process): load, prepare, estimate, and the
-    input-noise covariance unless the fit's `input_noise` is false."""
+def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarray, list[list[dict]]] | None:
+    """The sensor errors the segments' flights were calibrated with, their covariance and, per
+    segment and error, how the corrected channels move (estimation/calibration.py); errors of
+    flights calibrated one by one are kept apart ('<flight>:<error>', block-diagonal). None when
+    no flight carries a covariance."""
+    import pyarrow.parquet as pq
+
+    from ..estimation.calibration import calibration_of, flight_moves, segment_moves
+
+    per_flight: dict[str, Any] = {}
+    blocks: dict[str, tuple[list[str], np.ndarray]] = {}
+    for path in dict.fromkeys(table["parquet"]):
+        md = {k.decode(): v.decode() for k, v in (pq.read_schema(path).metadata or {}).items()}
+        cal = calibration_of(md)
+        if not cal or not cal.get("covariance"):
+            continue
+        import pandas as pd
+
+        df = pd.read_parquet(path)
+        got = flight_moves({c: df[c].to_numpy(dtype=float) for c in df.columns}, cal)
+        if got is None:
+            continue
+        names, cov, moves = got
+        key = json.dumps([names, cov.tolist()])
+        blocks.setdefault(key, (names, cov))
+        per_flight[path] = (key, df["t"].to_numpy(dtype=float), moves)
+    if not per_flight:
+        return None
+    keys = list(blocks)
+    shared = len(keys) == 1
+    errors, offsets = [], {}
+    for key in keys:
+        offsets[key] = len(errors)
+        flight = next(str(r.flight) for r in table.itertuples() if per_flight.get(r.parquet, ("",))[0] == key)
+        errors += [n if shared else f"{flight}:{n}" for n in blocks[key][0]]
+    cov_e = np.zeros((len(errors), len(errors)))
+    for key in keys:
+        o, n = offsets[key], len(blocks[key][0])
+        cov_e[o:o + n, o:o + n] = blocks[key][1]
+    out = []
+    for row, _ in zip(table.itertuples(index=False), segments, strict=True):
+        per = [{} for _ in errors]
+        if row.parquet in per_flight:
+            key, t, moves = per_flight[row.parquet]
+            keep = (t >= row.t0 - TIME_TOL) & (t <= row.t1 + TIME_TOL)
+            for i, m in enumerate(segment_moves(moves, keep)):
+                per[offsets[key] + i] = m
+        out.append(per)
+    return errors, cov_e, out
+
+
+def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str,
+             calibration: tuple | None = None):
+    """One independent fit (a work unit for a worker process): load, prepare, estimate, the
+    input-noise covariance unless the fit's `input_noise` is false, and the calibration
+    covariance when the flights carry one (`calibration`: errors, their covariance, moves per
+    segment; estimation/calibration.py)."""
     from ..estimation.problem import run_fit
     from ..model import load_model
 
@@ -349,6 +404,12 @@ def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float 
         fit.input_noise = propagate(model, data, fit, segments, given=given, members=options.input_noise_members,
                                     where=f"fit '{label}'")
         fit.warnings += fit.input_noise.warnings
+    if calibration is not None:
+        from ..estimation.calibration import propagate_calibration
+
+        errors, cov_e, moves = calibration
+        fit.calibration = propagate_calibration(model, data, fit, segments, moves, cov_e, errors)
+        fit.warnings += fit.calibration.warnings
     return fit
 
 
@@ -399,15 +460,23 @@ def run(ctx: StageContext) -> None:
     unit_of = {name: model for name, _, _, model, _ in units}
     rows_of_unit = {name: rows for name, _, rows, _, _ in units}
     workers = min(p["workers"] or os.cpu_count() or 1, len(units))
+    cal = calibration_moves(table, segments)
+
+    def cal_of(opt, rows):
+        if cal is None or opt.method != "output-error":
+            return None
+        return cal[0], cal[1], [cal[2][j] for j in rows]
+
     fits = []
     try:
         if workers <= 1:
-            fits = [fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name)
+            fits = [fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name,
+                             cal_of(opt, rows))
                     for name, opt, rows, model, _ in units]
         else:
             with pool(workers) as running:  # workers die with this process, even on kill -9
                 futures = [running.submit(fit_unit, model, [segments[j] for j in rows],
-                                       [seg_names[j] for j in rows], p["dt"], opt, name)
+                                       [seg_names[j] for j in rows], p["dt"], opt, name, cal_of(opt, rows))
                            for name, opt, rows, model, _ in units]
                 fits = [f.result() for f in futures]
     except FitFailed as err:
@@ -423,13 +492,17 @@ def run(ctx: StageContext) -> None:
         noise = fit.input_noise
         std_input = noise.std if noise is not None else np.full(len(r.names), np.nan)
         std_total = noise.total(r.std_corrected) if noise is not None else r.std_corrected
+        calib = getattr(fit, "calibration", None)
+        std_cal = calib.std if calib is not None else np.full(len(r.names), np.nan)
+        std_total_cal = calib.total(std_total) if calib is not None else std_total
         ref, dev = reference_columns(refs.get(label), r.names, r.value, std_total, p.get("reference", ""), label)
         for j, name in enumerate(r.names):
             est_rows.append({
                 "fit": label, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
                 "std": r.std[j], "std_corrected": r.std_corrected[j], "colored": r.colored,
                 "std_input": std_input[j],
-                "std_total": std_total[j], "rel_std": r.rel_std[j],
+                "std_total": std_total[j], "std_calibration": std_cal[j], "std_total_cal": std_total_cal[j],
+                "rel_std": r.rel_std[j],
                 "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
                 "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
                 "reference": ref[j], "deviation_sigma": dev[j],
@@ -461,7 +534,8 @@ def run(ctx: StageContext) -> None:
             "colored": r.colored,
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
-            **_noise_summary(noise), **_reference_summary(refs.get(label), ref, dev, r.value),
+            **_noise_summary(noise), **_calibration_summary(calib, r.names),
+            **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),
         })
         if p["figures"]:
@@ -540,6 +614,21 @@ def _reference_summary(ref: dict | None, values: np.ndarray, dev: np.ndarray, es
     return {"reference": {"source": ref["source"], "parameters": int(have.sum()),
                           "max_abs_deviation_sigma": float(np.nanmax(sig)) if sig.size else None,
                           "max_rel_deviation": float(np.nanmax(rel)) if rel.size else None}}
+
+
+def _calibration_summary(calib, names: list[str]) -> dict[str, Any]:
+    """summary.json entry of a fit's calibration term: the sensor errors and, per parameter whose
+    calibration sigma is known, the error it follows most (name, correlation)."""
+    if calib is None:
+        return {}
+    follows = {}
+    if calib.errors:
+        for j, n in enumerate(names):
+            row = calib.correlation[j]
+            if np.isfinite(row).any() and calib.std[j] > 0:
+                i = int(np.nanargmax(np.abs(row)))
+                follows[n] = [calib.errors[i], round(float(row[i]), 3)]
+    return {"calibration": {"errors": calib.errors, "follows": follows}}
 
 
 def _noise_summary(noise) -> dict[str, Any]:

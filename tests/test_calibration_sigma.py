@@ -1,0 +1,78 @@
+"""Calibration uncertainty carried into the sigmas (estimation/calibration.py): the linearised
+propagation against brute force, and the calibrate stage's covariance in its outputs.
+
+Brute force: on the ATTAS test case 3 records (model pipelines/attas-tc3/model.toml: p, r from
+da, dr and the measured sideslip as an input), a "calibrated" sensor error is moved by its sigma,
+the channels it corrects move with it, and the fit is repeated; the change of every estimate must
+match the propagation's Jacobian times that sigma (the model is linear in its inputs, so one
+Gauss-Newton step is exact up to the refit's re-weighting of the outputs through R: 0.3 % of the
+Jacobian here)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import PIPELINES
+
+from tsid_cli.estimation.calibration import propagate_calibration
+from tsid_cli.estimation.problem import fit_options, run_fit
+from tsid_cli.model import load_model
+from tsid_cli.pipeline import load_pipeline, run_pipeline
+from tsid_cli.workspace import Workspace
+
+FLIGHTS = ["fAttasAilRud1", "fAttasAilRud2"]
+
+
+@pytest.fixture(scope="module")
+def tc3(tmp_path_factory):
+    work = tmp_path_factory.mktemp("tc3-cal")
+    run_pipeline(load_pipeline(PIPELINES / "attas-tc3"), Workspace(work), only="ingest")
+    segs = [{c: v.to_numpy(float) for c, v in pd.read_parquet(work / "ingest" / f"{f}.parquet").items()}
+            for f in FLIGHTS]
+    model = load_model(PIPELINES / "attas-tc3" / "model.toml")
+    opt = fit_options({"input_noise": False, "tol": 1e-10, "max_iter": 30}, "tc3")
+
+    def fit(segments):
+        return run_fit(model, model.prepare(segments, names=FLIGHTS, dt=0.04), opt, FLIGHTS)
+
+    return model, segs, fit
+
+
+def test_propagation_matches_refitting_with_the_error_moved(tc3):
+    model, segs, fit = tc3
+    base = fit(segs)
+    data = model.prepare(segs, names=FLIGHTS, dt=0.04)
+    # two sensor errors: a sideslip-vane bias (moves the input beta by -1 per unit) and a roll-gyro
+    # scale factor (moves the output p by -p per unit), with a correlated covariance
+    moves = [[{"beta": -np.ones_like(s["beta"])}, {"p": -np.asarray(s["p"], float)}] for s in segs]
+    sig = np.array([2e-3, 5e-3])
+    cov_e = np.array([[1.0, 0.3], [0.3, 1.0]]) * np.outer(sig, sig)
+    cal = propagate_calibration(model, data, base, segs, moves, cov_e, ["bias_beta", "scale_p"])
+    names = base.result.names
+    for i in range(2):
+        moved = [{**s, **{c: np.asarray(s[c], float) + sig[i] * d for c, d in moves[k][i].items()}}
+                 for k, s in enumerate(segs)]
+        brute = (fit(moved).result.value - base.result.value) / sig[i]
+        lin = cal.jacobian[:, i]
+        # the shifts one sigma of the error makes agree to 3 % or to 5 % of the parameter's own sigma
+        # (the refit also re-weights the outputs through R, which one step with R held does not)
+        miss = np.abs(lin - brute) * sig[i] - (0.03 * np.abs(brute) * sig[i] + 0.05 * base.result.std)
+        assert np.all(miss[base.result.free] < 0), (names, lin, brute)
+    j = np.nan_to_num(cal.jacobian)
+    assert np.allclose(cal.std, np.sqrt(np.diag(j @ cov_e @ j.T)))
+    # the roll-acceleration offset takes up the sideslip bias times the dihedral: L0 moves by Lbeta
+    l0, lb = names.index("L0"), names.index("Lbeta")
+    assert cal.jacobian[l0, 0] == pytest.approx(base.result.value[lb], rel=1e-3)
+    assert np.all(cal.total(base.result.std) >= base.result.std)
+
+
+def test_no_moves_no_calibration_sigma(tc3):
+    model, segs, fit = tc3
+    base = fit(segs)
+    data = model.prepare(segs, names=FLIGHTS, dt=0.04)
+    cal = propagate_calibration(model, data, base, segs, [[{}] for _ in segs], np.eye(1) * 1e-6, ["bias_x"])
+    assert np.all(cal.std[base.result.free] == 0.0)
+    assert dataclasses.asdict(cal)["errors"] == ["bias_x"]

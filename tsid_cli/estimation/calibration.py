@@ -1,0 +1,176 @@
+"""Calibration uncertainty carried into a fit's sigmas: `std_calibration`.
+
+The calibrate stage estimates sensor errors e (biases, scale factors, skews, position error)
+with a covariance Cov_e and corrects every flight with them (`calibrate.apply.correct`); each
+calibrated flight table keeps the errors, their covariance and the measured channels in its
+metadata. An error in e moves the corrected channels, hence the measured outputs z and the
+model's inputs, hence the estimate. Linearised (one Gauss-Newton step from the estimate):
+
+    dtheta / de_i = M^-1 sum S^T R^-1 (dz_i - dy_i) / h_i,      Cov_cal = J Cov_e J^T
+
+with dz_i, dy_i the changes of the measured and the simulated outputs when the corrected
+channels move along error i by h_i = its one-sigma (the channels' derivatives d/de_i from finite
+differences of `correct`; M^-1 the Cramer-Rao covariance, S the output sensitivities, R the
+fit's noise covariance). The errors are common to every segment of
+a flight (and, calibrated pooled, to every flight), so they do not average out with more data:
+offsets such as CY0, Cl0, Cn0 follow a sideslip-vane bias one for one.
+
+`flight_moves(table, meta)`: per sensor error, d(channel)/d(error) over one calibrated flight,
+with the errors' names and covariance. `segment_moves(...)` slices them to the fit's segments.
+`propagate_calibration(model, data, fit, segments, moves, cov_e)`: the `Calibration` term
+(J [P, n_e] in parameter units per error unit, Cov_cal [P, P], std [P]; NaN for fixed
+parameters). The same function serves any output-error fit of a model file (point, multipoint
+and increment stages).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+STEP = 1e-4           # relative step of an error's finite difference (absolute floor STEP_FLOOR)
+STEP_FLOOR = {"scale": 1e-4, "skew": 1e-4, "bias": 1e-6, "pe": 1e-5}
+COVARIANCES = ("corrected", "total")
+
+
+@dataclass
+class Calibration:
+    """Calibration covariance of a fit's parameters (all of them; NaN where not free)."""
+
+    errors: list[str]            # sensor-error names (compatibility.json)
+    jacobian: np.ndarray         # [P, n_e] d(parameter) / d(error)
+    cov: np.ndarray              # [P, P]
+    std: np.ndarray              # [P] parameter units
+    correlation: np.ndarray      # [P, n_e] correlation of each parameter with each error
+    warnings: list[str] = field(default_factory=list)
+
+    def total(self, std: np.ndarray) -> np.ndarray:
+        """std combined with the calibration term (independent sources add in variance)."""
+        c = np.where(np.isfinite(self.std), self.std, 0.0)
+        return np.sqrt(np.asarray(std, float) ** 2 + c * c)
+
+
+def _step(name: str, value: float) -> float:
+    kind = "pe" if name.startswith("pe_") else name.split("_", 1)[0]
+    return max(STEP * abs(value), STEP_FLOOR.get(kind, 1e-6))
+
+
+def calibration_of(meta: dict) -> dict | None:
+    """The `calibration` entry of a calibrated flight table's metadata (None: not calibrated)."""
+    raw = meta.get("calibration")
+    if raw is None:
+        return None
+    return json.loads(raw) if isinstance(raw, str | bytes) else raw
+
+
+def flight_moves(cols: dict[str, np.ndarray], cal: dict, which: str = "total"
+                 ) -> tuple[list[str], np.ndarray, list[dict[str, np.ndarray]]] | None:
+    """Per estimated sensor error of a calibrated flight: d(channel)/d(error) [N] for every
+    corrected channel it moves (channel units per error unit), with the errors' names and their
+    covariance (`which`: "total" or "corrected", compatibility.json). cols: the calibrated
+    flight's columns (the measured ones kept as `<name>_meas`); cal: its `calibration` metadata.
+    None when the flight carries no covariance (calibrated before it was written, or nothing
+    estimated)."""
+    from ..calibrate.apply import Setup, correct
+
+    cov = cal.get("covariance")
+    if not cov:
+        return None
+    names = list(cov["names"])
+    matrix = np.asarray(cov[which], float)
+    setup = Setup(channels=dict(cal["channels"]),
+                  positions={k: tuple(v) if v else None for k, v in cal.get("positions", {}).items()},
+                  cg=tuple(cal.get("cg", (0.0, 0.0, 0.0))))
+    raw = {c: np.asarray(cols[c + "_meas"] if c + "_meas" in cols else cols[c], float)
+           for c in cols if not c.endswith("_meas")}
+    values = dict(cal["sensor_errors"])
+    base, _ = correct(raw, setup, values)
+    moves = []
+    for n in names:
+        h = _step(n, values.get(n, 0.0))
+        moved, _ = correct(raw, setup, {**values, n: values.get(n, 0.0) + h})
+        moves.append({c: (moved[c] - base[c]) / h for c in base if c in moved and np.any(moved[c] != base[c])})
+    return names, matrix, moves
+
+
+def segment_moves(moves: list[dict[str, np.ndarray]], keep: np.ndarray) -> list[dict[str, np.ndarray]]:
+    """The flight's moves on one segment's samples (`keep`, a mask over the flight)."""
+    return [{c: d[keep] for c, d in m.items()} for m in moves]
+
+
+def propagate_calibration(model, data, fit, segments: list[dict], moves: list[list[dict[str, np.ndarray]]],
+                          cov_e: np.ndarray, errors: list[str]) -> Calibration:
+    """Calibration covariance of `fit` (a `problem.Fit` of `model` on the prepared `data`,
+    prepared from the channel dicts `segments`).
+
+    moves[s][i]: for segment s and sensor error i, d(channel)/d(error) of each channel the error
+    moves ({} where it moves none); cov_e [n_e, n_e] the errors' covariance (their units);
+    errors: their names. Segments of differently calibrated flights (calibrated one by one) give
+    errors of their own: pass them as separate entries with a block-diagonal cov_e."""
+    from .inputnoise import fit_sensitivities
+
+    r = fit.result
+    n_par, n_e = len(r.names), len(errors)
+    idx = np.flatnonzero(r.free)
+    jac = np.full((n_par, n_e), np.nan)
+    warnings: list[str] = []
+    sens = fit_sensitivities(model, data, fit, fit.options.rel_step) if len(idx) else None
+    if sens is None or not n_e:
+        if len(idx) and n_e:
+            warnings.append("calibration: a parameter perturbation diverges at the estimate; std_calibration "
+                            "not computed")
+        return _result(errors, jac, cov_e, r, warnings)
+    w = sens * (data.mask[..., None] / r.r)[..., None]
+    cov_f = np.nan_to_num(r.cov[np.ix_(idx, idx)])
+    p = len(model.param_names)
+    theta = r.value[None, :p]
+    y0 = _simulate(model, data, fit, theta)
+    for i in range(n_e):
+        if not any(moves[s][i] for s in range(len(segments))):
+            jac[idx, i] = 0.0
+            continue
+        h = float(np.sqrt(max(cov_e[i, i], 0.0)))    # one sigma: inside the linear range
+        if not h > 0:
+            jac[idx, i] = 0.0
+            continue
+        moved = [{**seg, **{c: np.asarray(seg[c], float) + h * d for c, d in moves[s][i].items() if c in seg}}
+                 for s, seg in enumerate(segments)]
+        data_i = model.prepare(moved, names=data.names, dt=data.dt)
+        y_i = _simulate(model, data_i, fit, theta)
+        if y_i is None or y0 is None:
+            warnings.append(f"calibration: the fit's simulation diverges with {errors[i]} moved; left out")
+            jac[idx, i] = 0.0
+            continue
+        de = np.where(data.mask[..., None], (np.nan_to_num(data_i.z) - np.nan_to_num(data.z)) - (y_i - y0), 0.0)
+        jac[idx, i] = cov_f @ np.einsum("snyk,sny->k", w, de) / h
+    return _result(errors, jac, cov_e, r, warnings)
+
+
+def _simulate(model, data, fit, theta: np.ndarray) -> np.ndarray | None:
+    """Model outputs [S, N, ny] at theta with the fit's initial states (first samples: the
+    data's own); None when the simulation diverges. Output biases cancel in the differences."""
+    x0 = None if fit.x0 is None else fit.x0[None]
+    with np.errstate(all="ignore"):
+        res = model.simulate(theta, data, x0=x0, detail=False)
+    if np.asarray(res.diverged).any():
+        return None
+    return np.asarray(res.y, float)[0]
+
+
+def _result(errors: list[str], jac: np.ndarray, cov_e: np.ndarray, r, warnings: list[str]) -> Calibration:
+    j = np.nan_to_num(jac)
+    cov = j @ np.asarray(cov_e, float) @ j.T
+    free = np.asarray(r.free, bool)
+    cov[~free, :] = np.nan
+    cov[:, ~free] = np.nan
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    std[~free] = np.nan
+    se = np.sqrt(np.maximum(np.diag(cov_e), 0.0)) if len(errors) else np.zeros(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = (j @ np.asarray(cov_e, float)) / np.outer(std, se) if len(errors) else np.zeros((len(std), 0))
+    corr[~free] = np.nan
+    jac = jac.copy()
+    jac[~free] = np.nan
+    return Calibration(list(errors), jac, cov, std, corr, warnings)
