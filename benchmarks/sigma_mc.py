@@ -262,6 +262,29 @@ def show(tab: pd.DataFrame) -> None:
             print(f"{p:16s}{bias:7.1f}" + "".join(cells) if np.isfinite(bias) else f"{p:16s}{'-':>7s}" + "".join(cells))
 
 
+def markdown(tab: pd.DataFrame) -> str:
+    """The table as Markdown per case and fit (docs/estimation.md): ratio (coverage %) per column."""
+    cols = [("bartlett", "std"), ("bartlett", "std_corrected"), ("all-lags", "std_corrected"),
+            ("bartlett", "std_total"), ("all-lags", "std_total"), ("bartlett", "std_total_cal"),
+            ("all-lags", "std_total_cal")]
+    lines = []
+    for (case, fit), g in tab.groupby(["case", "fit"], sort=False):
+        have = [(c, s) for c, s in cols if ((g.colored == c) & (g.sigma_column == s)).any()]
+        lines += ["", f"{case} / {fit}, {int(g.seeds.max())} seeds: scatter / mean sigma (95 % coverage)", "",
+                  "| parameter | bias | " + " | ".join(s if c == "bartlett" else f"{s} (all-lags)" for c, s in have)
+                  + " |", "|---|---|" + "---|" * len(have)]
+        for p in dict.fromkeys(g.parameter):
+            r = g[g.parameter == p]
+            b = r.bias.iloc[0]
+            cells = []
+            for c, s in have:
+                x = r[(r.colored == c) & (r.sigma_column == s)]
+                cells.append(f"{x.ratio.iloc[0]:.2f} ({100 * x.coverage.iloc[0]:.0f} %)" if len(x) else "")
+            lines.append(f"| {p} | {b:+.1f} | " + " | ".join(cells) + " |" if np.isfinite(b)
+                         else f"| {p} | - | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=30)
@@ -270,7 +293,9 @@ def main() -> None:
     ap.add_argument("--turbulence", default="light")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("sigma-mc"))
-    ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/")
+    ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/ (a rerun "
+                    "reuses what is there)")
+    ap.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     from tsid_cli.common.workers import pool
@@ -298,6 +323,8 @@ def main() -> None:
     tab = table(per_seed)
     tab.to_csv(args.out / "sigma_mc_table.csv", index=False)
     show(tab)
+    if args.markdown:
+        print(markdown(tab))
     print(f"\n{len(frames)} of {len(jobs)} seed runs in {time.perf_counter() - t0:.0f} s ({args.workers} workers); "
           f"per-seed values: {args.out / 'sigma_mc.parquet'}")
 

@@ -216,6 +216,7 @@ class Fit:
     bias_index: np.ndarray | None = None       # [nb, 2] (segment, output) of each 'bias' parameter
     input_noise: Any = None                    # inputnoise.InputNoise, when computed
     calibration: Any = None                    # calibration.Calibration, when the flights carry one
+    structure: Any = None                      # structure.Structure: the windows' check (output error)
     regression: list[dict] | None = None       # regression fits: per group of equations, its statistics
 
 

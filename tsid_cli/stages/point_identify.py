@@ -397,6 +397,12 @@ def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float 
 
         return regression.run(model, data, segments, options, names, where=f"fit '{label}'")
     fit = run_fit(model, data, options, names, where=f"fit '{label}'", segments=segments)
+    from ..estimation.structure import structure_check
+
+    fit.structure = structure_check(model, data, fit)
+    for n in fit.structure.flagged:
+        fit.result.flags[fit.result.names.index(n)].append("structure")
+    fit.warnings += fit.structure.warnings
     if options.input_noise is not False:
         from ..estimation.inputnoise import propagate
 
@@ -535,6 +541,8 @@ def run(ctx: StageContext) -> None:
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
             **_noise_summary(noise), **_calibration_summary(calib, r.names),
+            **({"structure": {"windows": fit.structure.windows, "flagged": fit.structure.flagged}}
+               if getattr(fit, "structure", None) is not None else {}),
             **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),
         })
