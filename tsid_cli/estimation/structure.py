@@ -10,7 +10,9 @@ segment) takes one Gauss-Newton step from the whole fit's estimate on its own sa
 
 and a free parameter is flagged `structure` when some window moves it by more than Z_LIMIT sigmas
 of that difference (Var(theta_w - theta) = C_w - C, C the colored-residual covariances of the
-window's and the whole fit's estimates) and by more than REL_FLOOR of its value.
+window's and the whole fit's estimates) and the move changes some output by more than REL_FLOOR
+of its variation over the window (rms of S_j move_j against the rms of the output about its
+mean): a parameter near zero, e.g. a skew, is not flagged for a move that changes nothing.
 
 Input: the model, its prepared data and the `problem.Fit`. Output: `Structure` with the windows,
 the moves [W, P] (parameter units), their z values and the flagged parameter names.
@@ -25,7 +27,7 @@ import numpy as np
 from . import stats
 
 Z_LIMIT = 4.0        # sigmas of the window-minus-whole difference (a white-noise fit: 6e-5 per test)
-REL_FLOOR = 1e-3     # and 0.1 % of the value: what is below it does not matter to a database
+REL_FLOOR = 1e-3     # and a move that changes an output by 0.1 % of its variation: below it nothing matters
 
 
 @dataclass
@@ -68,6 +70,7 @@ def structure_check(model, data, fit) -> Structure:
     wins = windows_of(data)
     move = np.full((len(wins), n_par), np.nan)
     z = np.full((len(wins), n_par), np.nan)
+    effect = np.full((len(wins), n_par), np.nan)
     if not len(idx):
         return Structure([w for w, _ in wins], move, z)
     sens = fit_sensitivities(model, data, fit, fit.options.rel_step)
@@ -92,10 +95,16 @@ def structure_check(model, data, fit) -> Structure:
         var_d = np.diag(c_w) - var_all[seen]
         cols = idx[seen]
         move[k, cols] = d
+        zk = np.where(m[..., None], np.nan_to_num(data.z), np.nan)
+        spread = np.sqrt(np.nanmean((zk - np.nanmean(zk, axis=(0, 1)))**2, axis=(0, 1)))       # [ny]
+        shift = np.sqrt((np.where(m[..., None, None], sens[..., seen], 0.0) ** 2).sum(axis=(0, 1))
+                        / max(int(m.sum()), 1)) * np.abs(d)[None]                            # [ny, n]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            effect[k, cols] = np.nanmax(shift / spread[:, None], axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
             z[k, cols] = np.where(var_d > 0, np.abs(d) / np.sqrt(np.where(var_d > 0, var_d, 1.0)), np.nan)
     with np.errstate(invalid="ignore"):
-        big = (z > Z_LIMIT) & (np.abs(move) > REL_FLOOR * np.abs(r.value)[None])
+        big = (z > Z_LIMIT) & (effect > REL_FLOOR)
     kinds = np.array(fit.kinds)
     flagged = [r.names[j] for j in idx if big[:, j].any() and kinds[j] == "model"]
     warnings = []

@@ -18,7 +18,8 @@ records that join manoeuvres with time gaps, as the published ATTAS files do),
 `reference` (a TOML file of published values per fit, `read_reference`: the estimates are
 compared with them).
 Makes `estimates` in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value,
-std, std_corrected, colored (its definition), std_input, std_total, rel_std, start, unit, free,
+std, std_corrected, colored (its definition), std_input, std_total, std_calibration, std_total_cal, rel_std,
+start, unit, free,
 flags, description; std_input from white noise on the recorded input channels, estimation/inputnoise.py),
 reference and deviation_sigma = (value - reference) / std_total (NaN where the reference file
 gives none), `fits.parquet` (fit, segment, output, n, rms, theil, r: per output and segment, plus segment
@@ -27,7 +28,7 @@ units), `correlation.parquet` (fit, parameter, other, corr), `segments.parquet` 
 used), `summary.json` (per fit: model file as the manifest names it, convergence, iterations,
 det R, colored, history, warnings, input-noise std per channel, the reference's source and largest
 deviations), `figures/<fit>_<segment>.png` and `models/<fit>.toml` (the fit's model file with the
-estimates filled in as values, their colored-residual sigmas as `std` and an [identified] table;
+estimates filled in as values, their DEFAULT_SIGMA column as `std` and an [identified] table;
 `tsid diagnose --model` takes it).
 """
 
@@ -132,7 +133,7 @@ ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, wit
                     "noise"),
     "figures": Part("figures/*.png", "figures/<fit>_<segment>.png: time histories"),
     "models": Part("models/*.toml", "models/<fit>.toml: the fit's model file with the estimates as values, their "
-                   "colored-residual sigmas as std and an [identified] table (docs/models.md)"),
+                   "default sigmas (std_total_cal) as std and an [identified] table (docs/models.md)"),
 })
 
 
@@ -495,12 +496,10 @@ def run(ctx: StageContext) -> None:
         names = fit.segment_names
         for w in fit.warnings:
             ctx.warn(f"fit '{label}': {w}")
-        noise = fit.input_noise
-        std_input = noise.std if noise is not None else np.full(len(r.names), np.nan)
-        std_total = noise.total(r.std_corrected) if noise is not None else r.std_corrected
-        calib = getattr(fit, "calibration", None)
-        std_cal = calib.std if calib is not None else np.full(len(r.names), np.nan)
-        std_total_cal = calib.total(std_total) if calib is not None else std_total
+        noise, calib = fit.input_noise, getattr(fit, "calibration", None)
+        sig = sigma_columns(fit)
+        std_input, std_total = sig["std_input"], sig["std_total"]
+        std_cal, std_total_cal = sig["std_calibration"], sig["std_total_cal"]
         ref, dev = reference_columns(refs.get(label), r.names, r.value, std_total, p.get("reference", ""), label)
         for j, name in enumerate(r.names):
             est_rows.append({
@@ -568,11 +567,26 @@ def run(ctx: StageContext) -> None:
 
 
 RANGE_CHANNELS = ("alpha", "mach", "flap", "h", "v_tas")
+DEFAULT_SIGMA = "std_total_cal"   # the sigma a model file's `std` and the tables report (docs/estimation.md,
+                                  # "Which sigma to read": the Monte Carlo study that chose it)
+
+
+def sigma_columns(fit) -> dict[str, np.ndarray]:
+    """Every sigma column of a fit [P] (parameter units): std (Cramer-Rao), std_corrected, std_input
+    (NaN without the input-noise term), std_total, std_calibration (NaN without a calibration
+    covariance) and std_total_cal."""
+    r = fit.result
+    noise, calib = fit.input_noise, getattr(fit, "calibration", None)
+    nan = np.full(len(r.names), np.nan)
+    total = noise.total(r.std_corrected) if noise is not None else r.std_corrected
+    return {"std": r.std, "std_corrected": r.std_corrected, "std_input": noise.std if noise is not None else nan,
+            "std_total": total, "std_calibration": calib.std if calib is not None else nan,
+            "std_total_cal": calib.total(total) if calib is not None else total}
 
 
 def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> str:
-    """The fit's model file with the estimated values and their colored-residual sigmas (`std`)
-    filled in and an [identified] table: stage, fit, which sigma `std` holds, the segments and
+    """The fit's model file with the estimated values and their default sigmas (`std`, the column
+    DEFAULT_SIGMA names) filled in and an [identified] table: stage, fit, which sigma `std` holds, the segments and
     the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample)."""
     from ..model import load_model
 
@@ -580,14 +594,14 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
     r = fit.result
     est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
     values = {r.names[j]: float(r.value[j]) for j in est}
-    std = {r.names[j]: float(r.std_corrected[j]) for j in est}
+    std = {r.names[j]: float(sigma_columns(fit)[DEFAULT_SIGMA][j]) for j in est}
     ranges = {}
     for ch in RANGE_CHANNELS:
         cols = [np.asarray(s[ch], float) for s in segments if ch in s]
         if cols:
             v = np.concatenate(cols)
             ranges[ch] = [float(np.min(v)), float(np.max(v))]
-    ident = {"stage": NAME, "fit": label, "std": "std_corrected", "colored": r.colored,
+    ident = {"stage": NAME, "fit": label, "std": DEFAULT_SIGMA, "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
     return model.with_values(values, std, ident).spec.source
 
