@@ -296,6 +296,8 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/ (a rerun "
                     "reuses what is there)")
     ap.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
+    ap.add_argument("--collect", action="store_true", help="with --keep: only the seeds already finished under "
+                    "OUT/seeds (nothing is simulated or fitted)")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     from tsid_cli.common.workers import pool
@@ -307,6 +309,9 @@ def main() -> None:
     t0 = time.perf_counter()
     frames = []
     jobs = [(c, s) for c in cases for s in seeds]
+    if args.collect:
+        jobs = [(c, s) for c, s in jobs if c == "linear"
+                or (base / f"{c}-{s}" / "work" / "point-identify" / "estimates.parquet").is_file()]
     with pool(max(1, args.workers)) as running:
         futures = {running.submit(run_case, c, s, base, args.turbulence): (c, s) for c, s in jobs}
         for fut in futures:
