@@ -9,7 +9,8 @@ Cases (`--cases`, comma separated):
   trim and point-identify; each seed (`tsid simulate --seed`) changes the sensor noise and the
   pilot's scatter, not the truth. Truth: the sidecars' local derivatives (as the truth tests
   compare them: tests/test_point_identify_truth.py, test_point_identify_lateral_truth.py).
-- `turbulence`: the same with Dryden turbulence (`--turbulence`, default "light", 1 m/s).
+- `turbulence`: the same with Dryden turbulence (`--turbulence`: a sigma in m/s or a name, default 0.5
+  m/s: with "light", 1 m/s, the vanes' gusts fail calibrate's 0.3 deg compatibility check).
 - `linear`: ATTAS test case 3 (pipelines/attas-tc3/model.toml) simulated with its published
   parameters on the recorded inputs, plus white and first-order colored noise on p and r, fitted
   with estimated initial states: the truth is exact.
@@ -55,7 +56,8 @@ def _campaign(folder: Path, turbulence: str | None) -> Path:
         return PIPE / "campaign.toml"
     text = (PIPE / "campaign.toml").read_text()
     cfg = tomllib.loads(text)
-    text = text.replace(f'turbulence = "{cfg["defaults"]["turbulence"]}"', f'turbulence = "{turbulence}"', 1)
+    value = turbulence if turbulence.replace(".", "", 1).isdigit() else f'"{turbulence}"'   # sigma m/s or a name
+    text = text.replace(f'turbulence = "{cfg["defaults"]["turbulence"]}"', f"turbulence = {value}", 1)
     for key in ("truth", "channels"):
         text = text.replace(f'{key} = "{cfg["campaign"][key]}"', f'{key} = "{PIPE / cfg["campaign"][key]}"', 1)
     path = folder / "campaign.toml"
@@ -290,7 +292,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--cases", default="transall,turbulence,linear")
-    ap.add_argument("--turbulence", default="light")
+    ap.add_argument("--turbulence", default="0.5")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("sigma-mc"))
     ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/ (a rerun "
