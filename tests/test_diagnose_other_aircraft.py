@@ -164,12 +164,14 @@ def test_point_identify_writes_the_fit_as_a_model_file(campaign):
     doc = tomllib.loads(path.read_text(encoding="utf-8"))
     import pandas as pd
 
+    from tsid_cli.stages.point_identify import DEFAULT_SIGMA
+
     est = pd.read_parquet(campaign / "ws" / "point-identify" / "estimates.parquet").set_index("parameter")
     for name in ("CN_a", "Cm_a", "Cm_de"):
         assert doc["parameters"][name]["value"] == pytest.approx(est.loc[name, "value"], rel=1e-12)
-        assert doc["parameters"][name]["std"] == pytest.approx(est.loc[name, "std_corrected"], rel=1e-12)
+        assert doc["parameters"][name]["std"] == pytest.approx(est.loc[name, DEFAULT_SIGMA], rel=1e-12)
     ident = doc["identified"]
-    assert ident["stage"] == "point-identify" and ident["fit"] == "fit" and ident["std"] == "std_corrected"
+    assert ident["stage"] == "point-identify" and ident["fit"] == "fit" and ident["std"] == DEFAULT_SIGMA
     assert ident["segments"] == ["clean"]
     assert ident["range"]["alpha"][0] < 0.104 < ident["range"]["alpha"][1]
 

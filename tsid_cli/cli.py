@@ -388,8 +388,11 @@ def point_identify(
 
 
 def print_estimates(summary: dict) -> None:
-    """One table per fit: parameter, estimate, sigmas, unit, flags, and with a reference file
-    the reference value and the deviation in sigmas (std_total, column 'total') in place of sigma %."""
+    """One table per fit: parameter, estimate, the default sigma (point_identify.DEFAULT_SIGMA) and
+    it in % of the value, the Cramer-Rao sigma, unit, flags; with a reference file the Cramer-Rao
+    and default sigmas, the reference value and the deviation in sigmas (std_total)."""
+    from .stages.point_identify import DEFAULT_SIGMA
+
     for fit in summary["fits"]:
         ref = fit.get("reference")
         flags = any(p["flags"] for p in fit["estimates"])
@@ -400,22 +403,23 @@ def print_estimates(summary: dict) -> None:
             title = f"{fit['fit']}: {fit['method']}, R^2 {fitted}"
         table = Table(title=title,
                       box=box.SIMPLE_HEAD if ref else box.HEAVY_HEAD, pad_edge=not ref)
-        cols = [("parameter", "left"), ("estimate", "right"), ("sigma", "right")]
+        cols = [("parameter", "left"), ("estimate", "right"), ("sigma CR" if ref else "sigma", "right")]
         cols += ([("total", "right"), ("reference", "right"), ("dev/sigma", "right")] if ref
-                 else [("sigma %", "right"), ("sigma total", "right")])
+                 else [("sigma %", "right"), ("sigma CR", "right")])
         cols += [("unit", "left")] + ([("flags", "left")] if flags or not ref else [])
         for col, just in cols:
             table.add_column(col, justify=just, no_wrap=col != "flags")
         for p in fit["estimates"]:
-            rel = "" if p["std"] is None else f"{100 * p['rel_std']:.2f}"
-            total = "" if p.get("std_total") is None else f"{p['std_total']:.3g}"
-            cells = [p["parameter"], f"{p['value']:.6g}", "" if p["std"] is None else f"{p['std']:.{2 if ref else 3}g}"]
+            sigma = p.get(DEFAULT_SIGMA, p.get("std_total"))   # the default sigma (docs/estimation.md)
+            rel = "" if sigma is None or not p["value"] else f"{100 * sigma / abs(p['value']):.2f}"
+            crb = "" if p["std"] is None else f"{p['std']:.{2 if ref else 3}g}"
+            cells = [p["parameter"], f"{p['value']:.6g}", crb if ref else ("" if sigma is None else f"{sigma:.3g}")]
             if ref:
-                cells += ["" if p.get("std_total") is None else f"{p['std_total']:.2g}",
+                cells += ["" if sigma is None else f"{sigma:.2g}",
                           "" if p.get("reference") is None else f"{p['reference']:.6g}",
                           "" if p.get("deviation_sigma") is None else f"{p['deviation_sigma']:+.2g}"]
             else:
-                cells += [rel, total]
+                cells += [rel, crb]
             cells.append(p["unit"])
             if flags or not ref:
                 cells.append(f"[yellow]{p['flags']}[/]" if p["flags"] else "")
