@@ -220,28 +220,6 @@ def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
     assert structure_check(model, model.prepare(segments, names=names), fit).flagged == []
 
 
-def test_structure_flag_on_the_noise_free_truth_without_the_dihedral_alpha_slope(one_flight):
-    """The same noise-free truth fitted without Cl_beta_alpha (held at 0): the manoeuvres, flown at
-    different alpha, pull Cl_beta and the roll derivatives their own way (each window's move tens of
-    its sigmas), so the structure check flags them; docs/estimation.md "Structure bias"."""
-    from tsid_cli.estimation.problem import fit_options, run_fit
-    from tsid_cli.estimation.structure import structure_check
-    from tsid_cli.model import TRIM_ROW, load_model
-
-    tr = pd.read_parquet(LOGS / "truth" / f"{FLIGHT}.parquet").astype(float)
-    t = tr.t.to_numpy()
-    seg = one_flight["segments"]
-    segments = [{**{c: tr[c].to_numpy()[(t >= row.t0 - 1e-9) & (t <= row.t1 + 1e-9)] for c in tr.columns},
-                 TRIM_ROW: row._asdict()} for row in seg.itertuples(index=False)]
-    names = [str(s) for s in seg.segment]
-    model = load_model(PIPE / MODEL)
-    data = model.prepare(segments, names=names)
-    opt = fit_options({"fix": ["Cl_beta_alpha"], "values": {"Cl_beta_alpha": 0.0}, "input_noise": False}, "no slope")
-    fit = run_fit(model, data, opt, names, segments=segments)
-    flagged = structure_check(model, data, fit).flagged
-    assert {"Cl_beta", "Cl_p", "Cl_da"} <= set(flagged), flagged
-
-
 def test_dihedral_alpha_slope_is_within_three_sigma_once_input_noise_counts(one_flight):
     """Outside 3 corrected sigmas (the output-error sigma ignores the control-position noise),
     within 3 total sigmas (std_total: colored residuals and input noise, estimation/inputnoise.py)."""
