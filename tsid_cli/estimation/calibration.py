@@ -15,8 +15,9 @@ fit's noise covariance). The errors are common to every segment of
 a flight (and, calibrated pooled, to every flight), so they do not average out with more data:
 offsets such as CY0, Cl0, Cn0 follow a sideslip-vane bias one for one.
 
-`flight_moves(table, meta)`: per sensor error, d(channel)/d(error) over one calibrated flight,
-with the errors' names and covariance. `segment_moves(...)` slices them to the fit's segments.
+`calibrate.moves.flight_moves(cols, cal)`: per sensor error, d(channel)/d(error) over one
+calibrated flight, with the errors' names and covariance (calibrate's layer: it runs calibrate's
+`correct`). `segment_moves(...)` slices them to the fit's segments.
 `propagate_calibration(model, data, fit, segments, moves, cov_e)`: the `Calibration` term
 (J [P, n_e] in parameter units per error unit, Cov_cal [P, P], std [P]; NaN for fixed
 parameters). The same function serves any output-error fit of a model file (point, multipoint
@@ -25,14 +26,9 @@ and increment stages).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
-
-STEP = 1e-4           # relative step of an error's finite difference (absolute floor STEP_FLOOR)
-STEP_FLOOR = {"scale": 1e-4, "skew": 1e-4, "bias": 1e-6, "pe": 1e-5}
-COVARIANCES = ("corrected", "total")
 
 
 @dataclass
@@ -50,49 +46,6 @@ class Calibration:
         """std combined with the calibration term (independent sources add in variance)."""
         c = np.where(np.isfinite(self.std), self.std, 0.0)
         return np.sqrt(np.asarray(std, float) ** 2 + c * c)
-
-
-def _step(name: str, value: float) -> float:
-    kind = "pe" if name.startswith("pe_") else name.split("_", 1)[0]
-    return max(STEP * abs(value), STEP_FLOOR.get(kind, 1e-6))
-
-
-def calibration_of(meta: dict) -> dict | None:
-    """The `calibration` entry of a calibrated flight table's metadata (None: not calibrated)."""
-    raw = meta.get("calibration")
-    if raw is None:
-        return None
-    return json.loads(raw) if isinstance(raw, str | bytes) else raw
-
-
-def flight_moves(cols: dict[str, np.ndarray], cal: dict, which: str = "total"
-                 ) -> tuple[list[str], np.ndarray, list[dict[str, np.ndarray]]] | None:
-    """Per estimated sensor error of a calibrated flight: d(channel)/d(error) [N] for every
-    corrected channel it moves (channel units per error unit), with the errors' names and their
-    covariance (`which`: "total" or "corrected", compatibility.json). cols: the calibrated
-    flight's columns (the measured ones kept as `<name>_meas`); cal: its `calibration` metadata.
-    None when the flight carries no covariance (calibrated before it was written, or nothing
-    estimated)."""
-    from ..calibrate.apply import Setup, correct
-
-    cov = cal.get("covariance")
-    if not cov:
-        return None
-    names = list(cov["names"])
-    matrix = np.asarray(cov[which], float)
-    setup = Setup(channels=dict(cal["channels"]),
-                  positions={k: tuple(v) if v else None for k, v in cal.get("positions", {}).items()},
-                  cg=tuple(cal.get("cg", (0.0, 0.0, 0.0))))
-    raw = {c: np.asarray(cols[c + "_meas"] if c + "_meas" in cols else cols[c], float)
-           for c in cols if not c.endswith("_meas")}
-    values = dict(cal["sensor_errors"])
-    base, _ = correct(raw, setup, values)
-    moves = []
-    for n in names:
-        h = _step(n, values.get(n, 0.0))
-        moved, _ = correct(raw, setup, {**values, n: values.get(n, 0.0) + h})
-        moves.append({c: (moved[c] - base[c]) / h for c in base if c in moved and np.any(moved[c] != base[c])})
-    return names, matrix, moves
 
 
 def segment_moves(moves: list[dict[str, np.ndarray]], keep: np.ndarray) -> list[dict[str, np.ndarray]]:

@@ -338,7 +338,8 @@ def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarra
     no flight carries a covariance."""
     import pyarrow.parquet as pq
 
-    from ..estimation.calibration import calibration_of, flight_moves, segment_moves
+    from ..calibrate.moves import calibration_of, flight_moves
+    from ..estimation.calibration import segment_moves
 
     per_flight: dict[str, Any] = {}
     blocks: dict[str, tuple[list[str], np.ndarray]] = {}
