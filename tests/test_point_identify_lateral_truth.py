@@ -215,6 +215,10 @@ def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
     worst = max(abs(value[n] / truth[n] - 1) for n in [*DERIVATIVES, "Cl_beta_alpha"])
     assert worst < 2e-4
     assert abs(value["tau_u"]) < 1e-5 and abs(value["k_beta"] - 1) < 1e-5 and abs(value["d_alpha"]) < 1e-6
+    # the complete model: every manoeuvre agrees on every parameter, nothing flagged 'structure'
+    from tsid_cli.estimation.structure import structure_check
+
+    assert structure_check(model, model.prepare(segments, names=names), fit).flagged == []
 
 
 def test_dihedral_alpha_slope_is_within_three_sigma_once_input_noise_counts(one_flight):
