@@ -233,7 +233,7 @@ def test_valid_model_loads():
     (("Mq = -1.0", 'Mq = { value = -1.0, lower = 0.0, fre = true }'), "unknown key 'fre'"),
     (("[outputs]", "[definitions]\na = \"b + 1\"\nb = \"a * 2\"\n[outputs]"), "circular definitions"),
     (('q = "q"', 'q = "table(\\"nope\\", q)"'), "table 'nope' is not defined"),
-    (('q = "Mq*q + Mde*de"', 'q = "delay(q, q)"'), "delay time may use parameters and constants only"),
+    (('q = "Mq*q + Mde*de"', 'q = "delay(q, q)"'), "delay time may use parameters, constants, inputs and signals only"),
     (("[states]", "[initial]\nzz = 1.0\n[states]"), "[initial] zz: not a state"),
     (("Mde = -2.0", "Mde = -2.0\n[geometry]\nS = 1.0"), "unknown top-level key 'geometry' (aircraft kind only)"),
     (("[outputs]", "[outputs\n"), "not valid TOML"),

@@ -315,3 +315,45 @@ def test_model_is_copied_as_its_text():
     assert m2.system is not m.system
     assert m2.param_names == m.param_names and m2.path == m.path
     assert np.array_equal(m2.simulate(m.theta0, data).y, m.simulate(m.theta0, data).y)
+
+
+SIGNAL_DELAY = """
+kind = "state-space"
+inputs = ["u"]
+signals = ["v0"]
+[options]
+initial_state = "given"
+[initial]
+x1 = 0.0
+[constants]
+l = 15.0
+[states]
+x1 = "-x1 + u"
+[outputs]
+ud = "delay(u, l / v0)"
+x1d = "delay(x1, k * l / v0)"
+x1 = "x1"
+[parameters]
+k = 1.0
+"""
+
+
+def test_delay_time_from_a_signal_at_each_segments_first_sample():
+    """tau = l / v0 with v0 a per-segment signal, taken at the segment's first sample (later
+    samples of v0 do not move it), against the series shifted by hand; per member, with the
+    parameter k scaling it."""
+    m = model_from_text(SIGNAL_DELAY)
+    dt, n = 0.01, 300
+    t = dt * np.arange(n)
+    u = (t >= 0.5).astype(float)
+    v0s = [150.0, 50.0, 100.0]                       # tau = 0.1, 0.3, 0.15 s
+    segs = [{"t": t, "u": u, "v0": v0 + 40.0 * t} for v0 in v0s]
+    data = m.prepare(segs)
+    res = m.simulate([[1.0], [0.5]], data)
+    for b, k in enumerate([1.0, 0.5]):
+        for s, v0 in enumerate(v0s):
+            y = dict(zip(m.outputs, np.moveaxis(res.y[b, s], -1, 0), strict=True))
+            tau = 15.0 / v0
+            assert np.max(np.abs(y["ud"] - np.interp(t - tau, t, u, left=0.0))) < 1e-12
+            x1_shift = np.interp(t - k * tau, t, y["x1"], left=0.0)
+            assert np.max(np.abs(y["x1d"] - x1_shift)) < 1e-12

@@ -42,8 +42,9 @@ l_H = 14.5
 [definitions]
 de_c = "de + tau_u * (de - delay(de, h_s)) / h_s"
 q_hat = "q * c / (2 * v_tas)"
-CN = "CN0 + CN_alpha*alpha - c / l_H * Cm_dw * (delay(alpha, tau) - alpha) + CN_q*q_hat + CN_de*de_c"
-Cm = "Cm0 + Cm_alpha*alpha + Cm_dw*(delay(alpha, tau) - alpha) + Cm_q*q_hat + Cm_de*de_c + Cm_dd*(de_c - de_ref)**2"
+lag = "delay(alpha, l_H / v_tas) - alpha"
+CN = "CN0 + CN_alpha*alpha - c / l_H * Cm_dw * lag + CN_q*q_hat + CN_de*de_c"
+Cm = "Cm0 + Cm_alpha*alpha + Cm_dw*lag + Cm_q*q_hat + Cm_de*de_c + Cm_dd*(de_c - de_ref)**2"
 gravity = "g / v_tas * (cos(phi) * cos(theta) * cos(alpha) + sin(theta) * sin(alpha))"
 Iyy = "Iyy_ref * mass / m_ref"
 [states]

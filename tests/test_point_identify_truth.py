@@ -122,7 +122,7 @@ def test_fit_uses_the_3211_and_both_turns(fits):
     assert fits["segments"][FIT] == [f"{FLIGHT}.01", f"{TURNS}.01", f"{TURNS}.02"]
     assert fits["segments"]["3211-only"] == [f"{FLIGHT}.01"]
     est = fits[FIT]
-    assert not est.free["tau"] and est.free[["Cm_dw", "Cm_dd", "tau_u"]].all()
+    assert est.free[["Cm_dw", "Cm_dd", "tau_u"]].all()
 
 
 def test_well_excited_set_is_the_stated_one(fits):

@@ -186,7 +186,8 @@ def _short_period_truth(model, test: C.Test):
     deps_total = p["deps_a0"] + 2 * p["deps_a1"] * a0 + 3 * p["deps_a2"] * a0**2   # d(deps(a) a)/da
     f0 = at(a0, 0.0)
     dCm_dalpha_d = km * p["a_H"] * p["eta_H0"] * deps_total
-    M_adot = -p["tau_alpha"] * dCm_dalpha_d * f0["qbar"] * 160.0 * 4.15 / f0["I_yy"]
+    tau_alpha = p["k_transit"] * model.spec.constants["l_H"] / cond["v_trim"]
+    M_adot = -tau_alpha * dCm_dalpha_d * f0["qbar"] * 160.0 * 4.15 / f0["I_yy"]
     omega = math.sqrt(Z_a * M_q - M_a)
     return omega, -(Z_a + M_q + M_adot) / (2 * omega)
 
@@ -240,7 +241,7 @@ def test_speed_brake_flap60_pitches_with_the_transit_lag(flown):
     name = "sb040_h08_v100_f60"
     full, _ = _truth(flown["dir"] / "full", name)
     twin, meta = _truth(flown["dir"] / "no_dw", name)
-    tau = meta["parameters"]["tau_alpha"]
+    tau = meta["parameters"]["k_transit"] * 14.5 / meta["condition"]["v_trim"]    # l_H / V
     assert meta["parameters"]["deps_dsb_flap"] == 0.0
     t = full["t"]
     t_apply = next(e["t"] for e in meta["events"] if e["event"] == "speedbrake_apply")

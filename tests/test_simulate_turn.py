@@ -31,18 +31,18 @@ LOGS = ROOT / "sample_logs"
 TRANSALL = ROOT / "pipelines" / "transall"
 G = 9.80665
 TURN, STALL = "turn_h08_v190_f00", "stall_h08_f00"
-# sha256 of the ten logs as committed before the piloted tests were added (sample_logs/campaign.json then)
+# sha256 of the ten open-loop logs (sample_logs/campaign.json), pinned when the transit times became l/V per test
 OLD_LOGS = {
-    "sysid_h08_v190_f00_cg28": "d1db6f323d096061f15986b9156256d1b907df2b99c4bc1c92134ebaaafba368",
-    "sysid_h08_v117_f60_cg28": "21b9dae17103f465475a5cd9ac580857d5099ad1e1113b60c9486e45ec4bc53a",
-    "sb100_h08_v110_f30": "3564822ea4c369dfe981f88078572691073560d83eaa3d2978c8faf1d6caf13d",
-    "sb040_h08_v100_f60": "da29d97c97d29000ca6e6b9a951f0d294dbfaf345feb2fb60563f203c6428162",
-    "sb040_h16_v195_f00": "2af2dac0f9e27f482493f8d1199f476eca1a950d46d2d53a4dd84764adbdf4d5",
-    "geardn_h16_v140_f00": "a88a2a242e5f666e36ec546b34c2ae1d504e0f836abb0ff69dd8bbb28e78080f",
-    "gearup_h16_v140_f00": "cfd125cd30a264b24a89e007d3a6c838a871ef48e7556da6fb0675af64ed3de9",
-    "ramp_h08_v130_f00": "f7d5b991655591de4fd70368acc8d503708b992c99d2290032b0de0a765936e8",
-    "rampclosed_h08_v130_f00": "a4f1a6ea457c4e9a711f28fccdc1cc231a836b2e8a4374c33fd8e45e404cab56",
-    "drop4600_h02_v130_f20": "2f04e8413d689e4705e17cb86a7998e0be8fd9051fb230a11d0074955ce76eae",
+    "sysid_h08_v190_f00_cg28": "ff01d5a58c14e5f15f133839d2412ad7c757926be030aa3698d85dc2f115866d",
+    "sysid_h08_v117_f60_cg28": "d854bc99d7f5dcaa5672827898ea3d16db27115e0660db2ef078cb390e567341",
+    "sb100_h08_v110_f30": "aee7be585ac18d3c92d3fe9868639b3c664940a381541bfab646550cdcbcbf90",
+    "sb040_h08_v100_f60": "62516ca81d44e226e6eb6bfcf12d5688cd3cbd2fed85faa8830524e13e0d4a20",
+    "sb040_h16_v195_f00": "c5075922ca8390c25ee4aa37a07bfa773d571cd2d6c1a0cad83cb465c12bbfb3",
+    "geardn_h16_v140_f00": "fe7abd9e8ba7e9652ced69843aa85411e5a12774d0dcd6025bab36921605ad84",
+    "gearup_h16_v140_f00": "1209b2d838fc1d6d5c98df89ba11d34a0922c724f50d9e894ed89a524e0c64a2",
+    "ramp_h08_v130_f00": "f448359dcf3de540d543037bc63b6e790e23757ca1d7a368de7321bd472cfaee",
+    "rampclosed_h08_v130_f00": "9371494d9d2474cb0c0bc1d773ac6cec53bc6e7a3d4f9a39301b61da1ffa37d5",
+    "drop4600_h02_v130_f20": "20445401a306745911aae7bb7800436ef501ef83a180630ec25cb5e4a5b9349d",
 }
 
 pytestmark = pytest.mark.skipif(not (LOGS / "truth" / f"{TURN}.json").is_file(), reason="sample_logs/ not present")

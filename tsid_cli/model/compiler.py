@@ -49,6 +49,7 @@ class Delay:
     slot: int            # slot receiving the delayed value
     data: bool           # True: argument depends on data only (interpolated series)
     fn: Callable | None = None
+    tau_fn: Callable | None = None   # tau from signals: evaluated at the segment's first sample
 
 
 class Builder:
@@ -170,13 +171,17 @@ class Builder:
             raise TsidError(f"{where}: delay() of '{sorted(bad)[0]}' is not supported; delay arguments may use "
                             "states, air data, inputs, signals, definitions, parameters and t")
         data = not (names(arg) & self.state_like)
-        tau_node = self.hoist(tau) if tau.op != "num" else tau
         ts = self.add(f"_tau{len(self.delays)}")
-        self.static.add(ts, build(tau_node, self.slot, self.spec.tables))
+        tau_fn = None
+        if names(tau) <= self.static_names:
+            tau_node = self.hoist(tau) if tau.op != "num" else tau
+            self.static.add(ts, build(tau_node, self.slot, self.spec.tables))
+        else:
+            tau_fn = build(self.hoist(tau), self.slot, self.spec.tables)
         slot = self.add(f"_d{len(self.delays)}")
         if data:
             self.exo_set.add(f"_d{len(self.delays)}")
-        d = Delay(key, arg, ts, slot, data)
+        d = Delay(key, arg, ts, slot, data, tau_fn=tau_fn)
         d.fn = build(self.hoist(arg), self.slot, self.spec.tables)
         self.delays.append(d)
         return name(f"_d{len(self.delays) - 1}")

@@ -832,9 +832,11 @@ class _Resolver:
             if n.op == "delay":
                 tau = n.args[1]
                 params = {p.name for p in self.s.parameters}
-                bad = [m for m in names(tau) if m not in self.s.constants and m not in params]
+                bad = [m for m in names(tau) if m not in self.s.constants and m not in params
+                       and m not in self.signals and m not in self.s.inputs]
                 if bad:
-                    self.ld.fail(f"{where}: delay time may use parameters and constants only, not '{bad[0]}'")
+                    self.ld.fail(f"{where}: delay time may use parameters, constants, inputs and signals only, "
+                                 f"not '{bad[0]}'")
 
     def check_initial(self, where: str, node: Node) -> None:
         params = {p.name for p in self.s.parameters}

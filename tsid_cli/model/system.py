@@ -213,9 +213,25 @@ class System:
         with np.errstate(all="ignore"):
             self.static.run(v)
         for d in self.delays:
-            v[d.tau_slot] = np.broadcast_to(np.maximum(np.asarray(v[d.tau_slot], dtype=float), 0.0),
+            tau = 0.0 if d.tau_fn is not None else v[d.tau_slot]   # from signals: set by first_sample_taus
+            v[d.tau_slot] = np.broadcast_to(np.maximum(np.asarray(tau, dtype=float), 0.0),
                                             (thetaM.shape[0],)).copy()
         return v, ctx
+
+    def first_sample_taus(self, v: list, w0: np.ndarray, t0M: np.ndarray) -> None:
+        """Delay times that read signals, per member from its segment's first sample:
+        w0 [nw, M] exogenous data at sample 0, t0M [M] start times (s)."""
+        taus = [d for d in self.delays if d.tau_fn is not None]
+        if not taus:
+            return
+        vv = list(v)
+        for j, s in enumerate(self.exo_slots):
+            vv[s] = w0[j]
+        vv[self.slot["t"]] = t0M
+        with np.errstate(all="ignore"):
+            for d in taus:
+                tau = np.nan_to_num(np.asarray(d.tau_fn(vv), dtype=float), nan=0.0, posinf=0.0)
+                v[d.tau_slot] = np.broadcast_to(np.maximum(tau, 0.0), (len(t0M),)).copy()
 
     def point(self, thetaM: np.ndarray, x: np.ndarray, w: np.ndarray, t: float | np.ndarray = 0.0,
               overrides: dict[str, float] | None = None, outputs: bool = False) -> list:
@@ -256,6 +272,7 @@ class System:
         Et = np.ascontiguousarray(E.transpose(1, 2, 0))         # [N, nw, S]
         if B > 1:
             Et = Et[:, :, seg]                                   # [N, nw, M]
+        self.first_sample_taus(v, Et[0] if Et.shape[2] == M else Et[0][:, seg], t0[seg].astype(float))
         Dt = self._data_delays(v, ctx, Et, t0[seg], dt, N, seg)  # [N, nd, M] or None
         W = Et if Dt is None else np.concatenate([Et, Dt], axis=1)
         Wmid = 0.5 * (W[:-1] + W[1:]) if N > 1 else W
@@ -457,6 +474,7 @@ class System:
             ctx.members = np.arange(M)
             Xt = x.reshape(M, N, -1).transpose(1, 2, 0)
             Et = E.transpose(1, 2, 0)[:, :, seg]
+            self.first_sample_taus(v, Et[0], t0[seg].astype(float))
             res = self._finish(v, ctx, Xt, Et, self.exo_slots, t0[seg].astype(float), dt, n[seg],
                                B, S, True)
             res.linear = True

@@ -68,7 +68,7 @@ def condition(test: C.Test, wind_ned: np.ndarray, mac: C.Mac) -> dict[str, float
     v_tas, _ = SN.cas_to_tas(test.speed_kcas * C.KT, test.h_m)
     loaded = test.load_kg > 0
     return {
-        "h": test.h_m, "v_tas": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
+        "h": test.h_m, "v_tas": float(v_tas), "v_trim": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
         "ramp": test.ramp, "dsb": 0.0, "da": 0.0, "dr": 0.0, "sp_l": 0.0, "sp_r": 0.0,
         "m_plane0": test.mass_kg - test.load_kg,
         "x_plane": test.aircraft_x_m if loaded else mac.x(test.cg_mac),
@@ -235,7 +235,8 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     gust = dryden(np.array([cond["v_tas"]]), np.array([intensity(test.turbulence)]), n, dt,
                   np.random.default_rng(ss_gust))[0]
     seg = {"t": t, **sig}
-    for k in ("m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate", "wind_n", "wind_e"):
+    for k in ("v_trim", "m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate",
+              "wind_n", "wind_e"):
         seg[k] = np.full(n, cond[k])
     seg["u_gust"], seg["v_gust"], seg["w_gust"] = gust
     x0 = np.asarray(trim.x0, float)
