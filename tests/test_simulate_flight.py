@@ -397,7 +397,7 @@ def test_sample_logs_ingest_and_match_the_truth_model(tmp_path):
         assert sha256_file(log) == t["log_sha256"]
         assert all((folder / p).is_file() for p in t["truth"])
     campaign = [p for p in folder.rglob("*") if p.is_file() and "flight" not in p.relative_to(folder).parts]
-    assert sum(p.stat().st_size for p in campaign) < 21e6      # sample_logs/flight: the real records
+    assert sum(p.stat().st_size for p in campaign) < 30e6      # about 30 MB (issue 12); flight/: the real records
     ws = Workspace(tmp_path / "work")
     request = stage.plan(ws, {"logs": [str(p) for p in logs], "channels": str(TRANSALL / "channels.toml")}, ROOT)
     assert run_stage(ws, request, stage.run).status == "ran"

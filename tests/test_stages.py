@@ -18,7 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_order_follows_the_needs():
-    assert stages.names() == ["ingest", "calibrate", "trim", "point-identify"]
+    assert stages.names() == ["ingest", "calibrate", "trim", "diagnose", "point-identify", "multipoint-identify"]
+    assert stages.order(["multipoint-identify", "trim", "point-identify", "ingest", "calibrate"]) == [
+        "ingest", "calibrate", "trim", "point-identify", "multipoint-identify"]     # the guidance: estimates
     assert stages.order(["point-identify", "trim", "ingest"]) == ["ingest", "trim", "point-identify"]
     assert stages.order(["trim", "calibrate", "ingest"]) == ["ingest", "calibrate", "trim"]
     assert stages.makers("flights") == ["calibrate", "ingest"]
@@ -89,10 +91,11 @@ def test_a_provider_that_has_not_run_is_named(tmp_path):
 
 
 def test_unknown_and_planned_stages():
-    with pytest.raises(TsidError, match="unknown stage 'trimm'; stages are: ingest, calibrate, trim, point-identify"):
+    with pytest.raises(TsidError, match="unknown stage 'trimm'; stages are: ingest, calibrate, trim, diagnose, "
+                       "point-identify, multipoint-identify"):
         stages.get("trimm")
-    with pytest.raises(TsidError, match="stage 'diagnose' is not built yet"):
-        stages.get("diagnose")
+    with pytest.raises(TsidError, match="stage 'increment-identify' is not built yet"):
+        stages.get("increment-identify")
 
 
 def test_outputs_are_the_declared_artefacts_with_their_columns(tmp_path):

@@ -27,7 +27,7 @@ from typing import Any
 from .. import schema
 from ..errors import TsidError
 
-PLANNED = ("multipoint-identify", "increment-identify", "diagnose")  # named in the docs, not built yet
+PLANNED = ("increment-identify",)  # named in the docs, not built yet
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,123 @@
+"""Stage multipoint-identify on the sample campaign.
+
+Fast: two clean conditions (8,000 ft 190 KCAS, 26,000 ft 170 KCAS) ingested and cut, the
+global model over both 3-2-1-1s in one fit: database.toml is a model file every command reads
+(estimates as values, sigmas as std, the [identified] table with the condition range of the
+segments), per-segment fit metrics, and a filter selecting nothing is an error naming it.
+Slow (`-m slow`): the pipeline's chain over the five clean conditions and the level turns with
+calibration, the point fits per condition as guidance, and the global model against the
+truth's local derivatives at each condition (docs/estimation.md, "Multipoint identification").
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import LOGS, TRANSALL, run_stage_in
+
+from tsid_cli.errors import TsidError
+from tsid_cli.model import load_model
+from tsid_cli.pipeline import load_pipeline
+from tsid_cli.stages import calibrate, ingest, multipoint_identify, point_identify, trim
+from tsid_cli.workspace import Workspace
+
+PIPE = TRANSALL
+FAST = ["sysid_h08_v190_f00_cg28", "sysid_h26_v170_f00_cg28"]
+CLEAN = ["rampclosed_h08_v130_f00", "gearup_h16_v140_f00", "sysid_h26_v170_f00_cg28", "sysid_h08_v190_f00_cg28",
+         "sysid_h08_v240_f00_cg28"]
+TURNS = "turn_h08_v190_f00"
+
+pytestmark = pytest.mark.skipif(not (LOGS / "truth" / f"{FAST[1]}.json").is_file(), reason="sample_logs/ not present")
+
+
+def run(work, module, config):
+    return run_stage_in(work, module, config, base=PIPE)
+
+
+@pytest.fixture(scope="module")
+def fast(tmp_path_factory):
+    work = Workspace(tmp_path_factory.mktemp("mp-fast"))
+    cfg = load_pipeline(PIPE).config
+    run(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz") for n in FAST]})
+    run(work, calibrate, {**cfg["calibrate"], "figures": False})
+    run(work, trim, cfg["trim"])
+    run(work, multipoint_identify, {"model": "global.toml", "where": "kind == 'elevator_3211'", "figures": False,
+                                    "fix": ["Cm_aa", "Cm_dwa", "Cm_dea", "CN_dea", "Cm_dd"]})
+    return work
+
+
+def test_database_is_a_model_file_with_sigmas_and_the_condition_range(fast):
+    folder = fast.stage_dir("multipoint-identify")
+    db = load_model(folder / "database.toml")
+    est = pd.read_parquet(folder / "estimates.parquet").set_index("parameter")
+    seg = pd.read_parquet(fast.stage_dir("trim") / "segments.parquet")
+    used = seg[seg.kind == "elevator_3211"]
+    ident = db.spec.identified
+    assert ident["stage"] == "multipoint-identify" and ident["std"] == "std_corrected"
+    assert sorted(ident["segments"]) == sorted(used.segment)
+    by_name = {p.name: p for p in db.spec.parameters}
+    for name in ("CN_a0", "CN_aM", "Cm_a0", "Cm_aM", "Cm_q", "Cm_de0", "CN_de0"):
+        assert by_name[name].value == pytest.approx(est.value[name], rel=1e-12)
+        assert by_name[name].std == pytest.approx(est.std_corrected[name], rel=1e-12) and by_name[name].std > 0
+    assert np.isnan(by_name["Cm_aa"].std)                  # held: no sigma
+    lo, hi = ident["range"]["mach"]
+    assert lo < 0.34 and hi > 0.41                        # both conditions: Mach 0.33 and 0.42
+    # the Mach dependence the two conditions show: the lift-curve slope rises with Mach
+    assert est.value["CN_aM"] > 3 * est.std_corrected["CN_aM"]
+
+
+def test_fit_metrics_per_segment_and_whole(fast):
+    folder = fast.stage_dir("multipoint-identify")
+    fits = pd.read_parquet(folder / "fits.parquet")
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["converged"] and set(fits.segment) == {*summary["segments"], "all"}
+    assert set(fits.output) == {"alpha", "q"} and (fits.rms > 0).all()
+    assert pd.read_parquet(folder / "guidance.parquet").empty      # no point-identify in this workspace
+
+
+def test_where_selecting_nothing_is_an_error(fast):
+    with pytest.raises(TsidError, match="selects no segment"):
+        run(fast, multipoint_identify, {"model": "global.toml", "where": "kind == 'elevator_3211' and flap_deg > 90",
+                                        "figures": False})
+
+
+def truth_at(flight: str) -> dict[str, float]:
+    """The truth's local derivatives in the global model's terms at the flight's 3-2-1-1 trim."""
+    meta = json.loads((LOGS / "truth" / f"{flight}.json").read_text())
+    d = meta["local_derivatives"]
+    t0 = next(e["t"] for e in meta["events"] if e["event"] == "elevator_3211") - 1.0
+    tr = pd.read_parquet(LOGS / "truth" / f"{flight}.parquet")
+    at = tr.iloc[int(np.searchsorted(tr.t.to_numpy(), t0))]
+    return {"CN_alpha": d["CL_alpha"] + at.CD, "CN_q": d["CL_q"], "CN_de": d["CL_de"], "Cm_alpha": d["Cm_alpha"],
+            "Cm_q": d["Cm_q"], "Cm_de": d["Cm_de"]}
+
+
+@pytest.mark.slow
+def test_global_model_against_the_truth_at_each_condition(tmp_path):
+    """The pipeline's point-identify guidance fits and multipoint-identify over the five clean
+    conditions: the global model's local derivatives at each condition against the truth's."""
+    work = Workspace(tmp_path)
+    cfg = load_pipeline(PIPE).config
+    run(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz") for n in [*CLEAN, TURNS]]})
+    run(work, calibrate, {**cfg["calibrate"], "figures": False})
+    run(work, trim, cfg["trim"])
+    guide = [f for f in cfg["point-identify"]["fits"] if f["name"].startswith("sp-")]
+    run(work, point_identify, {"fits": guide, "figures": False, "workers": 1})
+    run(work, multipoint_identify, {**cfg["multipoint-identify"], "figures": False})
+    cond = pd.read_parquet(work.stage_dir("multipoint-identify") / "conditions.parquet")
+    flight = {f["name"]: f["where"].split("flight == '")[1].rstrip("'") for f in guide}
+    assert len(cond.fit.unique()) == 5
+    rel = {"CN_alpha": 0.03, "Cm_alpha": 0.06, "Cm_q": 0.08, "Cm_de": 0.02}
+    for _, r in cond.iterrows():
+        if r.parameter not in rel:
+            continue
+        t = truth_at(flight[r.fit])[r.parameter]
+        assert abs(r["global"] / t - 1) < rel[r.parameter], (r.fit, r.parameter, r["global"], t)
+        if r.parameter == "Cm_de":
+            assert abs(r["global"] - t) < 3 * r.global_std, (r.fit, r["global"], r.global_std, t)
+    guidance = pd.read_parquet(work.stage_dir("multipoint-identify") / "guidance.parquet").set_index(
+        ["parameter", "variable"])
+    assert guidance.degree["Cm_de", "alpha"] >= 1 and guidance.degree["CN_alpha", "mach"] >= 1
