@@ -16,7 +16,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import LOGS, TRANSALL, run_stage_in
+from conftest import LOGS, TRANSALL, run_stage_in, tsid
 
 from tsid_cli.errors import TsidError
 from tsid_cli.model import load_model
@@ -82,6 +82,11 @@ def test_where_selecting_nothing_is_an_error(fast):
     with pytest.raises(TsidError, match="selects no segment"):
         run(fast, multipoint_identify, {"model": "global.toml", "where": "kind == 'elevator_3211' and flap_deg > 90",
                                         "figures": False})
+
+
+def test_command_needs_a_model_or_a_config(fast):
+    res = tsid("multipoint-identify", "--work", fast.root)
+    assert res.returncode == 2 and "give --model GLOBAL.toml or --config FILE" in res.stderr
 
 
 def truth_at(flight: str) -> dict[str, float]:
