@@ -93,6 +93,18 @@ def test_pulse_grouping_and_classification():
     assert len(cut.group("de", close, np.array([10.0]))) == 2
 
 
+def test_a_noise_peak_on_a_drift_of_the_trim_is_not_a_pulse():
+    # a 6 s offset of 0.7 x high (the trim baseline lagging after a turn) with a few noise peaks
+    # beyond high is no input; the same run held beyond high for 0.2 s is one
+    t = np.arange(0, 20, 0.02)
+    dev = np.where((t >= 5) & (t < 11), 0.7, 0.0) + 0.05 * np.sin(2 * np.pi * 0.3 * t)
+    dev[[300, 380, 460]] = 1.02
+    assert cut.pulses(t, dev, 1.0, 0.4) == []
+    dev[(t >= 8.0) & (t < 8.2)] = 1.05
+    (p,) = cut.pulses(t, dev, 1.0, 0.4)
+    assert abs(p.t0 - 5.0) < 0.03 and abs(p.t1 - 11.0) < 0.03 and p.peak == pytest.approx(1.05)
+
+
 def test_steps_are_not_pulses():
     t = np.arange(0, 60, 0.02)
     x = np.where(t > 12.0, 0.03, 0.0) + np.random.default_rng(0).normal(0, 2e-4, t.size)

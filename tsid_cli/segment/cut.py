@@ -2,10 +2,10 @@
 
 Controls (surfaces in rad, power lever or thrust): the deviation from a running-median baseline
 (the trim value) is split into **pulses** by hysteresis thresholds: a run of one sign above the
-low threshold that somewhere exceeds the high threshold. Pulses of one control are **grouped**
-into a manoeuvre when the gap between them is short compared with the previous pulse
-(gap <= max(join_abs_s, join_rel * width)), their amplitudes are alike (ratio <= amp_ratio) and
-no pilot event mark falls between them.
+low threshold that is beyond the high threshold for at least the shortest pulse width in all.
+Pulses of one control are **grouped** into a manoeuvre when the gap between them is short
+compared with the previous pulse (gap <= max(join_abs_s, join_rel * width)), their amplitudes
+are alike (ratio <= amp_ratio) and no pilot event mark falls between them.
 Configuration channels (speed brake, gear, ramp door; fractions 0..1) give **moves**: runs where
 the smoothed position changes faster than a rate threshold, kept when the total change is large
 enough, and widened to where the position (averaged over 0.6 s) leaves its mean level of the
@@ -87,7 +87,8 @@ def pulses(t: np.ndarray, dev: np.ndarray, high: float, low: float, min_s: float
 
     Same-sign runs closer than `bridge_s` are joined (noise dips inside one step) unless their
     peaks differ by more than `amp_ratio` or a pilot event mark (times in s) lies between them;
-    pulses shorter than `min_s` are dropped."""
+    pulses shorter than `min_s`, or beyond `high` for less than `min_s` in all, are dropped (an
+    input is held beyond the threshold: a noise peak on a slow drift of the trim is not one)."""
     events = np.array([]) if events is None else events
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     out: list[Pulse] = []
@@ -107,7 +108,8 @@ def pulses(t: np.ndarray, dev: np.ndarray, high: float, low: float, min_s: float
             joined[-1] = Pulse(q.i0, p.i1, q.t0, p.t1, q.sign, peak)
         else:
             joined.append(p)
-    return [p for p in joined if p.width >= min_s]
+    return [p for p in joined if p.width >= min_s
+            and np.count_nonzero(p.sign * dev[p.i0:p.i1] >= high) * dt >= min_s - 1e-9]
 
 
 def group(channel: str, found: list[Pulse], events: np.ndarray, join_rel: float = 2.2,
