@@ -1,9 +1,12 @@
 """Stage multipoint-identify on the sample campaign.
 
-Fast: two clean conditions (8,000 ft 190 KCAS, 26,000 ft 170 KCAS) ingested and cut, the
-global model over both 3-2-1-1s in one fit: database.toml is a model file every command reads
-(estimates as values, sigmas as std, the [identified] table with the condition range of the
-segments), per-segment fit metrics, and a filter selecting nothing is an error naming it.
+Fast: two clean conditions (8,000 ft 190 KCAS, 26,000 ft 170 KCAS) ingested, calibrated on
+every fourth sample (12.5 Hz; the sensor errors and the global fit's estimates move by a
+fraction of their sigmas, and the calibration, most of this module's time, takes a third of
+its full-rate time) and cut, the global model over both 3-2-1-1s in one fit: database.toml is
+a model file every command reads (estimates as values, sigmas as std, the [identified] table
+with the condition range of the segments), per-segment fit metrics, and a filter selecting
+nothing is an error naming it.
 Slow (`-m slow`): the pipeline's chain over the five clean conditions and the level turns with
 calibration, the point fits per condition as guidance, and the global model against the
 truth's local derivatives at each condition (docs/estimation.md, "Multipoint identification").
@@ -42,7 +45,7 @@ def fast(tmp_path_factory):
     work = Workspace(tmp_path_factory.mktemp("mp-fast"))
     cfg = load_pipeline(PIPE).config
     run(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz") for n in FAST]})
-    run(work, calibrate, {**cfg["calibrate"], "figures": False})
+    run(work, calibrate, {**cfg["calibrate"], "figures": False, "decimate": 4})
     run(work, trim, cfg["trim"])
     run(work, multipoint_identify, {"model": "global.toml", "where": "kind == 'elevator_3211'", "figures": False,
                                     "fix": ["Cm_aa", "Cm_dwa", "Cm_dea", "CN_dea", "Cm_dd"]})
