@@ -251,7 +251,7 @@ def test_include_errors_name_both_files(tmp_path, extra, included, message):
 
 def test_a_missing_include_is_named(tmp_path):
     (tmp_path / "m.toml").write_text(including(tmp_path, head='include = ["gone.toml"]'))
-    with pytest.raises(TsidError, match="include .*gone.toml.*cannot read included file"):
+    with pytest.raises(TsidError, match="include .*gone.toml.*included file not found"):
         load_model(tmp_path / "m.toml")
 
 
