@@ -23,7 +23,7 @@ from tsid_cli.errors import TsidError
 from tsid_cli.model import load_model
 from tsid_cli.simulate import campaign as C
 from tsid_cli.simulate import sensors as SN
-from tsid_cli.simulate.run import condition, sensor_truth, simulate_campaign
+from tsid_cli.simulate.run import condition, sensor_truth, simulate_campaign, truth_sha256
 from tsid_cli.simulate.truth import read_truth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,7 +186,8 @@ def _short_period_truth(model, test: C.Test):
     deps_total = p["deps_a0"] + 2 * p["deps_a1"] * a0 + 3 * p["deps_a2"] * a0**2   # d(deps(a) a)/da
     f0 = at(a0, 0.0)
     dCm_dalpha_d = km * p["a_H"] * p["eta_H0"] * deps_total
-    M_adot = -p["tau_alpha"] * dCm_dalpha_d * f0["qbar"] * 160.0 * 4.15 / f0["I_yy"]
+    tau_alpha = p["k_transit"] * model.spec.constants["l_H"] / cond["v_trim"]
+    M_adot = -tau_alpha * dCm_dalpha_d * f0["qbar"] * 160.0 * 4.15 / f0["I_yy"]
     omega = math.sqrt(Z_a * M_q - M_a)
     return omega, -(Z_a + M_q + M_adot) / (2 * omega)
 
@@ -240,7 +241,7 @@ def test_speed_brake_flap60_pitches_with_the_transit_lag(flown):
     name = "sb040_h08_v100_f60"
     full, _ = _truth(flown["dir"] / "full", name)
     twin, meta = _truth(flown["dir"] / "no_dw", name)
-    tau = meta["parameters"]["tau_alpha"]
+    tau = meta["parameters"]["k_transit"] * 14.5 / meta["condition"]["v_trim"]    # l_H / V
     assert meta["parameters"]["deps_dsb_flap"] == 0.0
     t = full["t"]
     t_apply = next(e["t"] for e in meta["events"] if e["event"] == "speedbrake_apply")
@@ -389,14 +390,14 @@ def test_sample_logs_ingest_and_match_the_truth_model(tmp_path):
 
     folder = ROOT / "sample_logs"
     index = json.loads((folder / "campaign.json").read_text())
-    assert index["truth_sha256"] == sha256_file(TRANSALL / "truth.toml"), "regenerate sample_logs (README)"
+    assert index["truth_sha256"] == truth_sha256(TRANSALL / "truth.toml"), "regenerate sample_logs (README)"
     assert {t["kind"] for t in index["tests"]} == {"sysid", "speedbrake", "gear", "ramp", "loaddrop", "turn", "stall"}
     logs = [folder / t["log"] for t in index["tests"]]
     for t, log in zip(index["tests"], logs, strict=True):
         assert sha256_file(log) == t["log_sha256"]
         assert all((folder / p).is_file() for p in t["truth"])
     campaign = [p for p in folder.rglob("*") if p.is_file() and "flight" not in p.relative_to(folder).parts]
-    assert sum(p.stat().st_size for p in campaign) < 21e6      # sample_logs/flight: the real records
+    assert sum(p.stat().st_size for p in campaign) < 30e6      # about 30 MB (issue 12); flight/: the real records
     ws = Workspace(tmp_path / "work")
     request = stage.plan(ws, {"logs": [str(p) for p in logs], "channels": str(TRANSALL / "channels.toml")}, ROOT)
     assert run_stage(ws, request, stage.run).status == "ran"

@@ -130,6 +130,14 @@ def sha256_file(path: Path | str, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def sha256_files(paths: list[Path] | list[str]) -> str:
+    """Hex sha256 of one file's bytes, or of several files (a model and its includes): the sha256
+    of their hex digests, one per line, in order; any file's edit changes it."""
+    if len(paths) == 1:
+        return sha256_file(paths[0])
+    return hashlib.sha256("".join(f"{sha256_file(p)}\n" for p in paths).encode()).hexdigest()
+
+
 def writable_dir(path: Path | str, what: str = "folder") -> list[Path]:
     """Make sure `path` is a folder that takes new files (created with its parents if need be,
     then a probe file written and removed); the folders it created, outermost first. A file in

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..common.files import atomic_write, sha256_file
+from ..common.files import atomic_write, sha256_file, sha256_files
 from ..errors import TsidError
 from . import campaign as C
 from . import sensors as SN
@@ -45,6 +45,13 @@ SIDE_DEFINITIONS = ("alpha_H", "eps_H", "eta_H", "C_S", "CS_d", "alpha_d", "deps
 INPUTS = ("de", "da", "dr", "sp_l", "sp_r", "pla", "dsb", "flap", "gear", "ramp", "event")
 
 Progress = Callable[[str, int, int], None]
+
+
+def truth_sha256(path: Path) -> str:
+    """sha256 of the truth model file and the files it includes (common.files.sha256_files)."""
+    from ..model import model_files
+
+    return sha256_files(model_files(path))
 
 
 def apply_withheld(model, camp: C.Campaign, withhold: list[str]) -> np.ndarray:
@@ -68,7 +75,7 @@ def condition(test: C.Test, wind_ned: np.ndarray, mac: C.Mac) -> dict[str, float
     v_tas, _ = SN.cas_to_tas(test.speed_kcas * C.KT, test.h_m)
     loaded = test.load_kg > 0
     return {
-        "h": test.h_m, "v_tas": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
+        "h": test.h_m, "v_tas": float(v_tas), "v_trim": float(v_tas), "flap": test.flap_deg * C.DEG, "gear": test.gear,
         "ramp": test.ramp, "dsb": 0.0, "da": 0.0, "dr": 0.0, "sp_l": 0.0, "sp_r": 0.0,
         "m_plane0": test.mass_kg - test.load_kg,
         "x_plane": test.aircraft_x_m if loaded else mac.x(test.cg_mac),
@@ -161,7 +168,7 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     rel = lambda p: os.path.relpath(p, out.resolve())  # noqa: E731 - paths as seen from `out`
     summary = {
         "campaign": rel(camp.path.resolve()), "campaign_sha256": sha256_file(camp.path),
-        "truth_model": rel(camp.truth), "truth_sha256": sha256_file(camp.truth),
+        "truth_model": rel(camp.truth), "truth_sha256": truth_sha256(camp.truth),
         "channels": rel(camp.channels), "channels_sha256": sha256_file(camp.channels),
         "seed": seed, "withheld": withhold, "full_grid": full, "gzip": compress, "skipped": skipped,
         "tsid_version": __version__, "tests": summary_tests, "simulated_s": simulated,
@@ -235,7 +242,8 @@ def _prepare_test(model, theta, camp: C.Campaign, test: C.Test, seed: int, dt: f
     gust = dryden(np.array([cond["v_tas"]]), np.array([intensity(test.turbulence)]), n, dt,
                   np.random.default_rng(ss_gust))[0]
     seg = {"t": t, **sig}
-    for k in ("m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate", "wind_n", "wind_e"):
+    for k in ("v_trim", "m_plane0", "x_plane", "m_load", "x_load0", "t_load0", "t_load_out", "fuel_rate",
+              "wind_n", "wind_e"):
         seg[k] = np.full(n, cond[k])
     seg["u_gust"], seg["v_gust"], seg["w_gust"] = gust
     x0 = np.asarray(trim.x0, float)
@@ -351,6 +359,6 @@ def _sidecar_meta(camp, model, theta, test: C.Test, prep: dict, withhold, seed, 
         "sensors": [{**s.declared(), "noise_mean": float(np.mean(noise[s.source][0])),
                      "noise_std": float(np.std(noise[s.source][0]))} for s in sensors],
         "log": log.name, "log_sha256": sha256_file(log),
-        "truth_model": camp.truth.name, "truth_sha256": sha256_file(camp.truth),
+        "truth_model": camp.truth.name, "truth_sha256": truth_sha256(camp.truth),
         "campaign_sha256": sha256_file(camp.path), "tsid_version": __version__, **extra,
     }
