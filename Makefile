@@ -21,6 +21,7 @@ demo: $(STAMP)
 	@echo "  sensor errors      $(WORK)/calibrate/compatibility.json, figures in $(WORK)/calibrate/figures/"
 	@echo "  manoeuvre table    $(WORK)/trim/segments.parquet"
 	@echo "  local derivatives  $(WORK)/point-identify/estimates.parquet, figures in $(WORK)/point-identify/figures/"
+	@echo "  global model       $(WORK)/multipoint-identify/database.toml, figures in $(WORK)/multipoint-identify/figures/"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
