@@ -60,12 +60,10 @@ class TrimResult:
         return seg
 
 
-def trim(model, condition: dict, theta: np.ndarray) -> TrimResult:
-    if getattr(model.aircraft, "reduced", False):
-        return _trim_reduced(model, condition, theta)
-    ac = model.aircraft
+def _condition(model, condition: dict) -> tuple[float, float]:
+    """The trim condition's altitude h (m) and true airspeed V (m/s), its keys checked against
+    the signals and references the model reads."""
     spec = model.spec
-    cfg = spec.aircraft.trim
     path = spec.path
     if "h" not in condition or "v_tas" not in condition:
         raise TsidError(f"{path}: trim condition needs 'h' (m) and 'v_tas' (m/s)")
@@ -77,6 +75,18 @@ def trim(model, condition: dict, theta: np.ndarray) -> TrimResult:
     h, V = float(condition["h"]), float(condition["v_tas"])
     if not V > 0:
         raise TsidError(f"{path}: trim condition v_tas must be positive, got {V}")
+    return h, V
+
+
+def trim(model, condition: dict, theta: np.ndarray) -> TrimResult:
+    if getattr(model.aircraft, "reduced", False):
+        return _trim_reduced(model, condition, theta)
+    ac = model.aircraft
+    spec = model.spec
+    cfg = spec.aircraft.trim
+    path = spec.path
+    h, V = _condition(model, condition)
+    readable = set(model.signals) | set(spec.references)
     elev = cfg.get("elevator", "de" if "de" in model.exo else None)
     thr = cfg.get("thrust", "thrust" if "thrust" in model.exo else None)
     for role, n in (("elevator", elev), ("thrust", thr)):
@@ -223,16 +233,8 @@ def _trim_reduced(model, condition: dict, theta: np.ndarray) -> TrimResult:
     integ = ac.integrate
     if not {"alpha", "q"} <= set(integ):
         raise TsidError(f"{path}: trim needs a model that integrates alpha and q (options.integrate = {integ})")
-    if "h" not in condition or "v_tas" not in condition:
-        raise TsidError(f"{path}: trim condition needs 'h' (m) and 'v_tas' (m/s)")
+    h, V = _condition(model, condition)
     readable = set(model.signals) | set(spec.references)
-    for k in condition:
-        if k not in readable and k not in CONDITION_EXTRA:
-            raise TsidError(f"{path}: trim condition '{k}' is not a signal the model reads "
-                            f"(signals: {', '.join(sorted(readable)) or 'none'})")
-    h, V = float(condition["h"]), float(condition["v_tas"])
-    if not V > 0:
-        raise TsidError(f"{path}: trim condition v_tas must be positive, got {V}")
     with_thrust = "V" in integ
     elev = cfg.get("elevator", "de" if "de" in model.exo else None)
     thr = cfg.get("thrust", "thrust" if "thrust" in model.exo else None)
