@@ -430,6 +430,44 @@ def print_estimates(summary: dict) -> None:
                       f"sigma (std_total), {ref['max_rel_deviation']:.2g} relative", soft_wrap=True)
 
 
+@app.command("multipoint-identify")
+def multipoint_identify(
+    model: Annotated[Path | None, typer.Option(
+        "--model", "-m", help="The global model file (TOML, aircraft kind), docs/models.md.")] = None,
+    work: WorkOpt = DEFAULT_WORK,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="TOML file with the stage's settings (its \\[multipoint-identify] table); files relative "
+                         "to it.")] = None,
+    where: Annotated[str | None, typer.Option(
+        "--where", help="Segments of the fit, a filter over the segment table (default: all).")] = None,
+    dt: Annotated[float | None, typer.Option("--dt", help="Sample spacing in s to assume.")] = None,
+    figures: Annotated[bool | None, typer.Option("--figures/--no-figures", help="Draw the guidance figures.")] = None,
+    force: ForceOpt = False,
+    detach: DetachOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml."""
+    settings = _stage_config(config, "multipoint-identify")
+    if model is None and config is None and not _made_by_pipeline(work, detach):
+        raise TsidError("multipoint-identify: give --model GLOBAL.toml or --config FILE with a [multipoint-identify] "
+                        "table")
+    given = {"model": str(model.resolve()) if model else None, "where": where, "dt": dt, "figures": figures}
+    given = {k: v for k, v in given.items() if v is not None}
+    told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
+    ws, _, outcome = run_one("multipoint-identify", work, settings, force,
+                             config.resolve().parent if config else None, told, given, detach)
+    folder = ws.stage_dir("multipoint-identify")
+    doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    if as_json:
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **doc}, indent=2, default=str) + "\n")
+        return
+    print_outcomes([outcome], False)
+    out.print(f"global fit: {'converged' if doc['converged'] else 'NOT converged'} in {doc['iterations']} "
+              f"iterations, det R {doc['det_r']:.5g}; {len(doc['segments'])} segments, {doc['samples']} samples, "
+              f"{doc['model_parameters']} model parameters")
+    out.print(f"database: {folder / 'database.toml'}")
+
+
 FAIL_ON = ("effect", "part60")
 
 
@@ -487,44 +525,6 @@ def diagnose(
     if ("effect" in (fail_on or []) and verdict.get("unmodelled_effect")) or \
             ("part60" in (fail_on or []) and verdict.get("part60_fail")):
         raise typer.Exit(5)
-
-
-@app.command("multipoint-identify")
-def multipoint_identify(
-    model: Annotated[Path | None, typer.Option(
-        "--model", "-m", help="The global model file (TOML, aircraft kind), docs/models.md.")] = None,
-    work: WorkOpt = DEFAULT_WORK,
-    config: Annotated[Path | None, typer.Option(
-        "--config", help="TOML file with the stage's settings (its \\[multipoint-identify] table); files relative "
-                         "to it.")] = None,
-    where: Annotated[str | None, typer.Option(
-        "--where", help="Segments of the fit, a filter over the segment table (default: all).")] = None,
-    dt: Annotated[float | None, typer.Option("--dt", help="Sample spacing in s to assume.")] = None,
-    figures: Annotated[bool | None, typer.Option("--figures/--no-figures", help="Draw the guidance figures.")] = None,
-    force: ForceOpt = False,
-    detach: DetachOpt = False,
-    as_json: JsonOpt = False,
-) -> None:
-    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml."""
-    settings = _stage_config(config, "multipoint-identify")
-    if model is None and config is None and not _made_by_pipeline(work, detach):
-        raise TsidError("multipoint-identify: give --model GLOBAL.toml or --config FILE with a [multipoint-identify] "
-                        "table")
-    given = {"model": str(model.resolve()) if model else None, "where": where, "dt": dt, "figures": figures}
-    given = {k: v for k, v in given.items() if v is not None}
-    told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
-    ws, _, outcome = run_one("multipoint-identify", work, settings, force,
-                             config.resolve().parent if config else None, told, given, detach)
-    folder = ws.stage_dir("multipoint-identify")
-    doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-    if as_json:
-        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **doc}, indent=2, default=str) + "\n")
-        return
-    print_outcomes([outcome], False)
-    out.print(f"global fit: {'converged' if doc['converged'] else 'NOT converged'} in {doc['iterations']} "
-              f"iterations, det R {doc['det_r']:.5g}; {len(doc['segments'])} segments, {doc['samples']} samples, "
-              f"{doc['model_parameters']} model parameters")
-    out.print(f"database: {folder / 'database.toml'}")
 
 
 @app.command()
