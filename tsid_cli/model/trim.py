@@ -60,6 +60,19 @@ class TrimResult:
         return seg
 
 
+def _mass_overrides(condition: dict, readable: set, geo) -> dict:
+    """Built-ins the trim condition sets when the model does not read them as signals: m_ac
+    (kg) from 'mass', x_cg (m, datum) from 'xcg_mac' (% MAC) or 'xcg' (m)."""
+    out = {}
+    if "mass" in condition and "mass" not in readable:
+        out["m_ac"] = np.array(float(condition["mass"]))
+    if "xcg_mac" in condition:
+        out["x_cg"] = np.array(geo.x_mac_le - float(condition["xcg_mac"]) / 100.0 * geo.c)
+    elif "xcg" in condition and "xcg" not in readable:
+        out["x_cg"] = np.array(float(condition["xcg"]))
+    return out
+
+
 def _condition(model, condition: dict) -> tuple[float, float]:
     """The trim condition's altitude h (m) and true airspeed V (m/s), its keys checked against
     the signals and references the model reads."""
@@ -103,14 +116,8 @@ def trim(model, condition: dict, theta: np.ndarray) -> TrimResult:
     channels = {k: float(v) for k, v in condition.items() if k in readable}
     exo = _exo_values(model, channels)
     ie, it = model.exo.index(elev), model.exo.index(thr)
-    overrides = {}
     geo = spec.aircraft
-    if "mass" in condition and "mass" not in readable:
-        overrides["m_ac"] = np.array(float(condition["mass"]))
-    if "xcg_mac" in condition:
-        overrides["x_cg"] = np.array(geo.x_mac_le - float(condition["xcg_mac"]) / 100.0 * geo.c)
-    elif "xcg" in condition and "xcg" not in readable:
-        overrides["x_cg"] = np.array(float(condition["xcg"]))
+    overrides = _mass_overrides(condition, readable, geo)
     psi = float(condition.get("psi", 0.0))
 
     states = ac.states
@@ -256,13 +263,7 @@ def _trim_reduced(model, condition: dict, theta: np.ndarray) -> TrimResult:
     col = {}
     for j, n in enumerate(model.exo):
         col.setdefault(n, j)
-    overrides = {}
-    if "mass" in condition and "mass" not in readable:
-        overrides["m_ac"] = np.array(float(condition["mass"]))
-    if "xcg_mac" in condition:
-        overrides["x_cg"] = np.array(geo.x_mac_le - float(condition["xcg_mac"]) / 100.0 * geo.c)
-    elif "xcg" in condition and "xcg" not in readable:
-        overrides["x_cg"] = np.array(float(condition["xcg"]))
+    overrides = _mass_overrides(condition, readable, geo)
     psi = float(condition.get("psi", 0.0))
     _, _, rho, a_snd = (float(x) for x in isa(h))
     states = ac.states
