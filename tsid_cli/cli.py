@@ -468,6 +468,60 @@ def multipoint_identify(
     out.print(f"database: {folder / 'database.toml'}")
 
 
+@app.command("increment-identify")
+def increment_identify(
+    model: Annotated[Path | None, typer.Option(
+        "--model", "-m", help="The increments file (TOML): [[group]] tables, docs/increments.md.")] = None,
+    base: Annotated[Path | None, typer.Option(
+        "--base", help="The basic model file (default: the database of multipoint-identify).")] = None,
+    work: WorkOpt = DEFAULT_WORK,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="TOML file with the stage's settings (its \\[increment-identify] table); files relative "
+                         "to it.")] = None,
+    where: Annotated[str | None, typer.Option(
+        "--where", help="A filter over the segment table combined with every group's own.")] = None,
+    figures: Annotated[bool | None, typer.Option("--figures/--no-figures", help="Draw the figures.")] = None,
+    force: ForceOpt = False,
+    detach: DetachOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """The configuration increments, each group with the basic model held fixed: WORK/increment-identify/."""
+    settings = _stage_config(config, "increment-identify")
+    if model is None and config is None and not _made_by_pipeline(work, detach):
+        raise TsidError("increment-identify: give --model INCREMENTS.toml or --config FILE with an "
+                        "[increment-identify] table")
+    given = {"model": str(model.resolve()) if model else None, "base": str(base.resolve()) if base else None,
+             "where": where, "figures": figures}
+    given = {k: v for k, v in given.items() if v is not None}
+    told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
+    ws, stage, outcome = run_one("increment-identify", work, settings, force,
+                                 config.resolve().parent if config else None, told, given, detach)
+    folder = ws.stage_dir("increment-identify")
+    import pandas as pd
+
+    inc = pd.read_parquet(folder / "increments.parquet")
+    ev = pd.read_parquet(folder / "evidence.parquet")
+    if as_json:
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **stage.summary(ws),
+                                     "increments": inc.to_dict("records"), "evidence": ev.to_dict("records")},
+                                    indent=2, default=str) + "\n")
+        return
+    print_outcomes([outcome], False)
+    table = Table(title="increments (each group on its segments, basic model fixed)", box=box.SIMPLE_HEAD)
+    for col, just in [("group", "left"), ("effect", "left"), ("parameter", "left"), ("estimate", "right"),
+                      ("sigma", "right"), ("unit", "left")]:
+        table.add_column(col, justify=just, no_wrap=True)
+    for r in inc.itertuples():
+        sigma = "" if r.std_corrected is None or r.std_corrected != r.std_corrected else f"{r.std_corrected:.2g}"
+        table.add_row(r.group, r.effect, r.parameter, f"{r.value:.5g}", sigma, r.unit or "-")
+    out.print(table)
+    for r in ev.itertuples():
+        out.print(f"{r.group}: {r.effect} {'significant' if r.significant else 'not significant'} (LR p "
+                  f"{r.p_lr:.2g}, Wald p {r.p_wald:.2g}); {r.share_closed:.0%} of the excess over the noise floor "
+                  f"closed", soft_wrap=True)
+    out.print(f"database with the increments: {folder / 'database.toml'}")
+
+
 FAIL_ON = ("effect", "part60")
 
 

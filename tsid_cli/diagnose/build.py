@@ -239,9 +239,12 @@ def build(cand: Candidate, model, data: Data) -> Built:
 
 
 def _target(model, doc: dict, target: str) -> str | None:
-    """The first alternative of `A|B` the model has: an aircraft coefficient, `table.name`, or a
-    definition, state or output of that name."""
+    """The first alternative of `A|B` the model has: an aircraft coefficient (not one listed in
+    [aero] measured), `table.name`, or a definition, state or output of that name."""
+    measured = set(model.spec.aircraft.measured_forces) if model.kind == "aircraft" else set()
     for alt in target.split("|"):
+        if alt in measured:              # taken from the accelerometers: the model has no terms for it
+            continue
         if model.kind == "aircraft" and alt in model.terms:
             return alt
         if "." in alt:

@@ -73,6 +73,13 @@ def parse_library(text: str, label: str) -> dict[str, Candidate]:
     tab = doc.get("candidates", {})
     if not isinstance(tab, dict) or not tab:
         raise TsidError(f"{label}: no [candidates.<name>] table")
+    return candidates_of(tab, label)
+
+
+def candidates_of(tab: dict, label: str) -> dict[str, Candidate]:
+    """Candidates of a parsed [candidates] table (a candidate file's, or an increments file's)."""
+    if not isinstance(tab, dict):
+        raise TsidError(f"{label}: [candidates] must be a table of [candidates.<name>] tables")
     return {name: _candidate(name, c, label) for name, c in tab.items()}
 
 

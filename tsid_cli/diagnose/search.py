@@ -102,22 +102,28 @@ class Diagnosis:
 
 def varies(segments: list[dict], signal: str, dt: float) -> tuple[bool, str]:
     """Whether a signal varies in the segments (module doc), with the reason when not."""
-    cols = [np.asarray(s[signal], float) for s in segments if signal in s]
-    if len(cols) < len(segments):
+    if any(signal not in s for s in segments):
         return False, f"no channel '{signal}' in the data"
+    smooth, noise = smoothed(segments, signal, dt)
+    spread = float(smooth.max() - smooth.min())
+    if spread > 0 and spread > VARY_NOISE * noise:
+        return True, ""
+    return False, f"'{signal}' does not vary in the fit data (spread {spread:.3g}, noise {noise:.2g})"
+
+
+def smoothed(segments: list[dict], signal: str, dt: float) -> tuple[np.ndarray, float]:
+    """The signal over the segments after a moving median of VARY_MEDIAN_S (concatenated), and
+    its white-noise sigma."""
+    cols = [np.asarray(s[signal], float) for s in segments]
     n = max(int(round(VARY_MEDIAN_S / dt)) | 1, 1)
     smooth = np.concatenate([median_filter(c, size=min(n, len(c)), mode="nearest") for c in cols])
-    spread = float(smooth.max() - smooth.min())
     width = max(len(c) for c in cols)
     x = np.zeros((len(cols), width))
     m = np.zeros((len(cols), width), bool)
     for i, c in enumerate(cols):
         x[i, :len(c)] = c
         m[i, :len(c)] = True
-    noise = float(noise_std(x[..., None], m)[0])
-    if spread > 0 and spread > VARY_NOISE * noise:
-        return True, ""
-    return False, f"'{signal}' does not vary in the fit data (spread {spread:.3g}, noise {noise:.2g})"
+    return smooth, float(noise_std(x[..., None], m)[0])
 
 
 def equations_of(r: F.Run, scale: dict | None = None) -> EQ.Equations:

@@ -203,11 +203,20 @@ class Model:
         return Prepared(t=tt, u=E[:, :, :nu], z=z, mask=mask, dt=dt, n=n, names=labels, E=E,
                         first=first, has_z=has_z)
 
+    def shared_references(self, segments: list[dict], names: list[str] | None = None) -> dict[str, float]:
+        """The shared [references]' values over these segments (what a fit on them used)."""
+        labels = names or [f"segment {i + 1}" for i in range(len(segments))]
+        vals = self._reference_values(segments, labels)
+        return {n: float(vals[n][0]) for n, r in self.spec.references.items() if r.shared}
+
     def _reference_values(self, segs: list[dict], labels: list[str]) -> dict[str, np.ndarray]:
         """[references] name -> [S] values from each segment's trim-table row (shared ones: the
-        mean over the segments)."""
+        mean over the segments, or their fixed value)."""
         out = {}
         for n, ref in self.spec.references.items():
+            if ref.value is not None:
+                out[n] = np.full(len(segs), ref.value)
+                continue
             vals = np.empty(len(segs))
             what = f"{self.path}: [references] {n} = '{ref.column}'"
             for i, (seg, lab) in enumerate(zip(segs, labels, strict=True)):
@@ -379,12 +388,12 @@ class Model:
         return with_terms(self, terms, parameters, definitions, signals, candidate)
 
     def with_values(self, values: dict | None = None, std: dict | None = None,
-                    identified: dict | None = None) -> Model:
-        """A new compiled model with parameter values (and their std, an [identified] table)
-        written into the file; see extend.py."""
+                    identified: dict | None = None, references: dict | None = None) -> Model:
+        """A new compiled model with parameter values (and their std, an [identified] table, the
+        shared references' fixed values) written into the file; see extend.py."""
         from .extend import with_values
 
-        return with_values(self, values, std, identified)
+        return with_values(self, values, std, identified, references)
 
 
 def _rows(values, order: list[str], what: str, strict: bool) -> np.ndarray:

@@ -124,10 +124,12 @@ def _target(doc: dict, target: str, kind: str, fail) -> tuple[str, str]:
     return found[0], target
 
 
-def with_values(model, values: dict | None = None, std: dict | None = None, identified: dict | None = None):
+def with_values(model, values: dict | None = None, std: dict | None = None, identified: dict | None = None,
+                references: dict | None = None):
     """The model with parameter `values` {name: number} replaced, `std` {name: sigma in the
-    parameter's unit} written into each parameter's table and `identified` as the [identified]
-    table (replacing one already there), compiled (a new `Model`; `spec.source` is the file)."""
+    parameter's unit} written into each parameter's table, `identified` as the [identified]
+    table (replacing one already there) and the shared [references] in `references` {name:
+    number} fixed to those values, compiled (a new `Model`; `spec.source` is the file)."""
     from .core import model_from_text
 
     spec = model.spec
@@ -143,6 +145,12 @@ def with_values(model, values: dict | None = None, std: dict | None = None, iden
             entry = params[name] if isinstance(params[name], dict) else {"value": params[name]}
             entry["value" if what == "values" else "std"] = float(v)
             params[name] = entry
+    refs = doc.get("references", {})
+    for name, v in (references or {}).items():
+        if name not in refs:
+            raise TsidError(f"{label}: references: '{name}' is not a reference")
+        entry = refs[name] if isinstance(refs[name], dict) else {"column": refs[name]}
+        refs[name] = {**entry, "shared": True, "value": float(v)}
     if identified is not None:
         doc.pop("identified", None)
         doc["identified"] = identified

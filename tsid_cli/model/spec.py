@@ -106,10 +106,13 @@ class Parameter:
 @dataclass
 class Reference:
     """A value bound per segment from a column of the trim stage's segment table; `shared`: one
-    value (the mean over the segments prepared together) for all of them."""
+    value (the mean over the segments prepared together) for all of them; `value`: the shared
+    value fixed (an identified model records the one it was fitted with, so that flown on other
+    segments it stays the model that was identified)."""
 
     column: str
     shared: bool = False
+    value: float | None = None
 
 
 @dataclass
@@ -419,16 +422,22 @@ class _Loader:
             if not isinstance(v, dict):
                 self.fail(f"{where}: expected a column name of the trim stage's segment table, "
                           "e.g. alpha_ref = \"alpha_trim\", or { column = \"...\", shared = true }")
-            unknown = set(v) - {"column", "shared"}
+            unknown = set(v) - {"column", "shared", "value"}
             if unknown:
-                self.fail(f"{where}: unknown key '{sorted(unknown)[0]}' (column, shared)")
+                self.fail(f"{where}: unknown key '{sorted(unknown)[0]}' (column, shared, value)")
             col = v.get("column")
             if not isinstance(col, str) or not NAME_RE.match(col):
                 self.fail(f"{where}: column {col!r}: expected a column name of the segment table")
             shared = v.get("shared", False)
             if not isinstance(shared, bool):
                 self.fail(f"{where}: shared must be true or false")
-            out[k] = Reference(col, shared)
+            value = v.get("value")
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                                      or not math.isfinite(value)):
+                self.fail(f"{where}: value {value!r}: expected a finite number")
+            if value is not None and not shared:
+                self.fail(f"{where}: value fixes a shared reference: give shared = true with it")
+            out[k] = Reference(col, shared, None if value is None else float(value))
         return out
 
     def estimation(self, states: dict) -> dict:

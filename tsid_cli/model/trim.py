@@ -113,7 +113,8 @@ def trim(model, condition: dict, theta: np.ndarray) -> TrimResult:
     e_lo, e_hi = cfg.get("elevator_range", [-0.5, 0.5])
     t_lo, t_hi = cfg.get("thrust_range", [0.0, np.inf])
 
-    channels = {k: float(v) for k, v in condition.items() if k in readable}
+    channels = {k: r.value for k, r in spec.references.items() if r.value is not None}
+    channels.update({k: float(v) for k, v in condition.items() if k in readable})
     exo = _exo_values(model, channels)
     ie, it = model.exo.index(elev), model.exo.index(thr)
     geo = spec.aircraft
@@ -258,7 +259,8 @@ def _trim_reduced(model, condition: dict, theta: np.ndarray) -> TrimResult:
     a_lo, a_hi = cfg.get("alpha", [-0.2, 0.35])
     e_lo, e_hi = cfg.get("elevator_range", [-0.5, 0.5])
     t_lo, t_hi = cfg.get("thrust_range", [0.0, np.inf])
-    channels = {k: float(v) for k, v in condition.items() if k in readable}
+    channels = {k: r.value for k, r in spec.references.items() if r.value is not None}
+    channels.update({k: float(v) for k, v in condition.items() if k in readable})
     exo = _exo_values(model, channels)
     col = {}
     for j, n in enumerate(model.exo):

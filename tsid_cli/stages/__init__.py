@@ -27,7 +27,7 @@ from typing import Any
 from .. import schema
 from ..errors import TsidError
 
-PLANNED = ("increment-identify",)  # named in the docs, not built yet
+PLANNED: tuple[str, ...] = ()  # named in the docs, not built yet
 # the process's order where the needs leave it open (diagnose reads any model, so no need puts
 # it after the identification stages); stages not named here follow by name
 PROCESS = ("ingest", "calibrate", "trim", "point-identify", "multipoint-identify", "increment-identify",

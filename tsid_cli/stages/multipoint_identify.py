@@ -154,7 +154,7 @@ def run(ctx: StageContext) -> None:
     for w in fit.warnings:
         ctx.warn(f"{FIT}: {w}")
     database = load_model(model_path)
-    db = identified(database, fit, segments)
+    db = identified(database, fit, segments, database.shared_references(segments, names))
     ctx.out("database.toml").write_text(db.spec.source, encoding="utf-8")
 
     est = pd.DataFrame([{"parameter": n, "kind": fit.kinds[j], "value": r.value[j], "std": r.std[j],
@@ -189,9 +189,10 @@ def run(ctx: StageContext) -> None:
 RANGE = {"alpha": "alpha", "mach": "mach", "flap": "flap", "h": "h", "v_tas": "v_tas"}
 
 
-def identified(model, fit, segments: list[dict]):
-    """The model with the fit's estimates and colored-residual sigmas (`std`) and an [identified]
-    table (stage, fit, std, colored, converged, segments, range of alpha, mach, flap, h, v_tas)."""
+def identified(model, fit, segments: list[dict], references: dict[str, float] | None = None):
+    """The model with the fit's estimates and colored-residual sigmas (`std`), an [identified]
+    table (stage, fit, std, colored, converged, segments, range of alpha, mach, flap, h, v_tas)
+    and its shared references fixed at the values of the fit (`references`)."""
     r = fit.result
     est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
     values = {r.names[j]: float(r.value[j]) for j in est}
@@ -204,7 +205,7 @@ def identified(model, fit, segments: list[dict]):
             ranges[key] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": FIT, "std": "std_corrected", "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
-    return model.with_values(values, std, ident)
+    return model.with_values(values, std, ident, references)
 
 
 def theta_cov(db, fit) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,7 +241,9 @@ def references_of(db, table) -> dict[str, float]:
     """Values of the database's shared [references] over the fitted segments (column means)."""
     out = {}
     for k, ref in db.spec.references.items():
-        if ref.column in table.columns:
+        if ref.value is not None:
+            out[k] = ref.value
+        elif ref.column in table.columns:
             out[k] = float(np.nanmean(table[ref.column].to_numpy(dtype=float)))
     return out
 

@@ -587,8 +587,9 @@ def sigma_columns(fit) -> dict[str, np.ndarray]:
 
 def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> str:
     """The fit's model file with the estimated values and their default sigmas (`std`, the column
-    DEFAULT_SIGMA names) filled in and an [identified] table: stage, fit, which sigma `std` holds, the segments and
-    the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample)."""
+    DEFAULT_SIGMA names) filled in, an [identified] table: stage, fit, which sigma `std` holds, the segments and
+    the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample), and the
+    shared references fixed at the values of the fit."""
     from ..model import load_model
 
     model = load_model(model_path)
@@ -604,7 +605,8 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
             ranges[ch] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": label, "std": DEFAULT_SIGMA, "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
-    return model.with_values(values, std, ident).spec.source
+    refs = model.shared_references(segments, list(fit.segment_names))
+    return model.with_values(values, std, ident, refs).spec.source
 
 
 def _file_name(label: str) -> str:
