@@ -512,7 +512,7 @@ def increment_identify(
                       ("sigma", "right"), ("unit", "left")]:
         table.add_column(col, justify=just, no_wrap=True)
     for r in inc.itertuples():
-        sigma = "" if r.std_corrected is None or r.std_corrected != r.std_corrected else f"{r.std_corrected:.2g}"
+        sigma = "" if r.std_total is None or r.std_total != r.std_total else f"{r.std_total:.2g}"
         table.add_row(r.group, r.effect, r.parameter, f"{r.value:.5g}", sigma, r.unit or "-")
     out.print(table)
     for r in ev.itertuples():

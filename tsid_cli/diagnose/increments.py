@@ -16,7 +16,10 @@ settings) -> Result`: the basic model flown on the group's segments with only th
 parameters (initial states, output biases) fitted ("neglecting" the effect), then with each
 effect's parameters estimated in turn ("accounting for" it); per step the corrected
 likelihood-ratio and Wald evidence of that effect, and the share of the excess over the noise
-floor that closed. Parameter names in the model are `<group>_<effect>_<parameter>`
+floor that closed. Sigmas: `std_corrected` (colored residuals, the data's share), `std_base`
+(the basic model's own uncertainty carried over: its std and [identified.correlation],
+estimation.calibration.propagate_parameters) and `std_total` (both in quadrature; what the
+database's `std` holds). Parameter names in the model are `<group>_<effect>_<parameter>`
 (`<group>_<parameter>` in a group of one effect).
 """
 
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TsidError
+from ..estimation.calibration import propagate_parameters
 from . import build as B
 from . import fit as F
 from .library import Candidate, candidates_of, load_library
@@ -79,6 +83,7 @@ class Result:
     neglecting: F.Run
     steps: list[Step]
     notes: list[str] = field(default_factory=list)
+    base: object = None          # estimation.calibration.Calibration: the basic model's share
 
     @property
     def accounting(self) -> F.Run:
@@ -98,10 +103,15 @@ class Result:
             for n in b.params:
                 i = r.names.index(n)
                 p = b.model.parameters[b.model.param_names.index(n)]
+                free = bool(r.free[i])
+                base = float(self.base.std[i]) if free and self.base is not None and np.isfinite(self.base.std[i]) \
+                    else (0.0 if free else None)
                 rows.append({"group": self.group.name, "effect": st.effect, "parameter": b.local[n], "name": n,
-                             "value": float(r.value[i]), "std": float(r.std[i]) if r.free[i] else None,
-                             "std_corrected": float(r.std_corrected[i]) if r.free[i] else None,
-                             "unit": p.unit, "description": p.description, "free": bool(r.free[i])})
+                             "value": float(r.value[i]), "std": float(r.std[i]) if free else None,
+                             "std_corrected": float(r.std_corrected[i]) if free else None,
+                             "std_base": base,
+                             "std_total": float(np.hypot(r.std_corrected[i], base)) if free else None,
+                             "unit": p.unit, "description": p.description, "free": free})
         return rows
 
 
@@ -225,15 +235,23 @@ def identify(group: Group, base, data: B.Data, names: list[str], library: dict[s
         current = r
     if not steps:
         raise TsidError(f"increment group '{group.name}': no effect could be estimated ({'; '.join(notes)})")
-    return Result(group, data, before, steps, notes)
+    base_names, base_cov = base.covariance()
+    share = None
+    if base_names:
+        share = propagate_parameters(current.model, current.data, current.fit, base_names, base_cov)
+        notes += share.warnings
+    else:
+        notes.append("the basic model has no sigmas (std): its uncertainty is not in the increments' sigmas")
+    return Result(group, data, before, steps, notes, share)
 
 
 def with_group(model, result: Result):
-    """`model` with the group's effects added (their estimates as values, colored sigmas as std);
+    """`model` with the group's effects added (their estimates as values, `std_total` as std);
     builds each effect again on `model` with the group's data."""
     r = result.accounting
     values, std = {}, {}
     res = r.fit.result
+    total = {e["name"]: e["std_total"] for e in result.estimates()}
     for st in result.steps:
         b = B.build(st.built.candidate, model, result.data)
         model = b.model
@@ -241,7 +259,7 @@ def with_group(model, result: Result):
             i = res.names.index(n)
             values[n] = float(res.value[i])
             if res.free[i]:
-                std[n] = float(res.std_corrected[i])
+                std[n] = float(total[n])
     return model.with_values(values, std)
 
 

@@ -22,6 +22,8 @@ calibrated flight, with the errors' names and covariance (calibrate's layer: it 
 (J [P, n_e] in parameter units per error unit, Cov_cal [P, P], std [P]; NaN for fixed
 parameters). The same function serves any output-error fit of a model file (point, multipoint
 and increment stages).
+`propagate_parameters(model, data, fit, names, cov)`: the same step for model parameters a fit
+held at values estimated before (an increment's basic model), `cov` their covariance.
 """
 
 from __future__ import annotations
@@ -99,6 +101,52 @@ def propagate_calibration(model, data, fit, segments: list[dict], moves: list[li
         de = np.where(data.mask[..., None], (np.nan_to_num(data_i.z) - np.nan_to_num(data.z)) - (y_i - y0), 0.0)
         jac[idx, i] = cov_f @ np.einsum("snyk,sny->k", w, de) / h
     return _result(errors, jac, cov_e, r, warnings)
+
+
+def propagate_parameters(model, data, fit, names: list[str], cov: np.ndarray) -> Calibration:
+    """Covariance of `fit`'s estimates from model parameters it held fixed at values that are
+    themselves estimates (an increment on a basic model identified before): `names` those
+    parameters, `cov` [n, n] their covariance. The same Gauss-Newton step as for a sensor error,
+    with the data unmoved: d(theta) / d(b_j) = -M^-1 sum S^T R^-1 dy_j / h_j, each b_j moved by
+    its sigma h_j in one batch simulation; Cov = J cov J^T. Returned as a `Calibration` whose
+    `errors` are the parameters' names."""
+    from .inputnoise import fit_sensitivities
+
+    r = fit.result
+    n_par, n_b = len(r.names), len(names)
+    idx = np.flatnonzero(r.free)
+    jac = np.full((n_par, n_b), np.nan)
+    warnings: list[str] = []
+    sens = fit_sensitivities(model, data, fit, fit.options.rel_step) if len(idx) and n_b else None
+    if sens is None:
+        if len(idx) and n_b:
+            warnings.append("base parameters: a perturbation diverges at the estimate; their share not computed")
+        return _result(list(names), jac, cov, r, warnings)
+    w = sens * (data.mask[..., None] / r.r)[..., None]
+    cov_f = np.nan_to_num(r.cov[np.ix_(idx, idx)])
+    p = len(model.param_names)
+    h = np.sqrt(np.maximum(np.diag(np.asarray(cov, float)), 0.0))
+    cols = [model.param_names.index(n) for n in names]
+    batch = np.repeat(r.value[None, :p], 1 + n_b, axis=0)
+    for j, c in enumerate(cols):
+        batch[1 + j, c] += h[j]
+    x0 = None if fit.x0 is None else np.repeat(fit.x0[None], 1 + n_b, axis=0)
+    with np.errstate(all="ignore"):
+        res = model.simulate(batch, data, x0=x0, detail=False)
+    y = np.asarray(res.y, float)
+    bad = np.asarray(res.diverged).reshape(1 + n_b, -1).any(axis=1)
+    if bad[0]:
+        warnings.append("base parameters: the fit's simulation diverges at the estimate; their share not computed")
+        return _result(list(names), jac, cov, r, warnings)
+    for j in range(n_b):
+        if bad[1 + j] or not h[j] > 0:
+            if bad[1 + j]:
+                warnings.append(f"base parameters: the simulation diverges with {names[j]} moved; left out")
+            jac[idx, j] = 0.0
+            continue
+        dy = np.where(data.mask[..., None], y[1 + j] - y[0], 0.0)
+        jac[idx, j] = -cov_f @ np.einsum("snyk,sny->k", w, dy) / h[j]
+    return _result(list(names), jac, cov, r, warnings)
 
 
 def _simulate(model, data, fit, theta: np.ndarray) -> np.ndarray | None:

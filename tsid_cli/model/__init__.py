@@ -4,16 +4,18 @@ Public API: `load_model(path) -> Model` (also `model_from_text`; `model_files(pa
 the files it includes; `TRIM_ROW`: the segment key holding its trim-table row); `Model` (kind, parameters,
 param_names, theta0, free, lower, upper, states, inputs, exo, outputs, signals, variables, terms,
 options, spec; prepare, simulate, initial_state, evaluate -> `Point`, trim -> `TrimResult`,
-local_derivatives, with_terms -> Model, with_values -> Model); `Parameter`, `Prepared`,
+local_derivatives, with_terms -> Model, with_values -> Model, covariance, shared_references); `Parameter`, `Prepared`,
 `SimResult` (with `terms`), `Point`, `Spec`, `TrimResult`; `toml_text(doc)` writes a model file's
-tables as TOML text. Everything else in the package is internal.
+tables as TOML text; `correlation_table(names, cov)` the [identified.correlation] of a fit.
+Everything else in the package is internal.
 """
 
 from .core import TRIM_ROW, Model, Prepared, load_model, model_files, model_from_text
+from .extend import correlation_table
 from .extend import dumps as toml_text
 from .spec import Parameter, Spec
 from .system import Point, SimResult
 from .trim import TrimResult
 
-__all__ = ["TRIM_ROW", "Model", "Parameter", "Point", "Prepared", "SimResult", "Spec", "TrimResult", "load_model",
-           "model_files", "model_from_text", "toml_text"]
+__all__ = ["TRIM_ROW", "Model", "Parameter", "Point", "Prepared", "SimResult", "Spec", "TrimResult",
+           "correlation_table", "load_model", "model_files", "model_from_text", "toml_text"]

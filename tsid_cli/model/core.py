@@ -14,6 +14,7 @@ and parameters (extend.py). Bad data raises a one-line `TsidError` naming segmen
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -386,6 +387,25 @@ class Model:
         from .extend import with_terms
 
         return with_terms(self, terms, parameters, definitions, signals, candidate)
+
+    def covariance(self, names: list[str] | None = None) -> tuple[list[str], np.ndarray]:
+        """The parameters with a finite `std` (or `names`) and their covariance [n, n] (parameter
+        units): std and the [identified.correlation] the identifying stage wrote (parameters it
+        does not name uncorrelated)."""
+        by = {p.name: p for p in self.spec.parameters}
+        names = [n for n in (names or list(by)) if math.isfinite(by[n].std)]
+        sd = np.array([by[n].std for n in names])
+        corr = np.eye(len(names))
+        tab = self.spec.identified.get("correlation")
+        if tab:
+            at = {n: i for i, n in enumerate(tab["parameters"])}
+            m = np.asarray(tab["matrix"], float)
+            idx = [at.get(n) for n in names]
+            for a, i in enumerate(idx):
+                for b, j in enumerate(idx):
+                    if i is not None and j is not None and a != b:
+                        corr[a, b] = m[i, j]
+        return names, corr * np.outer(sd, sd)
 
     def with_values(self, values: dict | None = None, std: dict | None = None,
                     identified: dict | None = None, references: dict | None = None) -> Model:

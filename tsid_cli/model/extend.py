@@ -157,6 +157,19 @@ def with_values(model, values: dict | None = None, std: dict | None = None, iden
     return model_from_text(dumps(doc), spec.path)
 
 
+def correlation_table(names: list[str], cov) -> dict:
+    """[identified.correlation] of parameters `names` from their covariance [n, n]: the
+    correlation matrix rounded to 4 decimals (what the model file shows)."""
+    import numpy as np
+
+    c = np.nan_to_num(np.asarray(cov, float))
+    sd = np.sqrt(np.maximum(np.diag(c), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(np.outer(sd, sd) > 0, c / np.outer(sd, sd), 0.0)
+    np.fill_diagonal(r, 1.0)
+    return {"parameters": list(names), "matrix": [[round(float(x), 4) for x in row] for row in np.clip(r, -1, 1)]}
+
+
 def _parameter(name: str, p, fail):
     if isinstance(p, Parameter):
         entry = {k: v for k, v in asdict(p).items() if k != "name"}

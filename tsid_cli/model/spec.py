@@ -471,6 +471,16 @@ class _Loader:
         for k, v in tab.get("range", {}).items():
             if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int | float) for x in v)):
                 self.fail(f"[identified.range] {k}: expected [lowest, highest]")
+        if "correlation" in tab:
+            corr = tab["correlation"]
+            names = corr.get("parameters") if isinstance(corr, dict) else None
+            matrix = corr.get("matrix") if isinstance(corr, dict) else None
+            n = len(names) if isinstance(names, list) else -1
+            if not (n > 0 and all(isinstance(x, str) for x in names) and isinstance(matrix, list)
+                    and len(matrix) == n and all(isinstance(row, list) and len(row) == n and
+                                                 all(isinstance(x, int | float) for x in row) for row in matrix)):
+                self.fail("[identified.correlation]: expected parameters = [names] and matrix = [[...]] "
+                          "(one row of that many numbers per parameter)")
         return dict(tab)
 
     def constants(self) -> dict[str, float]:

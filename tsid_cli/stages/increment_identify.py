@@ -11,10 +11,11 @@ file; default the database of multipoint-identify), `where` (a filter over the s
 every group's own filter is combined with), the nuisance parameters `x0_states` and `biases`,
 `colored`, `alpha` (significance level of the evidence), `tol`, `max_iter`, `figures`, `dt` (s).
 Makes `increments` in WORK/increment-identify/: `database.toml` (the basic model with every
-group's increments, their estimates as values and colored-residual sigmas as `std`, and an
-[identified] table), `models/<group>.toml` (the group's basic model with its increments),
-`increments.parquet` (group, effect, parameter, name in the model, value, std, std_corrected,
-unit, description), `fits.parquet` (per group, model neglecting / accounting for the effects,
+group's increments, their estimates as values and `std_total` as `std`, and an [identified]
+table), `models/<group>.toml` (the group's basic model with its increments),
+`increments.parquet` (group, effect, parameter, name in the model, value, std (Cramer-Rao),
+std_corrected (colored residuals), std_base (the basic model's uncertainty carried over),
+std_total (both), unit, description), `fits.parquet` (per group, model neglecting / accounting for the effects,
 segment and output: n, rms and noise floor in output units, theil), `evidence.parquet` (per group
 and effect: LR and Wald statistics corrected for colored residuals, p-values, the share of the
 excess over the noise floor closed), `summary.json` and `figures/<group>_<segment>.png`
@@ -47,8 +48,8 @@ INCREMENTS = Artefact("increments", "the configuration increments on the fixed b
                                          "increments"),
                           "increments": Part("increments.parquet", "one row per increment parameter",
                                              columns={"group": "", "effect": "", "parameter": "", "name": "",
-                                                      "value": "", "std": "", "std_corrected": "", "unit": "",
-                                                      "description": "", "free": ""}),
+                                                      "value": "", "std": "", "std_corrected": "", "std_base": "",
+                                                      "std_total": "", "unit": "", "description": "", "free": ""}),
                           "fits": Part("fits.parquet", "per group, model (neglecting / accounting for), segment "
                                        "(and 'all') and output: n, rms, noise floor (output unit), theil",
                                        columns={"group": "", "model": "", "segment": "", "output": "", "n": "1",
@@ -199,14 +200,14 @@ def _write(ctx: StageContext, results: list, summary: dict, database, bases: dic
                        "p_lr": e["p_lr"], "wald": e["wald"], "p_wald": e["p_wald"],
                        "significant": bool(e["significant"]), "share_closed": st.share})
         own = with_group(bases[g.name], res)
-        ident = {"stage": NAME, "fit": g.name, "std": "std_corrected", "colored": p["colored"],
+        ident = {"stage": NAME, "fit": g.name, "std": "std_total", "colored": p["colored"],
                  "base": "point-identify:" + g.base_fit if g.base_fit else "base",
                  "segments": list(res.neglecting.names), "range": _range(res.neglecting.segments)}
         ctx.out(f"models/{g.name}.toml").write_text(own.with_values(identified=ident).spec.source, encoding="utf-8")
         if not g.base_fit:
             db = with_group(db, res)
     ranges = [_range(r.neglecting.segments) for r in results if not r.group.base_fit]
-    db_ident = {"stage": NAME, "fit": "database", "std": "std_corrected", "colored": p["colored"],
+    db_ident = {"stage": NAME, "fit": "database", "std": "std_total", "colored": p["colored"],
                 "groups": [r.group.name for r in results if not r.group.base_fit],
                 "increments_range": {g: r for g, r in zip((r.group.name for r in results if not r.group.base_fit),
                                                           ranges, strict=True)}}

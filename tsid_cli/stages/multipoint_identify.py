@@ -193,6 +193,8 @@ def identified(model, fit, segments: list[dict], references: dict[str, float] | 
     """The model with the fit's estimates and colored-residual sigmas (`std`), an [identified]
     table (stage, fit, std, colored, converged, segments, range of alpha, mach, flap, h, v_tas)
     and its shared references fixed at the values of the fit (`references`)."""
+    from ..model import correlation_table
+
     r = fit.result
     est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
     values = {r.names[j]: float(r.value[j]) for j in est}
@@ -205,6 +207,9 @@ def identified(model, fit, segments: list[dict], references: dict[str, float] | 
             ranges[key] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": FIT, "std": "std_corrected", "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
+    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
+    if cov is not None and est:
+        ident["correlation"] = correlation_table([r.names[j] for j in est], np.asarray(cov)[np.ix_(est, est)])
     return model.with_values(values, std, ident, references)
 
 

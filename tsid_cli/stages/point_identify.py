@@ -590,7 +590,7 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
     DEFAULT_SIGMA names) filled in, an [identified] table: stage, fit, which sigma `std` holds, the segments and
     the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample), and the
     shared references fixed at the values of the fit."""
-    from ..model import load_model
+    from ..model import correlation_table, load_model
 
     model = load_model(model_path)
     r = fit.result
@@ -605,6 +605,9 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
             ranges[ch] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": label, "std": DEFAULT_SIGMA, "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
+    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
+    if cov is not None and est:
+        ident["correlation"] = correlation_table([r.names[j] for j in est], np.asarray(cov)[np.ix_(est, est)])
     refs = model.shared_references(segments, list(fit.segment_names))
     return model.with_values(values, std, ident, refs).spec.source
 
