@@ -76,3 +76,36 @@ def test_no_moves_no_calibration_sigma(tc3):
     cal = propagate_calibration(model, data, base, segs, [[{}] for _ in segs], np.eye(1) * 1e-6, ["bias_x"])
     assert np.all(cal.std[base.result.free] == 0.0)
     assert dataclasses.asdict(cal)["errors"] == ["bias_x"]
+
+
+def test_held_parameters_propagate_as_refitting_with_them_moved(tc3):
+    """propagate_parameters: parameters a fit holds at earlier estimates (an increment's basic
+    model) moved by their sigmas against refits with them moved, and Cov = J C J^T."""
+    from tsid_cli.estimation.calibration import propagate_parameters
+
+    model, segs, _ = tc3
+    held = ["Lp", "Nr"]
+    opt = fit_options({"input_noise": False, "tol": 1e-10, "max_iter": 30, "fix": held}, "tc3")
+    data = model.prepare(segs, names=FLIGHTS, dt=0.04)
+
+    def fit(values):
+        o = dataclasses.replace(opt, values=values)
+        return run_fit(model, data, o, FLIGHTS)
+
+    every = run_fit(model, data, fit_options({"input_noise": False, "tol": 1e-10, "max_iter": 30}, "tc3"),
+                    FLIGHTS)
+    at = {n: float(every.result.value[model.param_names.index(n)]) for n in held}   # held at earlier estimates
+    start = fit(at)
+    sig = np.array([0.02, 0.01])
+    cov = np.array([[1.0, -0.4], [-0.4, 1.0]]) * np.outer(sig, sig)
+    prop = propagate_parameters(model, data, start, held, cov)
+    free = start.result.free
+    for i, n in enumerate(held):
+        brute = (fit({**at, n: at[n] + sig[i]}).result.value - start.result.value) / sig[i]
+        # agree to 3 % or to a tenth of the parameter's own sigma (the refit re-weights through R)
+        miss = np.abs(prop.jacobian[:, i] - brute) * sig[i] - (0.03 * np.abs(brute) * sig[i] + 0.1 * start.result.std)
+        assert np.all(miss[free] < 0), (n, prop.jacobian[:, i], brute)
+        assert np.isnan(prop.jacobian[~free, i]).all()
+    j = np.nan_to_num(prop.jacobian)
+    assert np.allclose(prop.std[free], np.sqrt(np.diag(j @ cov @ j.T))[free])
+    assert prop.errors == held and np.all(prop.std[free] > 0)

@@ -18,8 +18,11 @@ effect's parameters estimated in turn ("accounting for" it); per step the correc
 likelihood-ratio and Wald evidence of that effect, and the share of the excess over the noise
 floor that closed. Sigmas: `std_corrected` (colored residuals, the data's share), `std_base`
 (the basic model's own uncertainty carried over: its std and [identified.correlation],
-estimation.calibration.propagate_parameters) and `std_total` (both in quadrature; what the
-database's `std` holds). Parameter names in the model are `<group>_<effect>_<parameter>`
+estimation.calibration.propagate_parameters), `std_calibration` (the sensor errors' covariance
+of calibrate, with the basic model held) and `std_total` (the three in quadrature; what the
+database's `std` holds). Where the basic model was identified on flights corrected with the same
+sensor errors, its share and the calibration's partly cancel: std_total is then an upper bound.
+Parameter names in the model are `<group>_<effect>_<parameter>`
 (`<group>_<parameter>` in a group of one effect).
 """
 
@@ -34,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TsidError
-from ..estimation.calibration import propagate_parameters
+from ..estimation.calibration import propagate_calibration, propagate_parameters
 from . import build as B
 from . import fit as F
 from .library import Candidate, candidates_of, load_library
@@ -84,6 +87,7 @@ class Result:
     steps: list[Step]
     notes: list[str] = field(default_factory=list)
     base: object = None          # estimation.calibration.Calibration: the basic model's share
+    calibration: object = None   # the same for the calibration's sensor errors
 
     @property
     def accounting(self) -> F.Run:
@@ -104,15 +108,19 @@ class Result:
                 i = r.names.index(n)
                 p = b.model.parameters[b.model.param_names.index(n)]
                 free = bool(r.free[i])
-                base = float(self.base.std[i]) if free and self.base is not None and np.isfinite(self.base.std[i]) \
-                    else (0.0 if free else None)
+                base, cal = (_share(x, i) if free else None for x in (self.base, self.calibration))
+                total = float(np.sqrt(r.std_corrected[i] ** 2 + base**2 + cal**2)) if free else None
                 rows.append({"group": self.group.name, "effect": st.effect, "parameter": b.local[n], "name": n,
                              "value": float(r.value[i]), "std": float(r.std[i]) if free else None,
                              "std_corrected": float(r.std_corrected[i]) if free else None,
-                             "std_base": base,
-                             "std_total": float(np.hypot(r.std_corrected[i], base)) if free else None,
+                             "std_base": base, "std_calibration": cal, "std_total": total,
                              "unit": p.unit, "description": p.description, "free": free})
         return rows
+
+
+def _share(term, i: int) -> float:
+    """A propagated term's sigma of parameter i (0 without the term)."""
+    return float(term.std[i]) if term is not None and np.isfinite(term.std[i]) else 0.0
 
 
 def load_increments(path: str | Path) -> tuple[list[Group], dict[str, Candidate]]:
@@ -188,8 +196,10 @@ def scoped(group: Group, cand: Candidate) -> Candidate:
 
 
 def identify(group: Group, base, data: B.Data, names: list[str], library: dict[str, Candidate],
-             settings: F.Settings, say=None) -> Result:
-    """The group's increments on the fixed basic model `base` (module doc)."""
+             settings: F.Settings, calibration: tuple | None = None, say=None) -> Result:
+    """The group's increments on the fixed basic model `base` (module doc); `calibration`: the
+    sensor errors the flights were corrected with, their covariance and the moves per segment
+    (stages.point_identify.calibration_moves), carried into `std_calibration`."""
     say = say or (lambda msg: None)
     say(f"{group.name}: the basic model on {len(names)} segments")
     before = F.run(base, data.segments, names, settings, dt=data.dt, label=f"{group.name}: neglecting")
@@ -242,7 +252,13 @@ def identify(group: Group, base, data: B.Data, names: list[str], library: dict[s
         notes += share.warnings
     else:
         notes.append("the basic model has no sigmas (std): its uncertainty is not in the increments' sigmas")
-    return Result(group, data, before, steps, notes, share)
+    cal = None
+    if calibration is not None:
+        errors, cov_e, moves = calibration
+        cal = propagate_calibration(current.model, current.data, current.fit, current.segments, moves, cov_e,
+                                    errors)
+        notes += cal.warnings
+    return Result(group, data, before, steps, notes, share, cal)
 
 
 def with_group(model, result: Result):

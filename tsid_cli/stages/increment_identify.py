@@ -15,11 +15,12 @@ group's increments, their estimates as values and `std_total` as `std`, and an [
 table), `models/<group>.toml` (the group's basic model with its increments),
 `increments.parquet` (group, effect, parameter, name in the model, value, std (Cramer-Rao),
 std_corrected (colored residuals), std_base (the basic model's uncertainty carried over),
-std_total (both), unit, description), `fits.parquet` (per group, model neglecting / accounting for the effects,
-segment and output: n, rms and noise floor in output units, theil), `evidence.parquet` (per group
-and effect: LR and Wald statistics corrected for colored residuals, p-values, the share of the
-excess over the noise floor closed), `summary.json` and `figures/<group>_<segment>.png`
-("neglecting" against "accounting for" the effect, the seed's Figs. 3/5, 6, 7, 8).
+std_calibration (the calibration's), std_total (the three), unit, description), `fits.parquet`
+(per group, model neglecting / accounting for the effects, segment and output: n, rms and noise
+floor in output units, theil), `evidence.parquet` (per group and effect: LR and Wald statistics
+corrected for colored residuals, p-values, the share of the excess over the noise floor
+closed), `summary.json` and `figures/<group>_<segment>.png` ("neglecting" against "accounting
+for" the effect, the seed's Figs. 3/5, 6, 7, 8).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ INCREMENTS = Artefact("increments", "the configuration increments on the fixed b
                           "increments": Part("increments.parquet", "one row per increment parameter",
                                              columns={"group": "", "effect": "", "parameter": "", "name": "",
                                                       "value": "", "std": "", "std_corrected": "", "std_base": "",
-                                                      "std_total": "", "unit": "", "description": "", "free": ""}),
+                                                      "std_calibration": "", "std_total": "", "unit": "",
+                                                      "description": "", "free": ""}),
                           "fits": Part("fits.parquet", "per group, model (neglecting / accounting for), segment "
                                        "(and 'all') and output: n, rms, noise floor (output unit), theil",
                                        columns={"group": "", "model": "", "segment": "", "output": "", "n": "1",
@@ -132,7 +134,7 @@ def run(ctx: StageContext) -> None:
     from ..diagnose.fit import Settings
     from ..diagnose.increments import identify, load_increments, with_group
     from ..model import load_model
-    from .point_identify import load_segments, segment_table, select
+    from .point_identify import calibration_moves, load_segments, segment_table, select
 
     p = ctx.params
 
@@ -170,7 +172,7 @@ def run(ctx: StageContext) -> None:
         bases[g.name] = base
         names = list(sel["segment"])
         data = Data(segments, list(sel["flight"]), flights, dt)
-        res = identify(g, base, data, names, library, settings)
+        res = identify(g, base, data, names, library, settings, calibration_moves(sel, segments))
         for n in res.notes:
             ctx.warn(f"{g.name}: {n}")
         results.append(res)
