@@ -29,7 +29,8 @@ from tsid_cli.stages import calibrate, increment_identify, ingest, trim
 from tsid_cli.workspace import Workspace
 
 GEAR = "geardn_h16_v140_f00"
-TRUTH = tomllib.loads((TRANSALL / "truth.toml").read_text())["parameters"]
+TRUTH_FILE = tomllib.loads((TRANSALL / "truth.toml").read_text())
+TRUTH = TRUTH_FILE["parameters"]
 GEAR_TRUTH = {"dCL": "dCL_gear", "dCD": "dCD_gear", "dCm": "dCm_gear", "dCm_q": "dCm_q_gear",
               "dCY_beta": "dCY_beta_gear", "dCn_beta": "dCn_beta_gear"}
 
@@ -177,3 +178,62 @@ def test_covariance_from_std_and_the_identified_correlation():
     m = model.with_values(std={names[0]: 2.0, names[1]: 1.0}, identified=ident)
     got_names, got = m.covariance()
     assert got_names == names and np.allclose(got, cov)
+
+
+def _trim_balance(up: str, down: str) -> float:
+    """The pitching-moment increment a basic model without power effects needs at the gear-down
+    trim: both flights trimmed (the total moment zero, thrust included), so the increment is
+    -(Cm_alpha d_alpha + Cm_de d_de) with the truth's gear-up derivatives and the trims'
+    differences (the gear's own -0.012 plus the moment of the thrust it takes to fly the drag)."""
+    a, b = (json.loads((LOGS / "truth" / f"{f}.json").read_text()) for f in (up, down))
+    d = a["local_derivatives"]
+    return -(d["Cm_alpha"] * (b["trim"]["alpha"] - a["trim"]["alpha"])
+             + d["Cm_de"] * (b["trim"]["de"] - a["trim"]["de"]))
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    from tsid_cli.pipeline import run_pipeline
+
+    work = Workspace(tmp_path_factory.mktemp("inc-pipeline"))
+    run_pipeline(load_pipeline(TRANSALL), work)
+    inc = pd.read_parquet(work.stage_dir("increment-identify") / "increments.parquet")
+    return {(r.group, r.effect, r.parameter): r for r in inc[inc.free].itertuples()}
+
+
+@pytest.mark.slow
+def test_pipeline_increments_against_the_truth(pipeline):
+    """pipelines/transall/increments.toml over sample_logs: each increment within 3 std_total of
+    its true value (docs/increments.md has the table)."""
+    flap60 = np.radians(60.0)
+    km = float(TRUTH_FILE["constants"]["km"])              # tail volume
+    sb_lag = _truth("eta_H0") * km * _truth("a_H") * _truth("deps_dsb_flap") * flap60
+    truth = {
+        ("speedbrake_f00", "speedbrake", "dCL"): 0.0, ("speedbrake_f00", "speedbrake", "dCm"): 0.0,
+        ("speedbrake_f00", "sb_downwash", "dCm"): 0.0,          # the seed: no downwash change at flap 0
+        ("speedbrake_f60", "speedbrake", "dCL"): _truth("dCL_sb_flap") * flap60,
+        ("speedbrake_f60", "speedbrake", "dCm"): _truth("dCm_sb_flap") * flap60,
+        ("speedbrake_f60", "sb_downwash", "dCm"): sb_lag,
+        ("gear", "gear", "dCL"): _truth("dCL_gear"),
+        ("gear", "gear", "dCm"): _trim_balance("gearup_h16_v140_f00", GEAR),
+        ("gear", "gear", "dCm_q"): _truth("dCm_q_gear"),
+        ("gear_lateral", "gear", "dCY_beta"): _truth("dCY_beta_gear"),
+        ("gear_lateral", "gear", "dCn_beta"): _truth("dCn_beta_gear"),
+        ("ramp", "ramp", "dCY_beta"): _truth("dCY_beta_ramp"),
+        ("ramp", "ramp", "dCn_r"): _truth("dCn_r_ramp"),
+    }
+    assert set(truth) <= set(pipeline)
+    for key, value in truth.items():
+        r = pipeline[key]
+        assert abs(r.value - value) < 3 * r.std_total, (key, r.value, value, r.std_total)
+    # the gear's moment on a database without power effects is not the truth's dCm_gear
+    dcm = pipeline[("gear", "gear", "dCm")]
+    assert abs(dcm.value - _truth("dCm_gear")) > 5 * dcm.std_total
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="ramp dCn_beta 0.00045 (4.4 std_total, 0.5 % of Cn_beta) below the truth: "
+                   "not explained (docs/increments.md)")
+def test_pipeline_ramp_weathercock_increment(pipeline):
+    r = pipeline[("ramp", "ramp", "dCn_beta")]
+    assert abs(r.value - _truth("dCn_beta_ramp")) < 3 * r.std_total

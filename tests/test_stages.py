@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_order_follows_the_needs():
-    assert stages.names() == ["ingest", "calibrate", "trim", "point-identify", "multipoint-identify", "diagnose"]
+    assert stages.names() == ["ingest", "calibrate", "trim", "point-identify", "multipoint-identify",
+                              "increment-identify", "diagnose"]
     assert stages.order(["multipoint-identify", "trim", "point-identify", "ingest", "calibrate"]) == [
         "ingest", "calibrate", "trim", "point-identify", "multipoint-identify"]     # the guidance: estimates
     assert stages.order(["point-identify", "trim", "ingest"]) == ["ingest", "trim", "point-identify"]
@@ -90,12 +91,13 @@ def test_a_provider_that_has_not_run_is_named(tmp_path):
         stages.inputs(work, "trim", ["ingest", "calibrate", "trim"])
 
 
-def test_unknown_and_planned_stages():
+def test_unknown_and_planned_stages(monkeypatch):
     with pytest.raises(TsidError, match="unknown stage 'trimm'; stages are: ingest, calibrate, trim, point-identify, "
-                       "multipoint-identify, diagnose"):
+                       "multipoint-identify, increment-identify, diagnose"):
         stages.get("trimm")
-    with pytest.raises(TsidError, match="stage 'increment-identify' is not built yet"):
-        stages.get("increment-identify")
+    monkeypatch.setattr(stages, "PLANNED", ("flight-test-report",))
+    with pytest.raises(TsidError, match="stage 'flight-test-report' is not built yet"):
+        stages.get("flight-test-report")
 
 
 def test_outputs_are_the_declared_artefacts_with_their_columns(tmp_path):

@@ -210,7 +210,7 @@ def test_config_errors_of_any_stage_come_before_ingest_runs(pipe, tmp_path, text
     ('["ingest", "point-identify", "trim"]', "point-identify reads 'segments', which trim makes: list trim before"),
     ('["trim"]', "'stages': trim needs 'flights', made by ingest or calibrate: list one of them before trim"),
     ('["ingest", "ingest"]', "'stages' lists 'ingest' twice"),
-    ('["ingest", "increment-identify"]', "stage 'increment-identify' is not built yet"),
+    ('["ingest", "increment-identify"]', "increment-identify needs 'segments', made by trim: list one of them"),
 ])
 def test_stage_order_is_checked_against_the_needs(pipe, tmp_path, stages, message):
     (pipe / "pipeline.toml").write_text(f'stages = {stages}\nlogs = ["a.csv"]\n[ingest]\nchannels = "channels.toml"\n'
