@@ -59,12 +59,17 @@ def test_database_is_a_model_file_with_sigmas_and_the_condition_range(fast):
     seg = pd.read_parquet(fast.stage_dir("trim") / "segments.parquet")
     used = seg[seg.kind == "elevator_3211"]
     ident = db.spec.identified
-    assert ident["stage"] == "multipoint-identify" and ident["std"] == "std_corrected"
+    assert ident["stage"] == "multipoint-identify" and ident["std"] == "std_total_cal"
     assert sorted(ident["segments"]) == sorted(used.segment)
     by_name = {p.name: p for p in db.spec.parameters}
     for name in ("CN_a0", "CN_aM", "Cm_a0", "Cm_aM", "Cm_q", "Cm_de0", "CN_de0"):
         assert by_name[name].value == pytest.approx(est.value[name], rel=1e-12)
-        assert by_name[name].std == pytest.approx(est.std_corrected[name], rel=1e-12) and by_name[name].std > 0
+        assert by_name[name].std == pytest.approx(est.std_total_cal[name], rel=1e-12)
+        assert by_name[name].std >= est.std_corrected[name] > 0       # the calibration's share added
+    # the offsets follow the calibration's sensor errors (an alpha-vane bias moves CN0 by CN_alpha times it)
+    assert est.std_calibration["CN0"] > est.std_corrected["CN0"]
+    corr = ident["correlation"]
+    assert "CN_a0" in corr["parameters"] and len(corr["matrix"]) == len(corr["parameters"])
     assert np.isnan(by_name["Cm_aa"].std)                  # held: no sigma
     lo, hi = ident["range"]["mach"]
     assert lo < 0.34 and hi > 0.41                        # both conditions: Mach 0.33 and 0.42

@@ -14,9 +14,11 @@ parameter named like a local derivative), `guidance_fits` (a shell pattern over 
 labels; default every fit), `f_alpha` (significance level of the dependence F-tests, 0.05),
 `figures`, `dt` (s), `source`.
 Makes `database` in WORK/multipoint-identify/: `database.toml` (the global model file with the
-estimates as values, their colored-residual sigmas as `std` and an [identified] table: stage,
+estimates as values, their sigmas as `std` (std_total_cal: colored residuals and the
+calibration's sensor errors, as point-identify's default) and an [identified] table: stage,
 fit, which sigma `std` holds, segments, condition range of alpha rad, mach, flap rad, h m,
-v_tas m/s), `estimates.parquet` (parameter, kind, value, std, std_corrected, rel_std, unit, free),
+v_tas m/s), `estimates.parquet` (parameter, kind, value, std, std_corrected, std_calibration,
+std_total_cal, rel_std, unit, free),
 `fits.parquet` (per segment and output, plus 'all': n, rms, theil, r), `summary.json`,
 `conditions.parquet` (per point fit and guided parameter: its condition alpha rad, mach, h m,
 v_tas m/s, mass kg, xcg_mac % MAC, the point estimate and sigma, the global model's local derivative there and its
@@ -57,7 +59,8 @@ DATABASE = Artefact("database", "the basic aerodynamic database: a global model 
                      "[identified] table (docs/models.md)"),
     "estimates": Part("estimates.parquet", "one row per parameter (model, x0, bias)",
                       columns={"parameter": "", "kind": "", "value": "", "std": "", "std_corrected": "",
-                               "rel_std": "1", "unit": "", "free": ""}),
+                               "std_calibration": "", "std_total_cal": "", "rel_std": "1", "unit": "",
+                               "free": ""}),
     "fits": Part("fits.parquet", "per segment (and 'all') and output: n, rms (output unit), theil, r",
                  columns={"segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "r": ""}),
     "conditions": Part("conditions.parquet", "per point fit and guided parameter: condition, point estimate, the "
@@ -147,7 +150,7 @@ def run(ctx: StageContext) -> None:
                        f"[{NAME}]")
     model_path = str(ctx.path(p["model"]))
     try:
-        fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT)
+        fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT, PI.calibration_moves(table, segments))
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
     r = fit.result
@@ -157,8 +160,10 @@ def run(ctx: StageContext) -> None:
     db = identified(database, fit, segments, database.shared_references(segments, names))
     ctx.out("database.toml").write_text(db.spec.source, encoding="utf-8")
 
+    sig = PI.sigma_columns(fit)
     est = pd.DataFrame([{"parameter": n, "kind": fit.kinds[j], "value": r.value[j], "std": r.std[j],
-                         "std_corrected": r.std_corrected[j], "rel_std": r.rel_std[j], "unit": fit.units[j],
+                         "std_corrected": r.std_corrected[j], "std_calibration": sig["std_calibration"][j],
+                         "std_total_cal": sig["std_total_cal"][j], "rel_std": r.rel_std[j], "unit": fit.units[j],
                          "free": bool(r.free[j])} for j, n in enumerate(r.names)])
     rows = []
     n_seg = fit.mask.sum(axis=1)
@@ -198,14 +203,14 @@ def identified(model, fit, segments: list[dict], references: dict[str, float] | 
     r = fit.result
     est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
     values = {r.names[j]: float(r.value[j]) for j in est}
-    std = {r.names[j]: float(r.std_corrected[j]) for j in est}
+    std = {r.names[j]: float(PI.sigma_columns(fit)[PI.DEFAULT_SIGMA][j]) for j in est}
     ranges = {}
     for key, ch in RANGE.items():
         cols = [np.asarray(s[ch], float) for s in segments if ch in s]
         if cols:
             v = np.concatenate(cols)
             ranges[key] = [float(np.min(v)), float(np.max(v))]
-    ident = {"stage": NAME, "fit": FIT, "std": "std_corrected", "colored": r.colored,
+    ident = {"stage": NAME, "fit": FIT, "std": PI.DEFAULT_SIGMA, "colored": r.colored,
              "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
     cov = r.cov_corrected if r.cov_corrected is not None else r.cov
     if cov is not None and est:
