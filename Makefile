@@ -22,6 +22,7 @@ demo: $(STAMP)
 	@echo "  manoeuvre table    $(WORK)/trim/segments.parquet"
 	@echo "  local derivatives  $(WORK)/point-identify/estimates.parquet, figures in $(WORK)/point-identify/figures/"
 	@echo "  global model       $(WORK)/multipoint-identify/database.toml, figures in $(WORK)/multipoint-identify/figures/"
+	@echo "  increments         $(WORK)/increment-identify/database.toml, figures in $(WORK)/increment-identify/figures/"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
