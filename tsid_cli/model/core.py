@@ -14,6 +14,7 @@ and parameters (extend.py). Bad data raises a one-line `TsidError` naming segmen
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -203,11 +204,20 @@ class Model:
         return Prepared(t=tt, u=E[:, :, :nu], z=z, mask=mask, dt=dt, n=n, names=labels, E=E,
                         first=first, has_z=has_z)
 
+    def shared_references(self, segments: list[dict], names: list[str] | None = None) -> dict[str, float]:
+        """The shared [references]' values over these segments (what a fit on them used)."""
+        labels = names or [f"segment {i + 1}" for i in range(len(segments))]
+        vals = self._reference_values(segments, labels)
+        return {n: float(vals[n][0]) for n, r in self.spec.references.items() if r.shared}
+
     def _reference_values(self, segs: list[dict], labels: list[str]) -> dict[str, np.ndarray]:
         """[references] name -> [S] values from each segment's trim-table row (shared ones: the
-        mean over the segments)."""
+        mean over the segments, or their fixed value)."""
         out = {}
         for n, ref in self.spec.references.items():
+            if ref.value is not None:
+                out[n] = np.full(len(segs), ref.value)
+                continue
             vals = np.empty(len(segs))
             what = f"{self.path}: [references] {n} = '{ref.column}'"
             for i, (seg, lab) in enumerate(zip(segs, labels, strict=True)):
@@ -378,13 +388,32 @@ class Model:
 
         return with_terms(self, terms, parameters, definitions, signals, candidate)
 
+    def covariance(self, names: list[str] | None = None) -> tuple[list[str], np.ndarray]:
+        """The parameters with a finite `std` (or `names`) and their covariance [n, n] (parameter
+        units): std and the [identified.correlation] the identifying stage wrote (parameters it
+        does not name uncorrelated)."""
+        by = {p.name: p for p in self.spec.parameters}
+        names = [n for n in (names or list(by)) if math.isfinite(by[n].std)]
+        sd = np.array([by[n].std for n in names])
+        corr = np.eye(len(names))
+        tab = self.spec.identified.get("correlation")
+        if tab:
+            at = {n: i for i, n in enumerate(tab["parameters"])}
+            m = np.asarray(tab["matrix"], float)
+            idx = [at.get(n) for n in names]
+            for a, i in enumerate(idx):
+                for b, j in enumerate(idx):
+                    if i is not None and j is not None and a != b:
+                        corr[a, b] = m[i, j]
+        return names, corr * np.outer(sd, sd)
+
     def with_values(self, values: dict | None = None, std: dict | None = None,
-                    identified: dict | None = None) -> Model:
-        """A new compiled model with parameter values (and their std, an [identified] table)
-        written into the file; see extend.py."""
+                    identified: dict | None = None, references: dict | None = None) -> Model:
+        """A new compiled model with parameter values (and their std, an [identified] table, the
+        shared references' fixed values) written into the file; see extend.py."""
         from .extend import with_values
 
-        return with_values(self, values, std, identified)
+        return with_values(self, values, std, identified, references)
 
 
 def _rows(values, order: list[str], what: str, strict: bool) -> np.ndarray:

@@ -124,10 +124,12 @@ def _target(doc: dict, target: str, kind: str, fail) -> tuple[str, str]:
     return found[0], target
 
 
-def with_values(model, values: dict | None = None, std: dict | None = None, identified: dict | None = None):
+def with_values(model, values: dict | None = None, std: dict | None = None, identified: dict | None = None,
+                references: dict | None = None):
     """The model with parameter `values` {name: number} replaced, `std` {name: sigma in the
-    parameter's unit} written into each parameter's table and `identified` as the [identified]
-    table (replacing one already there), compiled (a new `Model`; `spec.source` is the file)."""
+    parameter's unit} written into each parameter's table, `identified` as the [identified]
+    table (replacing one already there) and the shared [references] in `references` {name:
+    number} fixed to those values, compiled (a new `Model`; `spec.source` is the file)."""
     from .core import model_from_text
 
     spec = model.spec
@@ -143,10 +145,29 @@ def with_values(model, values: dict | None = None, std: dict | None = None, iden
             entry = params[name] if isinstance(params[name], dict) else {"value": params[name]}
             entry["value" if what == "values" else "std"] = float(v)
             params[name] = entry
+    refs = doc.get("references", {})
+    for name, v in (references or {}).items():
+        if name not in refs:
+            raise TsidError(f"{label}: references: '{name}' is not a reference")
+        entry = refs[name] if isinstance(refs[name], dict) else {"column": refs[name]}
+        refs[name] = {**entry, "shared": True, "value": float(v)}
     if identified is not None:
         doc.pop("identified", None)
         doc["identified"] = identified
     return model_from_text(dumps(doc), spec.path)
+
+
+def correlation_table(names: list[str], cov) -> dict:
+    """[identified.correlation] of parameters `names` from their covariance [n, n]: the
+    correlation matrix rounded to 4 decimals (what the model file shows)."""
+    import numpy as np
+
+    c = np.nan_to_num(np.asarray(cov, float))
+    sd = np.sqrt(np.maximum(np.diag(c), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(np.outer(sd, sd) > 0, c / np.outer(sd, sd), 0.0)
+    np.fill_diagonal(r, 1.0)
+    return {"parameters": list(names), "matrix": [[round(float(x), 4) for x in row] for row in np.clip(r, -1, 1)]}
 
 
 def _parameter(name: str, p, fail):
