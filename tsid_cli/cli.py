@@ -71,10 +71,26 @@ def run_one(name: str, work: Path, config: dict | None = None, force: bool = Fal
 
     ws = Workspace(work)
     try:
-        outcome = run_alone(ws, name, config, base, told, overrides, detach=detach, force=force)
+        with progress_shown():
+            outcome = run_alone(ws, name, config, base, told, overrides, detach=detach, force=force)
     finally:
         print_notes(ws)
     return ws, stages.get(name), outcome
+
+
+@contextlib.contextmanager
+def progress_shown(quiet: bool = False):
+    """Progress of the stages run inside the block on stderr (tsid_cli/console.py): rich bars on
+    a terminal, timestamped lines on a pipe or in CI; nothing when `quiet`."""
+    from .common.progress import Progress, using
+    from .console import reporter
+
+    shown = Progress() if quiet else reporter(err_console)
+    try:
+        with using(shown):
+            yield shown
+    finally:
+        shown.close()
 
 
 def print_notes(ws) -> None:
@@ -100,7 +116,7 @@ def print_outcomes(outcomes, as_json: bool) -> None:
     table.add_column("status")
     table.add_column("seconds", justify="right")
     table.add_column("outputs")
-    style = {"ran": "green", "up to date": "cyan", "failed": "red"}
+    style = {"ran": "green", "up to date": "cyan", "failed": "red", "interrupted": "yellow"}
     for o in outcomes:
         shown = ", ".join(o.outputs[:4]) + (f" (+{len(o.outputs) - 4})" if len(o.outputs) > 4 else "")
         table.add_row(o.stage, f"[{style.get(o.status, '')}]{o.status}[/]", f"{o.seconds:.2f}", shown)
@@ -168,25 +184,21 @@ def simulate(
     as_json: JsonOpt = False,
 ) -> None:
     """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from .common.files import writable_dir
     from .simulate.run import simulate_campaign
 
     made = writable_dir(out_dir, "output folder (--out)")  # before minutes of simulation
-    with _removed_if_empty(made), Progress(
-            TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-            TimeElapsedColumn(), console=err_console, transient=True,
-            disable=as_json or not err_console.is_terminal) as bar:
-        tasks: dict[str, int] = {}
+    with _removed_if_empty(made), progress_shown() as shown:
+        shown.start("simulate")
+        try:
+            summary = simulate_campaign(campaign, out_dir, seed=seed, only=only, withhold=withhold,
+                                        compress=gzip, full=full, progress=shown)
+        except BaseException as err:
+            from .workspace import stopped_status
 
-        def report(stage: str, i: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=n)
-            bar.update(tasks[stage], completed=i)
-
-        summary = simulate_campaign(campaign, out_dir, seed=seed, only=only, withhold=withhold,
-                                    compress=gzip, full=full, progress=report)
+            shown.finish("simulate", stopped_status(err))
+            raise
+        shown.finish("simulate", "done")
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
         return
@@ -546,11 +558,8 @@ def run(
     log_paths = [Path(os.path.abspath(p)) for p in logs] if logs else None
     ws = Workspace(work)
     try:
-        with err_console.status("") as status:
-            outcomes = run_pipeline(
-                pipe, ws, logs=log_paths, only=only, force=force,
-                on_stage=lambda s: status.update(f"running {s} ..."),
-            )
+        with progress_shown():
+            outcomes = run_pipeline(pipe, ws, logs=log_paths, only=only, force=force)
     except BaseException as err:
         print_notes(ws)
         done = getattr(err, "outcomes", None)

@@ -20,6 +20,7 @@ in order; `run_alone` runs one stage with the settings of the pipeline that made
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,7 @@ from .workspace import (
     manifest_request,
     run_stage,
     staleness,
+    stopped_status,
 )
 
 TOP = {
@@ -122,7 +124,8 @@ def run_pipeline(
     skipping those up to date.
 
     A stage that raises stops the run: the exception propagates after the outcomes so far are
-    attached to it as `err.outcomes`.
+    attached to it as `err.outcomes` (the stopped stage's status "failed" for an error,
+    "interrupted" for Ctrl-C or a signal).
     """
     if only is not None and only not in pipeline.stages:
         raise TsidError(f"{pipeline.path}: stage '{only}' is not in this pipeline ({', '.join(pipeline.stages)})")
@@ -135,13 +138,15 @@ def run_pipeline(
         for stage in todo:
             if on_stage:
                 on_stage(stage)
+            t0 = time.perf_counter()
             try:
                 request = plan(pipeline, work, stage, logs)
                 outcomes.append(run_stage(work, request, registry.get(stage).run, force=force))
                 if len(outcomes) == 1:  # recorded once a stage is done: a failed first run leaves nothing
                     work.write_record(record_of(pipeline, work, logs))
             except BaseException as err:
-                outcomes.append(StageOutcome(stage, "failed", 0.0, [], message=str(err)))
+                outcomes.append(StageOutcome(stage, stopped_status(err), time.perf_counter() - t0, [],
+                                             message=str(err) if isinstance(err, Exception) else "interrupted"))
                 err.outcomes = outcomes  # type: ignore[attr-defined]
                 raise
     return outcomes

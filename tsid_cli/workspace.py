@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
+from .common import progress as progress_
 from .common.files import atomic_write, create, final_name, sha256_file, temporary
 from .errors import FileFault, TsidError, WorkspaceLocked, fault
 
@@ -102,7 +103,8 @@ class StageContext:
     `out(name)` returns a temporary path inside the stage folder; after the run function returns,
     every such file is renamed to `name`. `rows(name, n)` records a table's row count; `record`
     adds entries to the manifest (e.g. repairs done); `warn` adds a warning shown to the user;
-    `path(name)` is a file name of the params made absolute against the request's base.
+    `path(name)` is a file name of the params made absolute against the request's base;
+    `progress` is the run's progress reporter (common/progress.py; silent unless the CLI set one).
     """
 
     def __init__(self, work: Workspace, request: StageRequest):
@@ -115,6 +117,7 @@ class StageContext:
         self._rows: dict[str, int] = {}
         self.extra: dict[str, Any] = {}
         self.warnings: list[str] = []
+        self.progress = progress_.current()
 
     def out(self, name: str) -> Path:
         if name in self._tmp:
@@ -526,12 +529,16 @@ def run_stage(
     its stages. On any exception the temporary files are removed, the previous outputs and manifest
     stay as they were, and the exception propagates; an OSError (a full disk, a read-only
     folder, an unreadable input) becomes a FileFault naming the file or the stage folder.
+    The current progress reporter hears the stage start and finish ("interrupted" for Ctrl-C
+    or a signal, "failed" for an error).
     """
     t0 = time.perf_counter()
     reasons = ["forced"] if force else staleness(work, request)
+    told = progress_.current()
     if not reasons:
         old = work.read_manifest(request.stage) or {}
         work.note_stage(request.stage)
+        told.finish(request.stage, "up to date")
         return StageOutcome(
             request.stage, "up to date", time.perf_counter() - t0,
             [o["path"] for o in old.get("outputs", [])], manifest=old,
@@ -544,6 +551,7 @@ def run_stage(
     created = not ctx.dir.exists()
     staged = temporary(work.manifest_path(request.stage))
     renaming = False
+    told.start(request.stage)
     try:
         try:
             ctx.dir.mkdir(parents=True, exist_ok=True)
@@ -562,18 +570,26 @@ def run_stage(
             os.replace(staged, work.manifest_path(request.stage))
         except OSError as err:
             raise _write_fault(err, work, ctx.dir, request.stage, kept=not renaming) from err
-    except BaseException:
+    except BaseException as err:
         ctx._discard()
         with contextlib.suppress(OSError):
             staged.unlink()
         if created:
             _remove_empty_dirs(ctx.dir)
+        told.finish(request.stage, stopped_status(err))
         raise
     work.note_stage(request.stage)
+    told.finish(request.stage, "ran")
     return StageOutcome(
         request.stage, "ran", manifest["wall_seconds"], [o["path"] for o in outputs],
         message="; ".join(reasons), manifest=manifest, warnings=ctx.warnings,
     )
+
+
+def stopped_status(err: BaseException) -> str:
+    """A stage's status when `err` stopped it: "failed" for an error, "interrupted" for Ctrl-C,
+    a signal or an exit (exceptions that are not `Exception`s)."""
+    return "failed" if isinstance(err, Exception) else "interrupted"
 
 
 def _stage_file(path: Path, text: str) -> None:

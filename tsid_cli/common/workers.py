@@ -7,18 +7,27 @@ each worker, as it starts (`die_with_parent`), asks Linux for SIGKILL on its par
 (`prctl(PR_SET_PDEATHSIG)` through ctypes) and runs a watchdog thread that exits the worker once
 `os.getppid()` is no longer the parent (every POLL_S s; the portable fallback, and the moment
 between the fork and the prctl). Stages that fan work out to processes use it.
+
+`pool(workers, progress)` also relays the workers' fit steps (common/progress.note in a
+worker) to `progress` in this process over a queue; `gather(running, futures, progress)` waits
+for the results in order, replaying the relayed steps and advancing `progress` as each is done.
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
+import queue as queues
 import signal
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any
+
+from . import progress as progress_
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 POLL_S = 0.5
@@ -26,10 +35,15 @@ ORPHANED = 70  # exit status of a worker whose parent is gone
 
 
 @contextlib.contextmanager
-def pool(workers: int) -> Iterator[ProcessPoolExecutor]:
+def pool(workers: int, progress: progress_.Progress | None = None) -> Iterator[ProcessPoolExecutor]:
     """A process pool of `workers` processes that die with this process; shut down (waiting
-    for the work) when the block ends, killed at once when it raises."""
-    ex = ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent, initargs=(os.getpid(),))
+    for the work) when the block ends, killed at once when it raises. With `progress`, the
+    workers' fit steps are relayed to it (read by `gather`)."""
+    mp = multiprocessing.get_context()
+    relay = mp.Queue() if progress is not None else None
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=_start_worker,
+                             initargs=(os.getpid(), relay))
+    ex.relay = relay  # type: ignore[attr-defined]
     try:
         yield ex
     except BaseException:
@@ -38,7 +52,43 @@ def pool(workers: int) -> Iterator[ProcessPoolExecutor]:
                 proc.kill()
         ex.shutdown(wait=True, cancel_futures=True)  # returns at once: the pool is broken now
         raise
+    finally:
+        if relay is not None:
+            relay.cancel_join_thread()
     ex.shutdown(wait=True)
+
+
+def gather(running: ProcessPoolExecutor, futures: list[Future], progress: progress_.Progress,
+           poll_s: float = 0.25) -> list[Any]:
+    """The futures' results in order, waiting for all; meanwhile the steps the workers relay
+    are told to `progress`, which advances as each future is done. The first failure raises."""
+    relay = getattr(running, "relay", None)
+    pending = set(futures)
+    while pending:
+        done, pending = wait(pending, timeout=poll_s, return_when=FIRST_COMPLETED)
+        _drain(relay, progress)
+        for f in done:
+            if f.exception() is not None:
+                raise f.exception()
+            progress.advance()
+    _drain(relay, progress)
+    return [f.result() for f in futures]
+
+
+def _drain(relay, progress: progress_.Progress) -> None:
+    while relay is not None:
+        try:
+            message = relay.get_nowait()
+        except (queues.Empty, OSError, ValueError):
+            return
+        progress_.replay(message, progress)
+
+
+def _start_worker(parent: int, relay) -> None:
+    """A worker's initializer: die with the parent, relay fit steps to it (when asked)."""
+    die_with_parent(parent)
+    if relay is not None:
+        progress_.install(progress_.Relay(relay))
 
 
 def die_with_parent(parent: int) -> None:

@@ -13,7 +13,8 @@ Cost det(R), R = diag(sum e e^T / N) re-estimated from the residuals e = z - y e
 stop when |det R change| / det R < tol (and, with tol_sigma, when every free parameter moved
 less than tol_sigma of its Cramer-Rao sigma in that step). Sensitivities by forward differences
 (relative step 1e-6) of all free parameters in one batched simulate call (B = 1 + n_free). A failed step
-(cost up) raises the damping; a step into divergence is halved.
+(cost up) raises the damping; a step into divergence is halved. Each accepted step (iteration,
+det R) is told to the run's progress reporter (common/progress.note; silent by default).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..common import progress
 from ..errors import FitFailed
 from . import stats
 
@@ -407,6 +409,7 @@ def estimate(
         moved = step_in_sigmas(info, new.theta[prob.idx] - theta[prob.idx])
         history.append(Iteration(iteration, float(np.exp(new.log_det)), new.log_det, rel, lam, halvings,
                                  new.r.tolist(), moved))
+        progress.note(iteration, history[-1].det_r)
         lam_used = lam
         theta, ev = new.theta, new
         sens = None if new_sens is None else new_sens[0]

@@ -22,13 +22,13 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..common.files import atomic_write, sha256_file, sha256_files
+from ..common.progress import Progress
 from ..errors import TsidError
 from . import campaign as C
 from . import sensors as SN
@@ -44,7 +44,6 @@ SIDE_DEFINITIONS = ("alpha_H", "eps_H", "eta_H", "C_S", "CS_d", "alpha_d", "deps
                     "CLa_wb", "elev", "x_load", "m_on", "T_avail", "power_frac")
 INPUTS = ("de", "da", "dr", "sp_l", "sp_r", "pla", "dsb", "flap", "gear", "ramp", "event")
 
-Progress = Callable[[str, int, int], None]
 
 
 def truth_sha256(path: Path) -> str:
@@ -99,11 +98,12 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
                       only: list[str] | None = None, withhold: list[str] | None = None,
                       compress: bool = False, full: bool = False,
                       progress: Progress | None = None) -> dict:
-    """Simulate and record a campaign; returns the summary written to `out`/campaign.json."""
+    """Simulate and record a campaign; returns the summary written to `out`/campaign.json.
+    `progress` hears the tests trimmed, then the tests flown and recorded (common/progress.py)."""
     from ..model import load_model
 
     t_wall = time.perf_counter()
-    report = progress or (lambda stage, i, n: None)
+    report = progress or Progress()
     camp = C.load_campaign(campaign, full=full)
     withhold = list(dict.fromkeys(withhold or []))
     tests = C.select(camp.tests, only, camp.path)
@@ -118,8 +118,8 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     phases = {}
     t_phase = time.perf_counter()
     prepared, kept, skipped = [], [], []
-    for i, test in enumerate(tests):
-        report("trim", i, len(tests))
+    report.task("trim and inputs of tests", len(tests))
+    for test in tests:
         try:
             prepared.append(_prepare_test(model, theta, camp, test, seed, dt))
             kept.append(test)
@@ -127,7 +127,7 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
             if not (full and test.kind == "sysid"):
                 raise
             skipped.append({"name": test.name, "reason": str(err).split("no trim (", 1)[-1].rstrip(")")})
-    report("trim", len(tests), len(tests))
+        report.advance(item=test.name)
     tests = kept
     if not tests:
         raise TsidError(f"{camp.path}: no test could be trimmed")
@@ -140,9 +140,9 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
     piloted = [i for i, p in enumerate(prepared) if p["plan"] is not None]
     groups = [(False, flown[c:c + BATCH_MAX]) for c in range(0, len(flown), BATCH_MAX)]
     groups += [(True, piloted[c:c + BATCH_MAX]) for c in range(0, len(piloted), BATCH_MAX)]
-    for c, (closed, part) in enumerate(groups):
+    report.task("tests flown and recorded", len(tests))
+    for closed, part in groups:
         t_phase = time.perf_counter()
-        report("integrate", c, len(groups))
         if closed:
             res, data = _fly(model, theta, [tests[i] for i in part], [prepared[i] for i in part], dt)
         else:
@@ -155,14 +155,12 @@ def simulate_campaign(campaign: Path | str, out: Path | str, seed: int | None = 
         if bad:
             raise TsidError(f"{camp.truth}: the truth diverged in test(s) {', '.join(bad)}; check the campaign inputs")
         for s, i in enumerate(part):
-            report("record", len(entries), len(tests))
             entries[i] = _record_test(camp, model, theta, sensors, res, data, s, tests[i], prepared[i], out,
                                       withhold, seed, compress, dt)
+            report.advance(item=tests[i].name)
         phases["record_and_write_s"] += time.perf_counter() - t_phase
         del res, data
     summary_tests = [entries[i] for i in range(len(tests))]
-    report("integrate", len(groups), len(groups))
-    report("record", len(tests), len(tests))
     wall = time.perf_counter() - t_wall
     simulated = sum(t["duration_s"] for t in summary_tests)
     rel = lambda p: os.path.relpath(p, out.resolve())  # noqa: E731 - paths as seen from `out`

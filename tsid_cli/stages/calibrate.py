@@ -170,6 +170,7 @@ def options(config: dict[str, Any]) -> dict[str, Any]:
 
 def run(ctx: StageContext) -> None:
     from ..calibrate import compat
+    from ..common import progress
     from ..io import read_flight
 
     cfg = ctx.params
@@ -201,7 +202,10 @@ def run(ctx: StageContext) -> None:
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
         parts = [datas[n] for n in chosen]
         pooled = compat.concat(parts, chosen)
-        res = pooled_res = compat.fit(pooled, shared, per_segment=per)
+        ctx.progress.task(f"pooled fit of {len(chosen)} flights", 1)
+        with progress.naming("pooled"):
+            res = pooled_res = compat.fit(pooled, shared, per_segment=per)
+        ctx.progress.advance(item="pooled")
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors(),
                       covariance=res.covariance())
@@ -217,24 +221,29 @@ def run(ctx: StageContext) -> None:
     fits: dict[str, Any] = {}
     if cfg["pool"]:
         fits.update(split(res, [datas[n] for n in chosen], chosen))
+    ctx.progress.task("flights" if not cfg["pool"] else "flights outside the pooled fit",
+                      sum(name not in fits for name, *_ in flights))
     for name, *_ in flights:
         if name in fits:
             continue
         if cfg["pool"]:
             fixed = compat.catalog(tuple(cfg["outputs"]), set(), values=values[name], skews=skews,
                                    position_error=cfg["position_error"])
-            res = compat.fit(datas[name], fixed, per_segment=per)
+            with progress.naming(name):
+                res = compat.fit(datas[name], fixed, per_segment=per)
             for w in own_warnings(res) if per else ():
                 ctx.warn(f"{name}: {w}")
         else:
             shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
-            res = compat.fit(datas[name], shared, per_segment=per)
+            with progress.naming(name):
+                res = compat.fit(datas[name], shared, per_segment=per)
             values[name], entries[name] = res.sensor_values(), res.errors()
             for w in own_warnings(res):
                 ctx.warn(f"{name}: {w}")
         if per:
             segs[name] = compat.segment_errors(res, datas[name], even)
         fits[name] = res
+        ctx.progress.advance(item=name)
     for name in segs:
         for w in segment_warnings(segs[name]):
             ctx.warn(f"flight {name}: {w}")
@@ -274,6 +283,7 @@ def run(ctx: StageContext) -> None:
                             f"{unit}): a sensor fault, a wrong lever arm or an unmodelled sensor error")
     if failures:
         raise TsidError(failures[0] + (f" (and {len(failures) - 1} more flight(s))" if len(failures) > 1 else ""))
+    ctx.progress.task("corrected flights" + (" and figures" if cfg["figures"] else ""), len(flights))
     for name, cols, meta, fields in flights:
         cov = report["covariance"] if cfg["pool"] else report["flights"][name].get("covariance")
         write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}), cov)
@@ -284,6 +294,7 @@ def run(ctx: StageContext) -> None:
             out = ctx.out(f"figures/{name}.png")
             residual_figure(out, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
                             data.t, data.z, res.y, data.mask, data.outputs, res.rms, limits)
+        ctx.progress.advance(item=name)
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
     ctx.rows("compatibility.json", len(flights))

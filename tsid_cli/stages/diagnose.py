@@ -170,7 +170,7 @@ def run(ctx: StageContext) -> None:
     settings = Settings(alpha=p["alpha"], alpha_screen=p["alpha_screen"], min_effect=p["min_effect"],
                         max_refits=p["max_refits"], max_steps=p["max_steps"], x0_states=p.get("x0_states"),
                         biases=p.get("biases"), colored=p["colored"], workers=p["workers"])
-    diag = diagnose(model, selection(~flags), selection(flags), library, settings)
+    diag = diagnose(model, selection(~flags), selection(flags), library, settings, progress=ctx.progress.task)
     meta = {"model": {"file": p["model"][1], "name": model.name, "kind": model.kind},
             "filters": {"where": p.get("where"), "holdout": p.get("holdout")}}
     doc = document(diag, meta, library)

@@ -95,6 +95,7 @@ def run(ctx: StageContext) -> None:
     repair = bool(ctx.params.get("repair", False))
     flights, quality, repairs, sources = [], {}, [], {}
     names = flight_names([Path(p) for p in ctx.request.inputs], cmap.flight, ctx.params.get("names"))
+    ctx.progress.task("logs", len(names))
     for log, flight_name in zip(ctx.request.inputs, names, strict=True):
         flight = load(Path(log), cmap, repair=repair, name=flight_name)
         name = f"{flight.name}.parquet"
@@ -116,6 +117,7 @@ def run(ctx: StageContext) -> None:
             ctx.warn(f"{flight.name}: channel '{f.channel}'{at}: {f.message}")
         for s in flight.skipped:
             ctx.warn(f"{flight.name}: optional channel '{s['channel']}' skipped: {s['reason']}")
+        ctx.progress.advance(item=flight.name)
     _json(ctx, "flights.json", flights)
     _json(ctx, "quality.json", {"flights": quality})
     ctx.rows("flights.json", len(flights))

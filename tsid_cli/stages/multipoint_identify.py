@@ -133,6 +133,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
 def run(ctx: StageContext) -> None:
     import pandas as pd
 
+    from ..common import progress
     from ..estimation.problem import fit_options
     from ..model import load_model
 
@@ -146,10 +147,13 @@ def run(ctx: StageContext) -> None:
     opts = fit_options({k: p[k] for k in FIT_SETTINGS if p.get(k) is not None} | {"name": FIT},
                        f"[{NAME}]")
     model_path = str(ctx.path(p["model"]))
+    ctx.progress.task(f"global fit over {len(segments)} segments", 1)
     try:
-        fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT)
+        with progress.naming(FIT):
+            fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT)
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
+    ctx.progress.advance(item=FIT)
     r = fit.result
     for w in fit.warnings:
         ctx.warn(f"{FIT}: {w}")

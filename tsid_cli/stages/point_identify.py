@@ -388,7 +388,16 @@ def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float 
     """One independent fit (a work unit for a worker process): load, prepare, estimate, the
     input-noise covariance unless the fit's `input_noise` is false, and the calibration
     covariance when the flights carry one (`calibration`: errors, their covariance, moves per
-    segment; estimation/calibration.py)."""
+    segment; estimation/calibration.py). Its fit steps are noted to the progress reporter
+    under `label`."""
+    from ..common import progress
+
+    with progress.naming(label):
+        return _fit_unit(model_path, segments, names, dt, options, label, calibration)
+
+
+def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str,
+              calibration: tuple | None):
     from ..estimation.problem import run_fit
     from ..model import load_model
 
@@ -441,7 +450,7 @@ def run(ctx: StageContext) -> None:
 
     import pandas as pd
 
-    from ..common.workers import pool
+    from ..common.workers import gather, pool
     from ..errors import FitFailed
     from ..estimation.problem import fit_options
 
@@ -476,22 +485,25 @@ def run(ctx: StageContext) -> None:
         return cal[0], cal[1], [cal[2][j] for j in rows]
 
     fits = []
+    ctx.progress.task("fits", len(units))
     try:
         if workers <= 1:
-            fits = [fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name,
-                             cal_of(opt, rows))
-                    for name, opt, rows, model, _ in units]
+            for name, opt, rows, model, _ in units:
+                fits.append(fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt,
+                                     name, cal_of(opt, rows)))
+                ctx.progress.advance(item=name)
         else:
-            with pool(workers) as running:  # workers die with this process, even on kill -9
+            with pool(workers, ctx.progress) as running:  # workers die with this process, even on kill -9
                 futures = [running.submit(fit_unit, model, [segments[j] for j in rows],
                                        [seg_names[j] for j in rows], p["dt"], opt, name, cal_of(opt, rows))
                            for name, opt, rows, model, _ in units]
-                fits = [f.result() for f in futures]
+                fits = gather(running, futures, ctx.progress)
     except FitFailed as err:
         models = {Path(u[3]).name for u in units}
         raise FitFailed(f"{', '.join(sorted(models))}: {err}") from None
     refs = read_reference(ctx.path(p["reference"])) if p.get("reference") else {}
     est_rows, fit_rows, res_rows, corr_rows, summary = [], [], [], [], []
+    ctx.progress.task("results" + (" and figures" if p["figures"] else ""), len(units))
     for (label, _, _, _, model), fit in zip(units, fits, strict=True):
         r = fit.result
         names = fit.segment_names
@@ -551,6 +563,7 @@ def run(ctx: StageContext) -> None:
         ctx.out(f"models/{_file_name(label)}.toml").write_text(
             identified_model(unit_of[label], fit, label, [segments[j] for j in rows_of_unit[label]]),
             encoding="utf-8")
+        ctx.progress.advance(item=label)
     tables = {
         "estimates.parquet": pd.DataFrame(est_rows),
         "fits.parquet": pd.DataFrame(fit_rows),

@@ -144,6 +144,7 @@ def run(ctx: StageContext) -> None:
     cfg = config_from({k: v for k, v in ctx.params.items() if k != "source"})
     rows: list[dict] = []
     units = dict(UNITS)
+    ctx.progress.task("flights", len(ctx.artefacts["flights"]["tables"]))
     for path in ctx.artefacts["flights"]["tables"]:
         cols, meta, flds = read_flight(path)
         units.update({f"trim_{c}": f.get("unit", "") for c, f in flds.items()})
@@ -157,6 +158,7 @@ def run(ctx: StageContext) -> None:
                 raise TsidError(w)
             ctx.warn(w)
         rows += found
+        ctx.progress.advance(item=name)
     if not rows:
         raise TsidError("no segment found in any flight")
     names = list(dict.fromkeys(k for r in rows for k in r))

@@ -1,0 +1,102 @@
+"""The CLI's consoles and progress reporter: rich bars on a terminal, plain lines elsewhere.
+
+`reporter(console)` picks the progress reporter for a command (common/progress.py): `Bars` (a
+rich progress display on stderr) when stderr is a terminal and CI is not set, else `Lines`
+(timestamped lines on stderr, at least every 4 s while a stage runs). The environment
+variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`. `wide(console)` makes a
+console that is not a terminal wide enough that tables never cut a number.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import Progress as RichProgress
+
+from .common.progress import Lines, Progress, State, duration
+
+CHOICES = ("auto", "bars", "lines", "none")
+PIPE_WIDTH = 200  # columns of a console that is not a terminal (a pipe, a CI log)
+
+
+def in_ci() -> bool:
+    """CI=true (or 1) in the environment, as CI services set it."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def wide(console: Console) -> Console:
+    """`console` itself on a terminal; else a copy PIPE_WIDTH columns wide (COLUMNS, when set, wins)."""
+    if console.is_terminal or os.environ.get("COLUMNS"):
+        return console
+    return Console(stderr=console.stderr, width=PIPE_WIDTH, no_color=console.no_color, soft_wrap=False)
+
+
+def reporter(console: Console) -> Progress:
+    """The progress reporter for a command writing to `console` (stderr), see the module doc."""
+    choice = os.environ.get("TSID_PROGRESS", "auto").strip().lower() or "auto"
+    if choice not in CHOICES:
+        choice = "auto"
+    if choice == "none":
+        return Progress()
+    if choice == "bars" or (choice == "auto" and console.is_terminal and not in_ci()):
+        return Bars(console)
+    return Lines(sys.stderr)
+
+
+class Bars(Progress):
+    """A rich progress display: one line per running stage with its task, count, bar, the
+    current fit's iteration and cost, elapsed and remaining time; a line per finished stage."""
+
+    def __init__(self, console: Console):
+        self.console = console
+        self.state = State()
+        self.bar = RichProgress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fit]}"),
+            TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console, transient=True)
+        self.id = None
+
+    def _described(self) -> str:
+        s = self.state
+        return f"{s.stage}: {s.label}" if s.label else f"{s.stage}"
+
+    def start(self, stage: str) -> None:
+        self.state.start(stage)
+        if self.id is None:
+            self.bar.start()
+        else:
+            self.bar.remove_task(self.id)
+        self.id = self.bar.add_task(self._described(), total=None, fit="")
+
+    def task(self, label: str, total: int | None = None) -> None:
+        self.state.task(label, total)
+        if self.id is not None:
+            self.bar.reset(self.id, total=total, description=self._described(), fit="")
+
+    def advance(self, step: int = 1, item: str = "") -> None:
+        self.state.advance(step, item)
+        if self.id is not None:
+            self.bar.update(self.id, advance=step, fit="")
+
+    def note(self, iteration: int, cost: float, item: str = "") -> None:
+        self.state.note(iteration, cost, item)
+        if self.id is not None:
+            who = f"{item} " if item else ""
+            self.bar.update(self.id, fit=f"{who}iteration {iteration} cost {cost:.4g}")
+
+    def finish(self, stage: str, status: str) -> None:
+        took = f" in {duration(self.state.elapsed())}" if self.state.stage == stage else ""
+        self.console.print(f"{stage}: {status}{took}", highlight=False)
+        if self.id is not None and self.state.stage == stage:
+            self.bar.remove_task(self.id)
+            self.id = None
+            self.bar.stop()
+        self.state.stage = ""
+
+    def close(self) -> None:
+        if self.id is not None:
+            self.bar.remove_task(self.id)
+            self.id = None
+        self.bar.stop()
