@@ -10,6 +10,10 @@ on the import path.
 - `tsid(*args, cwd, env)`: the installed console script in a subprocess (text output captured).
 - `reference(pipeline, fit)`: the published values of a pipeline's fit, from its reference.toml
   (the one home of the published numbers; a missing file fails the test).
+
+Console scripts run here print no progress (TSID_PROGRESS=none, inherited by every subprocess),
+so the tests of stderr's one error line read just that line; tests/test_progress.py runs them
+with progress on.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ PIPELINES = ROOT / "pipelines"
 TRANSALL = PIPELINES / "transall"
 DOCS = ROOT / "docs"
 TSID = Path(sys.executable).with_name("tsid")
+os.environ.setdefault("TSID_PROGRESS", "none")
 
 
 def sample_log(name: str) -> Path:

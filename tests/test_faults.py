@@ -703,7 +703,7 @@ def test_interrupted_mid_fit(tmp_path, sig, code, line, group):
 
     work = tmp_path / "w"
     proc = subprocess.Popen([str(TSID), "run", str(PIPELINES / "hfb320"), "--work", str(work)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         assert wait_for(lambda: len(children(proc.pid)) >= 2, 120)
         workers = children(proc.pid)
@@ -712,7 +712,10 @@ def test_interrupted_mid_fit(tmp_path, sig, code, line, group):
         assert proc.wait(60) == code
     finally:
         proc.kill()
-    assert proc.stderr.read().splitlines() == [line]
+    out, err = proc.communicate()
+    assert err.splitlines() == [line]
+    stopped = next(row for row in out.splitlines() if "point-identify" in row)
+    assert "interrupted" in stopped and "failed" not in out, out
     assert wait_for(lambda: not any(alive(w) for w in workers), 5)
     assert not (work / ".lock").exists() and not list(work.rglob(".tmp-*"))
     assert not (work / "point-identify").exists() and (work / "ingest" / "manifest.json").is_file()

@@ -18,11 +18,11 @@ from typing import Annotated
 
 import typer
 from rich import box
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
+from .console import console
 from .errors import BAD_INPUT, BUG, INTERRUPTED, TsidError, WorkspaceLocked, fault
 
 app = typer.Typer(
@@ -32,8 +32,8 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-out = Console()
-err_console = Console(stderr=True)
+out = console()
+err_console = console(stderr=True)
 
 WorkOpt = Annotated[Path, typer.Option("--work", "-w", help="Workspace folder.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even when up to date.")]
@@ -96,8 +96,13 @@ def progress_shown(quiet: bool = False):
 def print_notes(ws) -> None:
     """What the lock and the clean-up noted (a lock taken over, temporary files removed)."""
     for note in ws.notes:
-        err_console.print(f"[yellow]warning[/] workspace: {note}")
+        warn("workspace", note)
     ws.notes.clear()
+
+
+def warn(who: str, text: str) -> None:
+    """A warning on stderr as one line, never wrapped: `warning WHO: TEXT`."""
+    err_console.print(f"[yellow]warning[/] {escape(who)}: {escape(text)}", soft_wrap=True)
 
 
 def outcome_row(o) -> dict:
@@ -123,7 +128,7 @@ def print_outcomes(outcomes, as_json: bool) -> None:
     out.print(table)
     for o in outcomes:
         for w in o.warnings:
-            err_console.print(f"[yellow]warning[/] {o.stage}: {w}")
+            warn(o.stage, w)
 
 
 @app.command()
@@ -209,7 +214,7 @@ def simulate(
         table.add_row(t["name"], t["kind"], str(t["rows"]), f"{t['duration_s']:.1f}", t["log"])
     out.print(table)
     for skip in summary["skipped"]:
-        err_console.print(f"[yellow]warning[/] simulate: skipped {skip['name']}: {skip['reason']}")
+        warn("simulate", f"skipped {skip['name']}: {skip['reason']}")
     withheld = ", ".join(summary["withheld"]) or "none"
     out.print(f"{len(summary['tests'])} logs in {out_dir} (truth sidecars in {out_dir / 'truth'}); "
               f"seed {summary['seed']}; withheld: {withheld}; {summary['simulated_s']:.0f} s simulated in "
@@ -594,7 +599,7 @@ def status(
             {"stage": s, "up_to_date": not r, "reasons": r} for s, r in rows]}, indent=2) + "\n")
         return
     for note in doc["notes"]:
-        err_console.print(f"[yellow]warning[/] status: {note}")
+        warn("status", note)
     if lock:
         out.print(f"{work}: " + locked_by(lock), soft_wrap=True)
     if not rows:

@@ -3,18 +3,23 @@
 `reporter(console)` picks the progress reporter for a command (common/progress.py): `Bars` (a
 rich progress display on stderr) when stderr is a terminal and CI is not set, else `Lines`
 (timestamped lines on stderr, at least every 4 s while a stage runs). The environment
-variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`. `wide(console)` makes a
-console that is not a terminal wide enough that tables never cut a number.
+variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`.
+
+`console(stderr)` makes the CLI's consoles: tables fold a long cell onto the next line instead
+of cutting it with an ellipsis, and a console that is not a terminal (a pipe, a CI log) is
+PIPE_WIDTH columns wide unless COLUMNS says otherwise.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.progress import Progress as RichProgress
+from rich.table import Column
 
 from .common.progress import Lines, Progress, State, duration
 
@@ -27,11 +32,30 @@ def in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
 
 
-def wide(console: Console) -> Console:
-    """`console` itself on a terminal; else a copy PIPE_WIDTH columns wide (COLUMNS, when set, wins)."""
-    if console.is_terminal or os.environ.get("COLUMNS"):
-        return console
-    return Console(stderr=console.stderr, width=PIPE_WIDTH, no_color=console.no_color, soft_wrap=False)
+class Folding(Console):
+    """A console whose tables never cut a cell: an 'ellipsis' overflow becomes 'fold'."""
+
+    def print(self, *objects: Any, **kwargs: Any) -> None:
+        for o in objects:
+            fold(o)
+        super().print(*objects, **kwargs)
+
+
+def fold(renderable: Any) -> None:
+    """Make the columns of a rich Table (and of the tables in a Group of them) fold long cells."""
+    for c in getattr(renderable, "columns", None) or []:
+        if isinstance(c, Column) and c.overflow == "ellipsis":
+            c.overflow = "fold"
+    for inner in getattr(renderable, "renderables", None) or []:
+        fold(inner)
+
+
+def console(stderr: bool = False) -> Folding:
+    """A CLI console (see the module doc)."""
+    made = Folding(stderr=stderr)
+    if not made.is_terminal and not os.environ.get("COLUMNS"):
+        made.width = PIPE_WIDTH
+    return made
 
 
 def reporter(console: Console) -> Progress:

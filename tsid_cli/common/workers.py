@@ -40,7 +40,7 @@ def pool(workers: int, progress: progress_.Progress | None = None) -> Iterator[P
     for the work) when the block ends, killed at once when it raises. With `progress`, the
     workers' fit steps are relayed to it (read by `gather`)."""
     mp = multiprocessing.get_context()
-    relay = mp.Queue() if progress is not None else None
+    relay = mp.Queue() if progress is not None and type(progress) is not progress_.Progress else None
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=_start_worker,
                              initargs=(os.getpid(), relay))
     ex.relay = relay  # type: ignore[attr-defined]
