@@ -154,22 +154,32 @@ def ingest(
     if not _made_by_pipeline(work, detach) and ("logs" not in given or "channels" not in given):
         raise TsidError("ingest: give the logs and --channels MAP.toml (a workspace made by `tsid run` has them)")
     ws, stage, outcome = run_one("ingest", work, None, force, overrides=given, detach=detach)
+    if as_json:
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **ingest_summary(ws)}, indent=2) + "\n")
+        return
+    print_outcomes([outcome], False)
+    show_ingest(ws)
+
+
+def ingest_summary(ws) -> dict:
+    """The ingested flights with their quality findings (flights.json and quality.json)."""
     folder = ws.stage_dir("ingest")
     flights = json.loads((folder / "flights.json").read_text(encoding="utf-8"))
     quality = json.loads((folder / "quality.json").read_text(encoding="utf-8"))["flights"]
-    if as_json:
-        row = outcome_row(outcome)
-        for f in flights:
-            f["findings"] = quality[f["flight"]]["findings"]
-        sys.stdout.write(json.dumps({"stages": [row], "flights": flights}, indent=2) + "\n")
-        return
-    print_outcomes([outcome], False)
-    table = Table()
+    for f in flights:
+        f["findings"] = quality[f["flight"]]["findings"]
+    return {"flights": flights}
+
+
+def show_ingest(ws) -> None:
+    """The ingested flights: rows, duration, sample rate, quality findings."""
+    flights = ingest_summary(ws)["flights"]
+    table = Table(title="ingested flights")
     for col, just in (("flight", "left"), ("rows", "right"), ("duration s", "right"), ("rate Hz", "right"),
                       ("findings", "left")):
         table.add_column(col, justify=just)
     for f in flights:
-        found = quality[f["flight"]]["findings"]
+        found = f["findings"]
         checks = sorted({x["check"] for x in found})
         table.add_row(f["flight"], str(f["rows"]), f"{f['t1'] - f['t0']:.2f}", f"{f['sample_rate_hz']:.4g}",
                       f"{len(found)} ({', '.join(checks)})" if found else "none")
@@ -270,8 +280,6 @@ def calibrate(
     as_json: JsonOpt = False,
 ) -> None:
     """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
-    from .common.channels import display
-
     ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     report = stage.summary(ws)
@@ -280,6 +288,15 @@ def calibrate(
         sys.stdout.write(json.dumps({"stages": [row], "compatibility": report}, indent=2) + "\n")
         return
     print_outcomes([outcome], False)
+    show_calibrate(ws)
+
+
+def show_calibrate(ws) -> None:
+    """The sensor errors with their sigmas, per-segment errors, and the residual RMS per flight."""
+    from .common.channels import display
+    from .stages import calibrate as stage
+
+    report = stage.summary(ws)
     first = next(iter(report.get("flights", {}).values()), {})
     errors = report.get("errors") or first.get("errors", [])
     table = Table(title=f"sensor errors ({report.get('mode', '')})")
@@ -326,16 +343,40 @@ def trim(
     as_json: JsonOpt = False,
 ) -> None:
     """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
-    from .common.channels import display
-
     ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
-    rows = stage.summary(ws, where)
     if as_json:
         row = outcome_row(outcome)
-        sys.stdout.write(json.dumps({"stages": [row], "segments": rows}, indent=2, default=str) + "\n")
+        sys.stdout.write(json.dumps({"stages": [row], "segments": stage.summary(ws, where)}, indent=2, default=str)
+                         + "\n")
         return
     print_outcomes([outcome], False)
+    show_trim(ws, where)
+
+
+def show_trim_counts(ws) -> None:
+    """The manoeuvres found: per kind, how many and in how many flights."""
+    from .stages import trim as stage
+
+    rows = stage.summary(ws)
+    table = Table(title=f"manoeuvres found: {len(rows)} segments in {len({r['flight'] for r in rows})} flights "
+                        "(tsid show trim lists them)")
+    for col, just in (("kind", "left"), ("segments", "right"), ("flights", "right")):
+        table.add_column(col, justify=just)
+    kinds: dict[str, list[str]] = {}
+    for r in rows:
+        kinds.setdefault(r["kind"], []).append(r["flight"])
+    for kind, flights in kinds.items():
+        table.add_row(kind, str(len(flights)), str(len(set(flights))))
+    out.print(table)
+
+
+def show_trim(ws, where: str | None = None) -> None:
+    """The segments per flight: kind, times, flight condition, configuration."""
+    from .common.channels import display
+    from .stages import trim as stage
+
+    rows = stage.summary(ws, where)
     out.print(f"{len(rows)} segments" + (f" where {where}" if where else ""))
     flights: dict[str, list[dict]] = {}
     for r in rows:
@@ -402,6 +443,12 @@ def point_identify(
         return
     print_outcomes([outcome], False)
     print_estimates(summary)
+
+
+def show_point_identify(ws) -> None:
+    from .stages import point_identify as stage
+
+    print_estimates(stage.summary(ws))
 
 
 def print_estimates(summary: dict) -> None:
@@ -473,12 +520,22 @@ def multipoint_identify(
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
     ws, _, outcome = run_one("multipoint-identify", work, settings, force,
                              config.resolve().parent if config else None, told, given, detach)
-    folder = ws.stage_dir("multipoint-identify")
-    doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     if as_json:
-        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **doc}, indent=2, default=str) + "\n")
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **multipoint_summary(ws)}, indent=2,
+                                    default=str) + "\n")
         return
     print_outcomes([outcome], False)
+    show_multipoint_identify(ws)
+
+
+def multipoint_summary(ws) -> dict:
+    return json.loads((ws.stage_dir("multipoint-identify") / "summary.json").read_text(encoding="utf-8"))
+
+
+def show_multipoint_identify(ws) -> None:
+    """The global fit: convergence, size, where the database is."""
+    folder = ws.stage_dir("multipoint-identify")
+    doc = multipoint_summary(ws)
     out.print(f"global fit: {'converged' if doc['converged'] else 'NOT converged'} in {doc['iterations']} "
               f"iterations, det R {doc['det_r']:.5g}; {len(doc['segments'])} segments, {doc['samples']} samples, "
               f"{doc['model_parameters']} model parameters")
@@ -514,8 +571,6 @@ def diagnose(
     as_json: JsonOpt = False,
 ) -> None:
     """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks."""
-    from .diagnose.terminal import tables
-
     bad = [f for f in fail_on or [] if f not in FAIL_ON]
     if bad:
         raise TsidError(f"--fail-on {bad[0]}: expected one of {', '.join(FAIL_ON)}")
@@ -535,9 +590,7 @@ def diagnose(
                                     indent=2, default=str) + "\n")
     else:
         print_outcomes([outcome], False)
-        for item in tables(doc):
-            out.print(item)
-        out.print(f"report: {ws.stage_dir('diagnose') / 'report.html'}")
+        show_diagnose(ws)
     verdict = doc.get("verdict", {})
     if ("effect" in (fail_on or []) and verdict.get("unmodelled_effect")) or \
             ("part60" in (fail_on or []) and verdict.get("part60_fail")):
@@ -573,10 +626,72 @@ def run(
         raise
     print_notes(ws)
     print_outcomes(outcomes, as_json)
-    if not as_json and any(o.stage == "point-identify" and o.status != "failed" for o in outcomes):
-        from .stages import point_identify as stage
+    if not as_json:
+        for o in outcomes:
+            if o.status in ("ran", "up to date") and o.stage in AT_END:
+                AT_END[o.stage](ws)
+        out.print(f"results: {ws.root} (tsid show STAGE prints a stage's again)", soft_wrap=True)
 
-        print_estimates(stage.summary(ws))
+
+def show_diagnose(ws) -> None:
+    """The diagnosis: verdict, gaps, candidates, steps; where the HTML report is."""
+    from .diagnose.terminal import tables
+    from .stages import diagnose as stage
+
+    for item in tables(stage.summary(ws)):
+        out.print(item)
+    out.print(f"report: {ws.stage_dir('diagnose') / 'report.html'}", soft_wrap=True)
+
+
+AT_END = {"ingest": show_ingest, "calibrate": show_calibrate, "trim": show_trim_counts,
+          "point-identify": show_point_identify, "multipoint-identify": show_multipoint_identify,
+          "diagnose": show_diagnose}  # what `tsid run` prints of each stage at the end
+
+
+
+
+def _summaries() -> dict:
+    """Stage -> (its results as a JSON-able dict, the printer of `tsid show`)."""
+    from .stages import calibrate as cal
+    from .stages import diagnose as dia
+    from .stages import point_identify as pid
+    from .stages import trim as trm
+
+    return {"ingest": (ingest_summary, show_ingest),
+            "calibrate": (lambda ws: {"compatibility": cal.summary(ws)}, show_calibrate),
+            "trim": (lambda ws: {"segments": trm.summary(ws)}, show_trim),
+            "point-identify": (pid.summary, show_point_identify),
+            "multipoint-identify": (multipoint_summary, show_multipoint_identify),
+            "diagnose": (dia.summary, show_diagnose)}
+
+
+@app.command()
+def show(
+    stage: Annotated[str, typer.Argument(help="The stage whose results to print: ingest, calibrate, trim, "
+                                              "point-identify, multipoint-identify, diagnose.")],
+    work: WorkOpt = DEFAULT_WORK,
+    as_json: JsonOpt = False,
+) -> None:
+    """Print a stage's results again from the workspace, as the stage printed them (or --json).
+
+    Example: tsid show point-identify --work tsid-work
+    """
+    from . import stages
+    from .workspace import Workspace
+
+    stages.get(stage)  # an unknown stage: the error names the known ones
+    shown = _summaries()
+    if stage not in shown:
+        raise TsidError(f"tsid show: stage '{stage}' has no printed results; stages with results: {', '.join(shown)}")
+    ws = Workspace(work)
+    ws.refuse_file()
+    if ws.read_manifest(stage) is None:
+        raise TsidError(f"{work}: stage {stage} has not run in this workspace (tsid status shows what has)")
+    summary, printer = shown[stage]
+    if as_json:
+        sys.stdout.write(json.dumps(summary(ws), indent=2, default=str) + "\n")
+    else:
+        printer(ws)
 
 
 @app.command()

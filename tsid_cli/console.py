@@ -5,9 +5,10 @@ rich progress display on stderr) when stderr is a terminal and CI is not set, el
 (timestamped lines on stderr, at least every 4 s while a stage runs). The environment
 variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`.
 
-`console(stderr)` makes the CLI's consoles: tables fold a long cell onto the next line instead
-of cutting it with an ellipsis, and a console that is not a terminal (a pipe, a CI log) is
-PIPE_WIDTH columns wide unless COLUMNS says otherwise.
+`console(stderr)` makes the CLI's consoles: a table never cuts a cell (its columns fold long
+cells onto the next line instead of an ellipsis; a table wider than the console is printed in a
+long format, one `column: value` line per cell), and a console that is not a terminal (a pipe,
+a CI log) is PIPE_WIDTH columns wide unless COLUMNS says otherwise.
 """
 
 from __future__ import annotations
@@ -16,10 +17,12 @@ import os
 import sys
 from typing import Any
 
-from rich.console import Console
+from rich.console import Console, Group
+from rich.measure import Measurement
 from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.progress import Progress as RichProgress
-from rich.table import Column
+from rich.table import Table
+from rich.text import Text
 
 from .common.progress import Lines, Progress, State, duration
 
@@ -33,21 +36,46 @@ def in_ci() -> bool:
 
 
 class Folding(Console):
-    """A console whose tables never cut a cell: an 'ellipsis' overflow becomes 'fold'."""
+    """A console whose tables never cut a cell (see the module doc)."""
 
     def print(self, *objects: Any, **kwargs: Any) -> None:
-        for o in objects:
-            fold(o)
-        super().print(*objects, **kwargs)
+        super().print(*(self.fitted(o) for o in objects), **kwargs)
+
+    def fitted(self, renderable: Any) -> Any:
+        """A table that fits the width with its cells folded, else its long format."""
+        if isinstance(renderable, Group):
+            return Group(*(self.fitted(r) for r in renderable.renderables))
+        if not isinstance(renderable, Table):
+            return renderable
+        for c in renderable.columns:
+            c.overflow, c.no_wrap = "fold", False
+        if Measurement.get(self, self.options.update_width(10**6), renderable).maximum <= self.width:
+            return renderable
+        return long_form(renderable)
 
 
-def fold(renderable: Any) -> None:
-    """Make the columns of a rich Table (and of the tables in a Group of them) fold long cells."""
-    for c in getattr(renderable, "columns", None) or []:
-        if isinstance(c, Column) and c.overflow == "ellipsis":
-            c.overflow = "fold"
-    for inner in getattr(renderable, "renderables", None) or []:
-        fold(inner)
+def long_form(table: Table) -> Text:
+    """A table as text: its title, then per row one `column: value` line per non-empty cell."""
+    out = Text()
+    if table.title:
+        out.append(Text.from_markup(table.title) if isinstance(table.title, str) else table.title)
+        out.append("\n")
+    heads = [c.header if isinstance(c.header, str) else str(c.header) for c in table.columns]
+    cells = [list(c.cells) for c in table.columns]
+    for r in range(table.row_count):
+        for head, column in zip(heads, cells, strict=True):
+            cell = column[r] if r < len(column) else ""
+            text = Text.from_markup(cell) if isinstance(cell, str) else cell
+            if isinstance(text, Text) and text.plain:
+                out.append(f"  {Text.from_markup(head).plain}: ")
+                out.append(text)
+                out.append("\n")
+        out.append("\n")
+    if table.caption:
+        out.append(Text.from_markup(table.caption) if isinstance(table.caption, str) else table.caption)
+        out.append("\n")
+    out.rstrip()
+    return out
 
 
 def console(stderr: bool = False) -> Folding:

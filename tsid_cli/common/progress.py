@@ -181,7 +181,8 @@ class Lines(Progress):
 
     def finish(self, stage: str, status: str) -> None:
         with self._lock:
-            self._write(f"{stage}: {status} in {duration(self.state.elapsed())}")
+            took = f" in {duration(self.state.elapsed())}" if self.state.stage == stage else ""
+            self._write(f"{stage}: {status}{took}")
             self.state.stage = ""
             self._last, self._dirty = time.monotonic(), False
 
