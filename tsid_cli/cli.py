@@ -23,7 +23,7 @@ from rich.table import Table
 
 from . import __version__
 from .console import console
-from .errors import BAD_INPUT, BUG, INTERRUPTED, TsidError, WorkspaceLocked, fault
+from .errors import BAD_INPUT, BUG, INTERRUPTED, STALE, TsidError, WorkspaceLocked, fault
 
 app = typer.Typer(
     name="tsid",
@@ -699,9 +699,15 @@ def status(
     pipeline: Annotated[Path | None, typer.Argument(
         help="Pipeline to check against (default: the one that made the workspace).")] = None,
     work: WorkOpt = DEFAULT_WORK,
+    check_only: Annotated[bool, typer.Option(
+        "--check", help=f"Exit with code {STALE} when a stage is stale or none has run (for CI and Makefiles).")
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Each stage up to date or stale, and why; which pipeline made the workspace; who holds its lock."""
+    """Each stage up to date or stale, and why; which pipeline made the workspace; who holds its lock.
+
+    Examples: tsid status --work tsid-work; tsid status pipelines/transall --check || tsid run pipelines/transall
+    """
     from .pipeline import status as check
     from .workspace import Workspace
 
@@ -709,10 +715,18 @@ def status(
     ws.refuse_file()
     doc = check(ws, pipeline)
     rows, lock = doc["stages"], doc["lock"]
+    stale = not rows or any(r for _, r in rows)
     if as_json:
         sys.stdout.write(json.dumps({"pipeline": doc["pipeline"], "lock": lock, "notes": doc["notes"], "stages": [
             {"stage": s, "up_to_date": not r, "reasons": r} for s, r in rows]}, indent=2) + "\n")
-        return
+    else:
+        _print_status(work, ws, doc)
+    if check_only and stale:
+        raise typer.Exit(STALE)
+
+
+def _print_status(work: Path, ws, doc: dict) -> None:
+    rows, lock = doc["stages"], doc["lock"]
     for note in doc["notes"]:
         warn("status", note)
     if lock:

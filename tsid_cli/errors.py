@@ -13,6 +13,7 @@ import errno
 import os
 
 BAD_INPUT, LOCKED, FIT_FAILED, INTERRUPTED, BUG = 2, 3, 4, 130, 1
+STALE = 6  # tsid status --check: a stage is stale or has not run (1 stays the code of a bug)
 
 
 class TsidError(Exception):

@@ -202,10 +202,9 @@ def run(ctx: StageContext) -> None:
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
         parts = [datas[n] for n in chosen]
         pooled = compat.concat(parts, chosen)
-        ctx.progress.task(f"pooled fit of {len(chosen)} flights", 1)
+        ctx.progress.task(f"pooled fit of {len(chosen)} flights")
         with progress.naming("pooled"):
             res = pooled_res = compat.fit(pooled, shared, per_segment=per)
-        ctx.progress.advance(item="pooled")
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors(),
                       covariance=res.covariance())

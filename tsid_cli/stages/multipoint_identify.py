@@ -147,13 +147,12 @@ def run(ctx: StageContext) -> None:
     opts = fit_options({k: p[k] for k in FIT_SETTINGS if p.get(k) is not None} | {"name": FIT},
                        f"[{NAME}]")
     model_path = str(ctx.path(p["model"]))
-    ctx.progress.task(f"global fit over {len(segments)} segments", 1)
+    ctx.progress.task(f"global fit over {len(segments)} segments")
     try:
         with progress.naming(FIT):
             fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT)
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
-    ctx.progress.advance(item=FIT)
     r = fit.result
     for w in fit.warnings:
         ctx.warn(f"{FIT}: {w}")
