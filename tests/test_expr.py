@@ -48,6 +48,12 @@ def test_comparisons_logic_and_conditionals_give_floats():
     assert ev("-(a > 0)", a=a).tolist() == [0, 0, -1, -1]
     assert ev("where(a > 0, a, 10)", a=a).tolist() == [10, 10, 0.5, 2]
     assert ev("a if a > 0 else -5", a=a).tolist() == [-5, -5, 0.5, 2]
+    assert ev("a in (0, 2, 7)", a=a).tolist() == [0, 1, 0, 1]
+    assert ev("a not in (0, 2)", a=a).tolist() == [1, 0, 1, 0]
+    for bad, msg in (("a in b", "parenthesised list"), ("a in ()", "parenthesised list"),
+                     ("0 < a in (1, 2)", "cannot be chained")):
+        with pytest.raises(TsidError, match=msg):
+            parse(bad, W)
 
 
 def test_tables_interpolate_and_clamp():

@@ -122,6 +122,41 @@ def test_where_filter_on_text_and_numbers():
     assert where(cols, "abs(flap_deg - 30) < 1").tolist() == [False, False, True, True]
 
 
+def test_where_in_and_between():
+    cols = {"kind": np.array(["elevator_3211", "trim", "bank_to_bank", "elevator_3211"]),
+            "flap_deg": np.array([0.0, 0.0, 30.0, 30.0]), "h": np.array([600.0, 1500.0, 2400.0, 3000.0])}
+    assert where(cols, "kind in ('trim', 'bank_to_bank')").tolist() == [False, True, True, False]
+    assert where(cols, "kind not in ('trim',) and flap_deg in (0, 20)").tolist() == [True, False, False, False]
+    assert where(cols, "h between 1500 and 2400").tolist() == [False, True, True, False]
+    assert where(cols, "h between -1e3 and flap_deg or kind == 'trim'").tolist() == [False, True, False, False]
+    with pytest.raises(TsidError, match="between a and b' takes a column and two numbers"):
+        where(cols, "h between 0 and flap_deg * 100")  # not (h between 0 and flap_deg) * 100
+    assert where(cols, "h between 1000 and 3000 and kind == 'elevator_3211'").tolist() == [False, False, False, True]
+
+
+@pytest.mark.parametrize("text, column", [
+    ("kind == 'turn' && h > 2000", 17),      # Python's own column: the second '&'
+    ("kind == 'turn' and (h > 1))", 27),
+    ("h between 1 and 2 and kind == 'trim' and h > > 2", 46),
+])
+def test_where_error_columns_count_in_the_filter_as_given(text, column):
+    cols = {"kind": np.array(["trim", "turn"]), "h": np.array([1.0, 2.0])}
+    with pytest.raises(TsidError) as err:
+        where(cols, text)
+    got = int(str(err.value).split("at column ", 1)[1].split()[0])
+    assert got == column and column <= len(text), str(err.value)
+
+
+def test_where_hints_and_names_strings_not_codes():
+    cols = {"kind": np.array(["trim", "turn"]), "h": np.array([1.0, 2.0])}
+    with pytest.raises(TsidError, match="write 'and' for '&&'"):
+        where(cols, "kind == 'turn' && h > 2000")
+    with pytest.raises(TsidError, match="not 'turn'"):
+        where(cols, "kind in 'turn'")
+    with pytest.raises(TsidError, match="syntax error at the end"):
+        where(cols, "kind != 'turn' and h >")
+
+
 @pytest.mark.parametrize("text, message", [
     ("kind == 'elevator3211'", "no text column holds 'elevator3211'"),
     ("kind < 'trim'", "text can only be compared with == or !="),

@@ -146,7 +146,12 @@ def ingest(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report."""
+    """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report.
+
+    Example: tsid ingest sample_logs/flight/fAttasElv1.mat --channels pipelines/attas/channels.toml --work ws
+
+    Example: tsid ingest --work tsid-work (in a workspace made by tsid run: the pipeline's logs and map)
+    """
     given = {"logs": [os.path.abspath(p) for p in logs] if logs else None,
              "channels": str(channels.resolve()) if channels else None, "repair": repair or None,
              "names": list(name) if name else None}
@@ -198,7 +203,12 @@ def simulate(
     full: Annotated[bool, typer.Option("--full", help="The full basic grid instead of the default subset.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars."""
+    """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars.
+
+    Example: tsid simulate pipelines/transall/campaign.toml --out logs --seed 7
+
+    Example: tsid simulate pipelines/transall --out twins --only 'sb*' --withhold speedbrake_downwash
+    """
     from .common.files import writable_dir
     from .simulate.run import simulate_campaign
 
@@ -243,8 +253,15 @@ def _removed_if_empty(folders: list[Path]):
         raise
 
 
+def config_opt(stage: str):
+    """The --config option of a stage command, naming the stage's own table."""
+    return Annotated[Path | None, typer.Option(
+        "--config", help=f"TOML file with the stage's settings: its \\[{stage}] table (a pipeline.toml works), or "
+                         "top-level keys; files relative to it.")]
+
+
 ConfigOpt = Annotated[Path | None, typer.Option(
-    "--config", help="TOML file with the stage's settings: its \\[calibrate] / \\[trim] table, or top-level keys.")]
+    "--config", help="TOML file with the stage's settings: its table named after the stage, or top-level keys.")]
 
 
 def _stage_config(path: Path | None, stage: str) -> dict | None:
@@ -274,12 +291,17 @@ def _made_by_pipeline(work: Path, detach: bool) -> bool:
 @app.command()
 def calibrate(
     work: WorkOpt = DEFAULT_WORK,
-    config: ConfigOpt = None,
+    config: config_opt("calibrate") = None,
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
+    """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/.
+
+    Example: tsid calibrate --work ws --config pipelines/transall/pipeline.toml
+
+    Example: tsid calibrate --work tsid-work --force (rerun with the workspace pipeline's settings)
+    """
     ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     report = stage.summary(ws)
@@ -335,14 +357,19 @@ def show_calibrate(ws) -> None:
 @app.command()
 def trim(
     work: WorkOpt = DEFAULT_WORK,
-    config: ConfigOpt = None,
+    config: config_opt("trim") = None,
     where: Annotated[str | None, typer.Option(
         "--where", help="Show only segments matching, e.g. \"kind == 'elevator_3211' and flap_deg == 0\".")] = None,
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
+    """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet.
+
+    Example: tsid trim --work tsid-work --where "kind == 'elevator_3211' and flap_deg == 0"
+
+    Example: tsid trim --work ws --config trim.toml --json
+    """
     ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     if as_json:
@@ -427,7 +454,12 @@ def point_identify(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Output-error estimates of a model's parameters from the workspace's segments."""
+    """Output-error estimates of a model's parameters from the workspace's segments.
+
+    Example: tsid point-identify --model pipelines/attas-tc3/model.toml --work ws --dt 0.04
+
+    Example: tsid point-identify --work tsid-work --where "kind in ('elevator_3211', 'doublet')" --no-figures
+    """
     settings = _stage_config(config, "point-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
         raise TsidError("point-identify: give --model MODEL.toml or --config FILE with a [point-identify] table")
@@ -510,7 +542,10 @@ def multipoint_identify(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml."""
+    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml.
+
+    Example: tsid multipoint-identify --model global.toml --work ws --where "flap_deg == 0"
+    """
     settings = _stage_config(config, "multipoint-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
         raise TsidError("multipoint-identify: give --model GLOBAL.toml or --config FILE with a [multipoint-identify] "
@@ -570,7 +605,12 @@ def diagnose(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks."""
+    """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks.
+
+    Example: tsid diagnose --model pipelines/transall/simulator.toml --work tsid-work --fail-on effect
+
+    Example: tsid diagnose --model database.toml --work ws --holdout none --only speedbrake_downwash
+    """
     bad = [f for f in fail_on or [] if f not in FAIL_ON]
     if bad:
         raise TsidError(f"--fail-on {bad[0]}: expected one of {', '.join(FAIL_ON)}")
@@ -608,7 +648,12 @@ def run(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Run a pipeline's stages in order, skipping those that are up to date."""
+    """Run a pipeline's stages in order, skipping those that are up to date; print each stage's results.
+
+    Example: tsid run pipelines/transall --work tsid-work
+
+    Example: tsid run pipelines/attas-tc3 --work ws --only point-identify --force
+    """
     from .pipeline import load_pipeline, run_pipeline
     from .workspace import Workspace
 

@@ -116,7 +116,8 @@ def parse(text, where: str) -> Node:
             warnings.simplefilter("ignore")
             tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as err:
-        raise TsidError(f"{shown}: syntax error at column {err.offset or 0} ({err.msg})") from None
+        at = f"at column {err.offset}" if err.offset else "at the end"  # Python gives 0 for an unfinished text
+        raise TsidError(f"{shown}: syntax error {at} ({err.msg})") from None
     except (ValueError, RecursionError, MemoryError, OverflowError) as err:
         raise TsidError(f"{shown}: cannot parse ({type(err).__name__})") from None
     try:
@@ -209,6 +210,8 @@ class _Converter:
                 return Node("not", (self.node(a.operand, d),))
             self.fail(f"operator '{_opsym(a.op)}' is not allowed")
         if isinstance(a, ast.Compare):
+            if any(isinstance(op, ast.In | ast.NotIn) for op in a.ops):
+                return self.member(a, d)
             parts = []
             left = self.node(a.left, d)
             for op, comp in zip(a.ops, a.comparators, strict=True):
@@ -247,6 +250,21 @@ class _Converter:
         what = kinds.get(type(a), type(a).__name__)
         self.fail(f"{what} '{self.token(a)}' is not allowed")
         raise AssertionError  # unreachable: fail raises
+
+    def member(self, a: ast.Compare, d: int) -> Node:
+        """`x in (a, b, ...)` as (x == a or x == b ...), `x not in (...)` as (x != a and ...)."""
+        if len(a.ops) > 1:
+            self.fail(f"'in' cannot be chained with another comparison in '{self.token(a)}'")
+        group = a.comparators[0]
+        if not isinstance(group, ast.Tuple | ast.List) or not group.elts:
+            self.fail(f"'in' needs a parenthesised list of values, e.g. x in (1, 2), not '{self.token(group)}'")
+        left = self.node(a.left, d)
+        negated = isinstance(a.ops[0], ast.NotIn)
+        out = None
+        for e in group.elts:
+            part = Node("ne" if negated else "eq", (left, self.node(e, d)))
+            out = part if out is None else Node("and" if negated else "or", (out, part))
+        return out
 
     def ident(self, n: str) -> Node:
         if n.startswith("_"):

@@ -4,14 +4,18 @@ compiler (tsid_cli.common.expr), never evaluated as Python.
     where(columns, "kind == 'elevator_3211' and flap_deg == 0 and h > 2000")
 
 `columns` maps column name -> 1-D array (numbers, or text for columns such as `kind` and
-`flight`). Text values may be compared with `==` and `!=` against a quoted string: each string
-literal is replaced, before parsing, by a code number that the text columns are encoded with,
-so the compiled expression only ever sees numbers. Errors name the filter and the bad token:
-unknown column, string against a number column, a string no text column contains, ordering
-comparison of text, or anything the expression compiler refuses.
+`flight`). Text values may be compared with `==` and `!=` against a quoted string, or listed
+with `in` / `not in`: `kind in ('turn', 'elevator_3211')`; each string literal is replaced,
+before parsing, by a code number that the text columns are encoded with, so the compiled
+expression only ever sees numbers. `x between a and b` (a column, then two numbers or columns)
+means `(x >= a and x <= b)`. Errors name the filter and the bad token: unknown column, string
+against a number column, a string no text column contains, ordering comparison of text, or
+anything the expression compiler refuses; a column in a message counts in the filter as given.
 """
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -19,6 +23,30 @@ from ..common import expr as E
 from ..errors import TsidError
 
 CODE0 = 7.0e15           # text codes: CODE0 + i, far from any number a segment table holds
+_OPERAND = r"(?:[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[A-Za-z_]\w*|\(\d+\.\d\))"
+_BETWEEN = re.compile(rf"(?<![\w.])([A-Za-z_]\w*)\s+between\s+({_OPERAND})\s+and\s+({_OPERAND})"
+                      r"(?=\s*(?:$|\)|#|and\b|or\b))")
+_COLUMN = re.compile(r"at column (\d+)")
+_C_OPERATORS = [("&&", "and", re.compile(r"&&")), ("||", "or", re.compile(r"\|\|")),
+                ("!", "not", re.compile(r"!(?!=)"))]  # C's operators, named in a syntax error's hint
+
+
+class Spans:
+    """Where the pieces of a rewritten filter came from: (start, end) in the rewritten text ->
+    (start, end) in the text before, for mapping an error column back to the user's text."""
+
+    def __init__(self):
+        self.pieces: list[tuple[int, int, int, int]] = []  # rewritten start, end, original start, end
+
+    def add(self, new0: int, new1: int, old0: int, old1: int) -> None:
+        self.pieces.append((new0, new1, old0, old1))
+
+    def back(self, pos: int) -> int:
+        """The position in the original text of position `pos` (0-based) of the rewritten one."""
+        for n0, n1, o0, o1 in self.pieces:
+            if n0 <= pos < n1:
+                return o0 + (pos - n0) if n1 - n0 == o1 - o0 else o0
+        return self.pieces[-1][3] if self.pieces else pos
 
 
 def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> np.ndarray:
@@ -31,12 +59,26 @@ def where(columns: dict[str, np.ndarray], text: str, label: str = "--where") -> 
     vocab = sorted({s for v in texts.values() for s in v.tolist()})
     code = {s: CODE0 + i for i, s in enumerate(vocab)}
     literals: dict[float, str] = {}
-    clean = _replace_strings(text, code, literals, shown)
+    quoted = Spans()
+    coded = _replace_strings(text, code, literals, shown, quoted)
+    ranged = Spans()
+    clean = _between(coded, ranged)
     try:
         node = E.parse(clean, label)
     except TsidError as err:
         problem = str(err).split('": ', 1)[-1]
-        raise TsidError(f"{shown}: {problem}") from None
+        lead = len(clean) - len(clean.lstrip())  # the compiler counts columns in the stripped text
+        problem = _COLUMN.sub(lambda m: f"at column {quoted.back(ranged.back(int(m.group(1)) - 1 + lead)) + 1}",
+                              problem)
+        for c, value in literals.items():
+            problem = problem.replace(f"({c:.1f})", f"'{value}'").replace(f"{c:.1f}", f"'{value}'")
+        problem = problem.replace("''", "'")
+        bare = _replace_strings(text, dict(code), {}, shown, Spans())
+        hint = next((f" (write '{w}' for '{s}')" for s, w, p in _C_OPERATORS if p.search(bare) and "syntax" in problem),
+                    "")
+        if not hint and re.search(r"\bbetween\b", clean) and "syntax" in problem:  # one left unrewritten
+            hint = " ('x between a and b' takes a column and two numbers or columns, then and, or or ')')"
+        raise TsidError(f"{shown}: {problem}{hint}") from None
     unknown = sorted(E.names(node) - set(columns))
     if unknown:
         raise TsidError(f"{shown}: unknown column '{unknown[0]}' (columns: {', '.join(sorted(columns))})")
@@ -74,11 +116,30 @@ def _short(text: str, n: int = 120) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
-def _replace_strings(text: str, code: dict[str, float], literals: dict[float, str], shown: str) -> str:
+def _between(text: str, spans: Spans) -> str:
+    """`x between a and b` rewritten as `(x >= a and x <= b)`; `spans` records the pieces."""
+    out, pos, at = [], 0, 0
+    for m in _BETWEEN.finditer(text):
+        out.append(text[pos:m.start()])
+        spans.add(at, at + m.start() - pos, pos, m.start())
+        at += m.start() - pos
+        x, a, b = m.groups()
+        piece = f"({x} >= {a} and {x} <= {b})"
+        out.append(piece)
+        spans.add(at, at + len(piece), m.start(), m.end())
+        at += len(piece)
+        pos = m.end()
+    out.append(text[pos:])
+    spans.add(at, at + len(text) - pos, pos, len(text))
+    return "".join(out)
+
+
+def _replace_strings(text: str, code: dict[str, float], literals: dict[float, str], shown: str,
+                     spans: Spans) -> str:
     """`text` with every string literal replaced by a code number (one linear scan, no parsing;
     a `#` comment is skipped to the end of its line); strings no text column holds get fresh
-    codes (reported after the structure is checked)."""
-    out, pos, i, n = [], 0, 0, len(text)
+    codes (reported after the structure is checked). `spans` records the pieces."""
+    out, pos, i, n, at = [], 0, 0, len(text), 0
     while i < n:
         c = text[i]
         if c == "#":
@@ -102,10 +163,15 @@ def _replace_strings(text: str, code: dict[str, float], literals: dict[float, st
         if value not in code:
             code[value] = CODE0 + len(code)
         out.append(text[pos:i])
+        spans.add(at, at + i - pos, pos, i)
+        at += i - pos
         out.append(f"({code[value]:.1f})")
+        spans.add(at, at + len(out[-1]), i, end + 1)
+        at += len(out[-1])
         literals[code[value]] = value
         pos = i = end + 1
     out.append(text[pos:])
+    spans.add(at, at + n - pos, pos, n)
     return "".join(out)
 
 
