@@ -89,3 +89,27 @@ def test_a_table_that_fits_keeps_its_form(monkeypatch, capsys):
     console().print(table)
     text = capsys.readouterr().out
     assert "┃ parameter ┃ estimate ┃" in text and "│ Lp        │ -2.06748 │" in text
+
+
+def _commands() -> list[str]:
+    from tsid_cli.cli import app
+
+    return [c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands]
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_every_help_has_an_example_and_plain_flags(command):
+    rc = tsid(command, "--help", env={"COLUMNS": "200"})
+    assert rc.returncode == 0, rc.stderr
+    assert f"Example: tsid {command}" in rc.stdout or f"Examples: tsid {command}" in rc.stdout, rc.stdout
+    assert "<bool>" not in rc.stdout and "list[" not in rc.stdout, rc.stdout
+    if "--config" in rc.stdout:
+        others = {"calibrate", "trim", "point-identify", "multipoint-identify", "diagnose"} - {command}
+        assert not any(f"[{o}]" in rc.stdout for o in others), rc.stdout
+
+
+def test_run_only_lists_the_stages():
+    from tsid_cli import stages
+
+    text = " ".join(tsid("run", "--help", env={"COLUMNS": "200"}).stdout.split())
+    assert ", ".join(stages.names()) in text.replace("│ ", "").replace(" │", ""), text

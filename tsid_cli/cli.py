@@ -386,8 +386,9 @@ def show_trim_counts(ws) -> None:
     from .stages import trim as stage
 
     rows = stage.summary(ws)
-    table = Table(title=f"manoeuvres found: {len(rows)} segments in {len({r['flight'] for r in rows})} flights "
-                        "(tsid show trim lists them)")
+    out.print(f"manoeuvres found: {len(rows)} segments in {len({r['flight'] for r in rows})} flights "
+              "(tsid show trim lists them)", soft_wrap=True)
+    table = Table()
     for col, just in (("kind", "left"), ("segments", "right"), ("flights", "right")):
         table.add_column(col, justify=just)
     kinds: dict[str, list[str]] = {}
@@ -458,7 +459,7 @@ def point_identify(
 
     Example: tsid point-identify --model pipelines/attas-tc3/model.toml --work ws --dt 0.04
 
-    Example: tsid point-identify --work tsid-work --where "kind in ('elevator_3211', 'doublet')" --no-figures
+    Example: tsid point-identify --work tsid-work --where "kind in ('elevator_3211', 'turn')" --no-figures
     """
     settings = _stage_config(config, "point-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
@@ -637,6 +638,12 @@ def diagnose(
         raise typer.Exit(5)
 
 
+def _stage_names() -> list[str]:
+    from . import stages
+
+    return stages.names()
+
+
 @app.command()
 def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline folder holding pipeline.toml, or the file.")],
@@ -644,7 +651,8 @@ def run(
     logs: Annotated[
         list[Path] | None, typer.Option("--logs", help="Logs to ingest instead of the pipeline's list (repeatable).")
     ] = None,
-    only: Annotated[str | None, typer.Option("--only", help="Run just this stage.")] = None,
+    only: Annotated[str | None, typer.Option(
+        "--only", help=f"Run just this stage of the pipeline: {', '.join(_stage_names())}.")] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -811,7 +819,9 @@ def _generic(name: str, target: typer.Typer = app) -> None:
                                 config.resolve().parent if config else None, f"--config {config}", detach=detach)
         print_outcomes([outcome], as_json)
 
-    command.__doc__ = f"Run the {name} stage alone (declared in tsid_cli/stages/{name.replace('-', '_')}.py)."
+    command.__doc__ = (f"Run the {name} stage alone (declared in tsid_cli/stages/{name.replace('-', '_')}.py).\n\n"
+                       f"    Example: tsid {name} --work tsid-work\n\n"
+                       f"    Example: tsid {name} --work ws --config pipeline.toml --json\n    ")
     target.command(name)(command)
 
 

@@ -6,8 +6,9 @@ rich progress display on stderr) when stderr is a terminal and CI is not set, el
 variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`.
 
 `console(stderr)` makes the CLI's consoles: a table never cuts a cell (its columns fold long
-cells onto the next line instead of an ellipsis; a table wider than the console is printed in a
-long format, one `column: value` line per cell), and a console that is not a terminal (a pipe,
+cells at spaces instead of ending them in an ellipsis; a table whose longest words do not fit
+side by side is printed in a long format, one `column: value` line per cell), and a console
+that is not a terminal (a pipe,
 a CI log) is PIPE_WIDTH columns wide unless COLUMNS says otherwise.
 """
 
@@ -42,14 +43,15 @@ class Folding(Console):
         super().print(*(self.fitted(o) for o in objects), **kwargs)
 
     def fitted(self, renderable: Any) -> Any:
-        """A table that fits the width with its cells folded, else its long format."""
+        """A table whose words all fit the width (cells wrapped at spaces where needed), else its
+        long format."""
         if isinstance(renderable, Group):
             return Group(*(self.fitted(r) for r in renderable.renderables))
         if not isinstance(renderable, Table):
             return renderable
         for c in renderable.columns:
             c.overflow, c.no_wrap = "fold", False
-        if Measurement.get(self, self.options.update_width(10**6), renderable).maximum <= self.width:
+        if Measurement.get(self, self.options.update_width(10**6), renderable).minimum <= self.width:
             return renderable
         return long_form(renderable)
 
