@@ -136,3 +136,27 @@ def test_a_failed_run_ends_with_its_one_error_line(tmp_path):
     assert rc.returncode == 2 and lines[-1].startswith("tsid: error: ") and "selects no segment" in lines[-1]
     assert all(STAMP.match(x) or x.startswith("warning ") for x in lines[:-1]), lines
     assert any("point-identify: failed" in x for x in lines), lines
+
+
+def test_bars_show_the_task_and_the_fit_step_on_a_terminal():
+    from rich.console import Console
+
+    from tsid_cli.console import Bars
+
+    stream = io.StringIO()
+    term = Console(file=stream, force_terminal=True, width=120)
+    bars = Bars(term)
+    try:
+        bars.start("point-identify")
+        bars.task("fits", 3)
+        bars.note(5, 2.5e-9, "lateral")
+        bars.bar.refresh()
+        bars.advance(item="lateral")
+        bars.bar.refresh()
+        bars.finish("point-identify", "ran")
+        bars.finish("trim", "up to date")
+    finally:
+        bars.close()
+    text = stream.getvalue()
+    assert "point-identify: fits" in text and "lateral iteration 5 cost 2.5e-09" in text and "1/3" in text
+    assert "point-identify: ran in 0 s" in text and "trim: up to date" in text
