@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.csv as pacsv
 import pytest
 
+from tsid_cli.common.progress import Progress
 from tsid_cli.errors import TsidError
 from tsid_cli.model import load_model
 from tsid_cli.simulate import campaign as C
@@ -328,9 +329,25 @@ def test_recorded_errors_are_the_declared_ones(flown):
     assert checked > 150
 
 
+class Told(Progress):
+    """A progress reporter that keeps what it is told."""
+
+    def __init__(self):
+        self.tasks, self.done = [], []
+
+    def task(self, label, total=None):
+        self.tasks.append((label, total))
+
+    def advance(self, step=1, item=""):
+        self.done.append(item)
+
+
 def test_deterministic_per_seed_and_test(flown, tmp_path):
     camp = flown["campaign"]
-    a = simulate_campaign(camp, tmp_path / "a", only=["hold"])
+    told = Told()
+    a = simulate_campaign(camp, tmp_path / "a", only=["hold"], progress=told)
+    assert told.tasks == [("trim and inputs of tests", 1), ("tests flown and recorded", 1)]
+    assert told.done == ["hold", "hold"]
     b = simulate_campaign(camp, tmp_path / "b", only=["hold"], seed=8)
     first = (flown["dir"] / "full" / "hold.csv").read_bytes()
     assert (tmp_path / "a" / "hold.csv").read_bytes() == first              # alone or in a batch

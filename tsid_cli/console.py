@@ -2,7 +2,7 @@
 
 `reporter(console)` picks the progress reporter for a command (common/progress.py): `Bars` (a
 rich progress display on stderr) when stderr is a terminal and CI is not set, else `Lines`
-(timestamped lines on stderr, at least every 4 s while a stage runs). The environment
+(timestamped lines on stderr, at least every 3 s while a stage runs). The environment
 variable TSID_PROGRESS overrides the choice: `bars`, `lines` or `none`.
 
 `console(stderr)` makes the CLI's consoles: a table never cuts a cell (its columns fold long

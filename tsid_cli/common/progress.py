@@ -123,7 +123,7 @@ class Lines(Progress):
     """Plain timestamped progress lines on `stream`: a line when the state changes (at most
     every `min_s` s) and a heartbeat at least every `every_s` s while a stage runs."""
 
-    def __init__(self, stream: TextIO, every_s: float = 4.0, min_s: float = 1.0):
+    def __init__(self, stream: TextIO, every_s: float = 3.0, min_s: float = 1.0):
         self.stream = stream
         self.every_s = every_s
         self.min_s = min_s
