@@ -20,8 +20,6 @@ from typing import Any
 
 from rich.console import Console, Group
 from rich.measure import Measurement
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.progress import Progress as RichProgress
 from rich.table import Table
 from rich.text import Text
 
@@ -105,6 +103,9 @@ class Bars(Progress):
     current fit's iteration and cost, elapsed and remaining time; a line per finished stage."""
 
     def __init__(self, console: Console):
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import Progress as RichProgress
+
         self.console = console
         self.state = State()
         self.bar = RichProgress(
