@@ -18,12 +18,12 @@ from typing import Annotated
 
 import typer
 from rich import box
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
-from .errors import BAD_INPUT, BUG, INTERRUPTED, TsidError, WorkspaceLocked, fault
+from .console import console
+from .errors import BAD_INPUT, BUG, INTERRUPTED, STALE, TsidError, WorkspaceLocked, fault
 
 app = typer.Typer(
     name="tsid",
@@ -32,8 +32,8 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-out = Console()
-err_console = Console(stderr=True)
+out = console()
+err_console = console(stderr=True)
 
 WorkOpt = Annotated[Path, typer.Option("--work", "-w", help="Workspace folder.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even when up to date.")]
@@ -71,17 +71,38 @@ def run_one(name: str, work: Path, config: dict | None = None, force: bool = Fal
 
     ws = Workspace(work)
     try:
-        outcome = run_alone(ws, name, config, base, told, overrides, detach=detach, force=force)
+        with progress_shown():
+            outcome = run_alone(ws, name, config, base, told, overrides, detach=detach, force=force)
     finally:
         print_notes(ws)
     return ws, stages.get(name), outcome
 
 
+@contextlib.contextmanager
+def progress_shown(quiet: bool = False):
+    """Progress of the stages run inside the block on stderr (tsid_cli/console.py): rich bars on
+    a terminal, timestamped lines on a pipe or in CI; nothing when `quiet`."""
+    from .common.progress import Progress, using
+    from .console import reporter
+
+    shown = Progress() if quiet else reporter(err_console)
+    try:
+        with using(shown):
+            yield shown
+    finally:
+        shown.close()
+
+
 def print_notes(ws) -> None:
     """What the lock and the clean-up noted (a lock taken over, temporary files removed)."""
     for note in ws.notes:
-        err_console.print(f"[yellow]warning[/] workspace: {note}")
+        warn("workspace", note)
     ws.notes.clear()
+
+
+def warn(who: str, text: str) -> None:
+    """A warning on stderr as one line, never wrapped: `warning WHO: TEXT`."""
+    err_console.print(f"[yellow]warning[/] {escape(who)}: {escape(text)}", soft_wrap=True)
 
 
 def outcome_row(o) -> dict:
@@ -100,14 +121,14 @@ def print_outcomes(outcomes, as_json: bool) -> None:
     table.add_column("status")
     table.add_column("seconds", justify="right")
     table.add_column("outputs")
-    style = {"ran": "green", "up to date": "cyan", "failed": "red"}
+    style = {"ran": "green", "up to date": "cyan", "failed": "red", "interrupted": "yellow"}
     for o in outcomes:
         shown = ", ".join(o.outputs[:4]) + (f" (+{len(o.outputs) - 4})" if len(o.outputs) > 4 else "")
         table.add_row(o.stage, f"[{style.get(o.status, '')}]{o.status}[/]", f"{o.seconds:.2f}", shown)
     out.print(table)
     for o in outcomes:
         for w in o.warnings:
-            err_console.print(f"[yellow]warning[/] {o.stage}: {w}")
+            warn(o.stage, w)
 
 
 @app.command()
@@ -125,7 +146,12 @@ def ingest(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report."""
+    """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report.
+
+    Example: tsid ingest sample_logs/flight/fAttasElv1.mat --channels pipelines/attas/channels.toml --work ws
+
+    Example: tsid ingest --work tsid-work (in a workspace made by tsid run: the pipeline's logs and map)
+    """
     given = {"logs": [os.path.abspath(p) for p in logs] if logs else None,
              "channels": str(channels.resolve()) if channels else None, "repair": repair or None,
              "names": list(name) if name else None}
@@ -133,22 +159,32 @@ def ingest(
     if not _made_by_pipeline(work, detach) and ("logs" not in given or "channels" not in given):
         raise TsidError("ingest: give the logs and --channels MAP.toml (a workspace made by `tsid run` has them)")
     ws, stage, outcome = run_one("ingest", work, None, force, overrides=given, detach=detach)
+    if as_json:
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **ingest_summary(ws)}, indent=2) + "\n")
+        return
+    print_outcomes([outcome], False)
+    show_ingest(ws)
+
+
+def ingest_summary(ws) -> dict:
+    """The ingested flights with their quality findings (flights.json and quality.json)."""
     folder = ws.stage_dir("ingest")
     flights = json.loads((folder / "flights.json").read_text(encoding="utf-8"))
     quality = json.loads((folder / "quality.json").read_text(encoding="utf-8"))["flights"]
-    if as_json:
-        row = outcome_row(outcome)
-        for f in flights:
-            f["findings"] = quality[f["flight"]]["findings"]
-        sys.stdout.write(json.dumps({"stages": [row], "flights": flights}, indent=2) + "\n")
-        return
-    print_outcomes([outcome], False)
-    table = Table()
+    for f in flights:
+        f["findings"] = quality[f["flight"]]["findings"]
+    return {"flights": flights}
+
+
+def show_ingest(ws) -> None:
+    """The ingested flights: rows, duration, sample rate, quality findings."""
+    flights = ingest_summary(ws)["flights"]
+    table = Table(title="ingested flights")
     for col, just in (("flight", "left"), ("rows", "right"), ("duration s", "right"), ("rate Hz", "right"),
                       ("findings", "left")):
         table.add_column(col, justify=just)
     for f in flights:
-        found = quality[f["flight"]]["findings"]
+        found = f["findings"]
         checks = sorted({x["check"] for x in found})
         table.add_row(f["flight"], str(f["rows"]), f"{f['t1'] - f['t0']:.2f}", f"{f['sample_rate_hz']:.4g}",
                       f"{len(found)} ({', '.join(checks)})" if found else "none")
@@ -167,26 +203,27 @@ def simulate(
     full: Annotated[bool, typer.Option("--full", help="The full basic grid instead of the default subset.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    """Fly a synthetic flight-test campaign with the truth model: raw 91-channel logs + truth sidecars.
 
+    Example: tsid simulate pipelines/transall/campaign.toml --out logs --seed 7
+
+    Example: tsid simulate pipelines/transall --out twins --only 'sb*' --withhold speedbrake_downwash
+    """
     from .common.files import writable_dir
     from .simulate.run import simulate_campaign
 
     made = writable_dir(out_dir, "output folder (--out)")  # before minutes of simulation
-    with _removed_if_empty(made), Progress(
-            TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-            TimeElapsedColumn(), console=err_console, transient=True,
-            disable=as_json or not err_console.is_terminal) as bar:
-        tasks: dict[str, int] = {}
+    with _removed_if_empty(made), progress_shown() as shown:
+        shown.start("simulate")
+        try:
+            summary = simulate_campaign(campaign, out_dir, seed=seed, only=only, withhold=withhold,
+                                        compress=gzip, full=full, progress=shown)
+        except BaseException as err:
+            from .workspace import stopped_status
 
-        def report(stage: str, i: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=n)
-            bar.update(tasks[stage], completed=i)
-
-        summary = simulate_campaign(campaign, out_dir, seed=seed, only=only, withhold=withhold,
-                                    compress=gzip, full=full, progress=report)
+            shown.finish("simulate", stopped_status(err))
+            raise
+        shown.finish("simulate", "done")
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
         return
@@ -197,7 +234,7 @@ def simulate(
         table.add_row(t["name"], t["kind"], str(t["rows"]), f"{t['duration_s']:.1f}", t["log"])
     out.print(table)
     for skip in summary["skipped"]:
-        err_console.print(f"[yellow]warning[/] simulate: skipped {skip['name']}: {skip['reason']}")
+        warn("simulate", f"skipped {skip['name']}: {skip['reason']}")
     withheld = ", ".join(summary["withheld"]) or "none"
     out.print(f"{len(summary['tests'])} logs in {out_dir} (truth sidecars in {out_dir / 'truth'}); "
               f"seed {summary['seed']}; withheld: {withheld}; {summary['simulated_s']:.0f} s simulated in "
@@ -216,8 +253,15 @@ def _removed_if_empty(folders: list[Path]):
         raise
 
 
+def config_opt(stage: str):
+    """The --config option of a stage command, naming the stage's own table."""
+    return Annotated[Path | None, typer.Option(
+        "--config", help=f"TOML file with the stage's settings: its \\[{stage}] table (a pipeline.toml works), or "
+                         "top-level keys; files relative to it.")]
+
+
 ConfigOpt = Annotated[Path | None, typer.Option(
-    "--config", help="TOML file with the stage's settings: its \\[calibrate] / \\[trim] table, or top-level keys.")]
+    "--config", help="TOML file with the stage's settings: its table named after the stage, or top-level keys.")]
 
 
 def _stage_config(path: Path | None, stage: str) -> dict | None:
@@ -247,14 +291,17 @@ def _made_by_pipeline(work: Path, detach: bool) -> bool:
 @app.command()
 def calibrate(
     work: WorkOpt = DEFAULT_WORK,
-    config: ConfigOpt = None,
+    config: config_opt("calibrate") = None,
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/."""
-    from .common.channels import display
+    """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/.
 
+    Example: tsid calibrate --work ws --config pipelines/transall/pipeline.toml
+
+    Example: tsid calibrate --work tsid-work --force (rerun with the workspace pipeline's settings)
+    """
     ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
     report = stage.summary(ws)
@@ -263,6 +310,15 @@ def calibrate(
         sys.stdout.write(json.dumps({"stages": [row], "compatibility": report}, indent=2) + "\n")
         return
     print_outcomes([outcome], False)
+    show_calibrate(ws)
+
+
+def show_calibrate(ws) -> None:
+    """The sensor errors with their sigmas, per-segment errors, and the residual RMS per flight."""
+    from .common.channels import display
+    from .stages import calibrate as stage
+
+    report = stage.summary(ws)
     first = next(iter(report.get("flights", {}).values()), {})
     errors = report.get("errors") or first.get("errors", [])
     table = Table(title=f"sensor errors ({report.get('mode', '')})")
@@ -301,24 +357,54 @@ def calibrate(
 @app.command()
 def trim(
     work: WorkOpt = DEFAULT_WORK,
-    config: ConfigOpt = None,
+    config: config_opt("trim") = None,
     where: Annotated[str | None, typer.Option(
         "--where", help="Show only segments matching, e.g. \"kind == 'elevator_3211' and flap_deg == 0\".")] = None,
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet."""
-    from .common.channels import display
+    """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet.
 
+    Example: tsid trim --work tsid-work --where "kind == 'elevator_3211' and flap_deg == 0"
+
+    Example: tsid trim --work ws --config trim.toml --json
+    """
     ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force,
                                  config.resolve().parent if config else None, f"--config {config}", detach=detach)
-    rows = stage.summary(ws, where)
     if as_json:
         row = outcome_row(outcome)
-        sys.stdout.write(json.dumps({"stages": [row], "segments": rows}, indent=2, default=str) + "\n")
+        sys.stdout.write(json.dumps({"stages": [row], "segments": stage.summary(ws, where)}, indent=2, default=str)
+                         + "\n")
         return
     print_outcomes([outcome], False)
+    show_trim(ws, where)
+
+
+def show_trim_counts(ws) -> None:
+    """The manoeuvres found: per kind, how many and in how many flights."""
+    from .stages import trim as stage
+
+    rows = stage.summary(ws)
+    out.print(f"manoeuvres found: {len(rows)} segments in {len({r['flight'] for r in rows})} flights "
+              "(tsid show trim lists them)", soft_wrap=True)
+    table = Table()
+    for col, just in (("kind", "left"), ("segments", "right"), ("flights", "right")):
+        table.add_column(col, justify=just)
+    kinds: dict[str, list[str]] = {}
+    for r in rows:
+        kinds.setdefault(r["kind"], []).append(r["flight"])
+    for kind, flights in kinds.items():
+        table.add_row(kind, str(len(flights)), str(len(set(flights))))
+    out.print(table)
+
+
+def show_trim(ws, where: str | None = None) -> None:
+    """The segments per flight: kind, times, flight condition, configuration."""
+    from .common.channels import display
+    from .stages import trim as stage
+
+    rows = stage.summary(ws, where)
     out.print(f"{len(rows)} segments" + (f" where {where}" if where else ""))
     flights: dict[str, list[dict]] = {}
     for r in rows:
@@ -369,7 +455,12 @@ def point_identify(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Output-error estimates of a model's parameters from the workspace's segments."""
+    """Output-error estimates of a model's parameters from the workspace's segments.
+
+    Example: tsid point-identify --model pipelines/attas-tc3/model.toml --work ws --dt 0.04
+
+    Example: tsid point-identify --work tsid-work --where "kind in ('elevator_3211', 'turn')" --no-figures
+    """
     settings = _stage_config(config, "point-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
         raise TsidError("point-identify: give --model MODEL.toml or --config FILE with a [point-identify] table")
@@ -385,6 +476,12 @@ def point_identify(
         return
     print_outcomes([outcome], False)
     print_estimates(summary)
+
+
+def show_point_identify(ws) -> None:
+    from .stages import point_identify as stage
+
+    print_estimates(stage.summary(ws))
 
 
 def print_estimates(summary: dict) -> None:
@@ -446,7 +543,10 @@ def multipoint_identify(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml."""
+    """One output-error fit of a global model over every selected segment: WORK/multipoint-identify/database.toml.
+
+    Example: tsid multipoint-identify --model global.toml --work ws --where "flap_deg == 0"
+    """
     settings = _stage_config(config, "multipoint-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
         raise TsidError("multipoint-identify: give --model GLOBAL.toml or --config FILE with a [multipoint-identify] "
@@ -456,12 +556,22 @@ def multipoint_identify(
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
     ws, _, outcome = run_one("multipoint-identify", work, settings, force,
                              config.resolve().parent if config else None, told, given, detach)
-    folder = ws.stage_dir("multipoint-identify")
-    doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     if as_json:
-        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **doc}, indent=2, default=str) + "\n")
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **multipoint_summary(ws)}, indent=2,
+                                    default=str) + "\n")
         return
     print_outcomes([outcome], False)
+    show_multipoint_identify(ws)
+
+
+def multipoint_summary(ws) -> dict:
+    return json.loads((ws.stage_dir("multipoint-identify") / "summary.json").read_text(encoding="utf-8"))
+
+
+def show_multipoint_identify(ws) -> None:
+    """The global fit: convergence, size, where the database is."""
+    folder = ws.stage_dir("multipoint-identify")
+    doc = multipoint_summary(ws)
     out.print(f"global fit: {'converged' if doc['converged'] else 'NOT converged'} in {doc['iterations']} "
               f"iterations, det R {doc['det_r']:.5g}; {len(doc['segments'])} segments, {doc['samples']} samples, "
               f"{doc['model_parameters']} model parameters")
@@ -485,7 +595,10 @@ def increment_identify(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """The configuration increments, each group with the basic model held fixed: WORK/increment-identify/."""
+    """The configuration increments, each group with the basic model held fixed: WORK/increment-identify/.
+
+    Example: tsid increment-identify --model increments.toml --base database.toml --work ws
+    """
     settings = _stage_config(config, "increment-identify")
     if model is None and config is None and not _made_by_pipeline(work, detach):
         raise TsidError("increment-identify: give --model INCREMENTS.toml or --config FILE with an "
@@ -494,32 +607,46 @@ def increment_identify(
              "where": where, "figures": figures}
     given = {k: v for k, v in given.items() if v is not None}
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
-    ws, stage, outcome = run_one("increment-identify", work, settings, force,
+    ws, _, outcome = run_one("increment-identify", work, settings, force,
                                  config.resolve().parent if config else None, told, given, detach)
-    folder = ws.stage_dir("increment-identify")
-    import pandas as pd
-
-    inc = pd.read_parquet(folder / "increments.parquet")
-    ev = pd.read_parquet(folder / "evidence.parquet")
     if as_json:
-        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **stage.summary(ws),
-                                     "increments": inc.to_dict("records"), "evidence": ev.to_dict("records")},
-                                    indent=2, default=str) + "\n")
+        sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **increment_summary(ws)}, indent=2,
+                                    default=str) + "\n")
         return
     print_outcomes([outcome], False)
+    show_increment_identify(ws)
+
+
+def increment_summary(ws) -> dict:
+    """summary.json of increment-identify with its increments and evidence rows."""
+    import pandas as pd
+
+    from .stages import increment_identify as stage
+
+    folder = ws.stage_dir("increment-identify")
+    inc = pd.read_parquet(folder / "increments.parquet")
+    ev = pd.read_parquet(folder / "evidence.parquet")
+    return {**stage.summary(ws), "increments": inc.to_dict("records"), "evidence": ev.to_dict("records")}
+
+
+def show_increment_identify(ws) -> None:
+    """Per group and effect the increments with std_total, the evidence, where the database is."""
+    doc = increment_summary(ws)
     table = Table(title="increments (each group on its segments, basic model fixed)", box=box.SIMPLE_HEAD)
     for col, just in [("group", "left"), ("effect", "left"), ("parameter", "left"), ("estimate", "right"),
                       ("sigma", "right"), ("unit", "left")]:
         table.add_column(col, justify=just, no_wrap=True)
-    for r in inc.itertuples():
-        sigma = "" if r.std_total is None or r.std_total != r.std_total else f"{r.std_total:.2g}"
-        table.add_row(r.group, r.effect, r.parameter, f"{r.value:.5g}", sigma, r.unit or "-")
+    for r in doc["increments"]:
+        sigma = r["std_total"]
+        shown = "" if sigma is None or sigma != sigma else f"{sigma:.2g}"
+        table.add_row(r["group"], r["effect"], r["parameter"], f"{r['value']:.5g}", shown, r["unit"] or "-")
     out.print(table)
-    for r in ev.itertuples():
-        out.print(f"{r.group}: {r.effect} {'significant' if r.significant else 'not significant'} (LR p "
-                  f"{r.p_lr:.2g}, Wald p {r.p_wald:.2g}); {r.share_closed:.0%} of the excess over the noise floor "
-                  f"closed", soft_wrap=True)
-    out.print(f"database with the increments: {folder / 'database.toml'}")
+    for r in doc["evidence"]:
+        out.print(f"{r['group']}: {r['effect']} {'significant' if r['significant'] else 'not significant'} (LR p "
+                  f"{r['p_lr']:.2g}, Wald p {r['p_wald']:.2g}); {r['share_closed']:.0%} of the excess over the noise "
+                  f"floor closed", soft_wrap=True)
+    out.print(f"database with the increments: {ws.stage_dir('increment-identify') / 'database.toml'}",
+              soft_wrap=True)
 
 
 FAIL_ON = ("effect", "part60")
@@ -550,9 +677,12 @@ def diagnose(
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks."""
-    from .diagnose.terminal import tables
+    """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks.
 
+    Example: tsid diagnose --model pipelines/transall/simulator.toml --work tsid-work --fail-on effect
+
+    Example: tsid diagnose --model database.toml --work ws --holdout none --only speedbrake_downwash
+    """
     bad = [f for f in fail_on or [] if f not in FAIL_ON]
     if bad:
         raise TsidError(f"--fail-on {bad[0]}: expected one of {', '.join(FAIL_ON)}")
@@ -572,13 +702,17 @@ def diagnose(
                                     indent=2, default=str) + "\n")
     else:
         print_outcomes([outcome], False)
-        for item in tables(doc):
-            out.print(item)
-        out.print(f"report: {ws.stage_dir('diagnose') / 'report.html'}")
+        show_diagnose(ws)
     verdict = doc.get("verdict", {})
     if ("effect" in (fail_on or []) and verdict.get("unmodelled_effect")) or \
             ("part60" in (fail_on or []) and verdict.get("part60_fail")):
         raise typer.Exit(5)
+
+
+def _stage_names() -> list[str]:
+    from . import stages
+
+    return stages.names()
 
 
 @app.command()
@@ -588,11 +722,17 @@ def run(
     logs: Annotated[
         list[Path] | None, typer.Option("--logs", help="Logs to ingest instead of the pipeline's list (repeatable).")
     ] = None,
-    only: Annotated[str | None, typer.Option("--only", help="Run just this stage.")] = None,
+    only: Annotated[str | None, typer.Option(
+        "--only", help=f"Run just this stage of the pipeline: {', '.join(_stage_names())}.")] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Run a pipeline's stages in order, skipping those that are up to date."""
+    """Run a pipeline's stages in order, skipping those that are up to date; print each stage's results.
+
+    Example: tsid run pipelines/transall --work tsid-work
+
+    Example: tsid run pipelines/attas-tc3 --work ws --only point-identify --force
+    """
     from .pipeline import load_pipeline, run_pipeline
     from .workspace import Workspace
 
@@ -600,11 +740,8 @@ def run(
     log_paths = [Path(os.path.abspath(p)) for p in logs] if logs else None
     ws = Workspace(work)
     try:
-        with err_console.status("") as status:
-            outcomes = run_pipeline(
-                pipe, ws, logs=log_paths, only=only, force=force,
-                on_stage=lambda s: status.update(f"running {s} ..."),
-            )
+        with progress_shown():
+            outcomes = run_pipeline(pipe, ws, logs=log_paths, only=only, force=force)
     except BaseException as err:
         print_notes(ws)
         done = getattr(err, "outcomes", None)
@@ -613,10 +750,75 @@ def run(
         raise
     print_notes(ws)
     print_outcomes(outcomes, as_json)
-    if not as_json and any(o.stage == "point-identify" and o.status != "failed" for o in outcomes):
-        from .stages import point_identify as stage
+    if not as_json:
+        for o in outcomes:
+            if o.status in ("ran", "up to date") and o.stage in AT_END:
+                AT_END[o.stage](ws)
+        out.print(f"results: {ws.root} (tsid show STAGE prints a stage's again)", soft_wrap=True)
 
-        print_estimates(stage.summary(ws))
+
+def show_diagnose(ws) -> None:
+    """The diagnosis: verdict, gaps, candidates, steps; where the HTML report is."""
+    from .diagnose.terminal import tables
+    from .stages import diagnose as stage
+
+    for item in tables(stage.summary(ws)):
+        out.print(item)
+    out.print(f"report: {ws.stage_dir('diagnose') / 'report.html'}", soft_wrap=True)
+
+
+AT_END = {"ingest": show_ingest, "calibrate": show_calibrate, "trim": show_trim_counts,
+          "point-identify": show_point_identify, "multipoint-identify": show_multipoint_identify,
+          "increment-identify": show_increment_identify,
+          "diagnose": show_diagnose}  # what `tsid run` prints of each stage at the end
+
+
+
+
+def _summaries() -> dict:
+    """Stage -> (its results as a JSON-able dict, the printer of `tsid show`)."""
+    from .stages import calibrate as cal
+    from .stages import diagnose as dia
+    from .stages import point_identify as pid
+    from .stages import trim as trm
+
+    return {"ingest": (ingest_summary, show_ingest),
+            "calibrate": (lambda ws: {"compatibility": cal.summary(ws)}, show_calibrate),
+            "trim": (lambda ws: {"segments": trm.summary(ws)}, show_trim),
+            "point-identify": (pid.summary, show_point_identify),
+            "multipoint-identify": (multipoint_summary, show_multipoint_identify),
+            "increment-identify": (increment_summary, show_increment_identify),
+            "diagnose": (dia.summary, show_diagnose)}
+
+
+@app.command()
+def show(
+    stage: Annotated[str, typer.Argument(help="The stage whose results to print: ingest, calibrate, trim, "
+                                              "point-identify, multipoint-identify, increment-identify, "
+                                              "diagnose.")],
+    work: WorkOpt = DEFAULT_WORK,
+    as_json: JsonOpt = False,
+) -> None:
+    """Print a stage's results again from the workspace, as the stage printed them (or --json).
+
+    Example: tsid show point-identify --work tsid-work
+    """
+    from . import stages
+    from .workspace import Workspace
+
+    stages.get(stage)  # an unknown stage: the error names the known ones
+    shown = _summaries()
+    if stage not in shown:
+        raise TsidError(f"tsid show: stage '{stage}' has no printed results; stages with results: {', '.join(shown)}")
+    ws = Workspace(work)
+    ws.refuse_file()
+    if ws.read_manifest(stage) is None:
+        raise TsidError(f"{work}: stage {stage} has not run in this workspace (tsid status shows what has)")
+    summary, printer = shown[stage]
+    if as_json:
+        sys.stdout.write(json.dumps(summary(ws), indent=2, default=str) + "\n")
+    else:
+        printer(ws)
 
 
 @app.command()
@@ -624,9 +826,15 @@ def status(
     pipeline: Annotated[Path | None, typer.Argument(
         help="Pipeline to check against (default: the one that made the workspace).")] = None,
     work: WorkOpt = DEFAULT_WORK,
+    check_only: Annotated[bool, typer.Option(
+        "--check", help=f"Exit with code {STALE} when a stage is stale or none has run (for CI and Makefiles).")
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Each stage up to date or stale, and why; which pipeline made the workspace; who holds its lock."""
+    """Each stage up to date or stale, and why; which pipeline made the workspace; who holds its lock.
+
+    Examples: tsid status --work tsid-work; tsid status pipelines/transall --check || tsid run pipelines/transall
+    """
     from .pipeline import status as check
     from .workspace import Workspace
 
@@ -634,12 +842,20 @@ def status(
     ws.refuse_file()
     doc = check(ws, pipeline)
     rows, lock = doc["stages"], doc["lock"]
+    stale = not rows or any(r for _, r in rows)
     if as_json:
         sys.stdout.write(json.dumps({"pipeline": doc["pipeline"], "lock": lock, "notes": doc["notes"], "stages": [
             {"stage": s, "up_to_date": not r, "reasons": r} for s, r in rows]}, indent=2) + "\n")
-        return
+    else:
+        _print_status(work, ws, doc)
+    if check_only and stale:
+        raise typer.Exit(STALE)
+
+
+def _print_status(work: Path, ws, doc: dict) -> None:
+    rows, lock = doc["stages"], doc["lock"]
     for note in doc["notes"]:
-        err_console.print(f"[yellow]warning[/] status: {note}")
+        warn("status", note)
     if lock:
         out.print(f"{work}: " + locked_by(lock), soft_wrap=True)
     if not rows:
@@ -677,7 +893,9 @@ def _generic(name: str, target: typer.Typer = app) -> None:
                                 config.resolve().parent if config else None, f"--config {config}", detach=detach)
         print_outcomes([outcome], as_json)
 
-    command.__doc__ = f"Run the {name} stage alone (declared in tsid_cli/stages/{name.replace('-', '_')}.py)."
+    command.__doc__ = (f"Run the {name} stage alone (declared in tsid_cli/stages/{name.replace('-', '_')}.py).\n\n"
+                       f"    Example: tsid {name} --work tsid-work\n\n"
+                       f"    Example: tsid {name} --work ws --config pipeline.toml --json\n    ")
     target.command(name)(command)
 
 

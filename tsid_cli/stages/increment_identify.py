@@ -130,6 +130,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
 def run(ctx: StageContext) -> None:
     import pandas as pd
 
+    from ..common import progress
     from ..diagnose.build import Data
     from ..diagnose.fit import Settings
     from ..diagnose.increments import identify, load_increments, with_group
@@ -158,6 +159,7 @@ def run(ctx: StageContext) -> None:
     results, summary, bases = [], {"base": str(p["base"][1]) if p.get("base") else "multipoint-identify",
                                    "groups": []}, {}
     flights: dict[str, dict] = {}
+    ctx.progress.task("increment groups", len(groups))
     for g in groups:
         sel = select(table, g.where)
         if sel.empty:
@@ -172,7 +174,9 @@ def run(ctx: StageContext) -> None:
         bases[g.name] = base
         names = list(sel["segment"])
         data = Data(segments, list(sel["flight"]), flights, dt)
-        res = identify(g, base, data, names, library, settings, calibration_moves(sel, segments))
+        with progress.naming(g.name):
+            res = identify(g, base, data, names, library, settings, calibration_moves(sel, segments))
+        ctx.progress.advance(item=g.name)
         for n in res.notes:
             ctx.warn(f"{g.name}: {n}")
         results.append(res)

@@ -136,6 +136,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
 def run(ctx: StageContext) -> None:
     import pandas as pd
 
+    from ..common import progress
     from ..estimation.problem import fit_options
     from ..model import load_model
 
@@ -149,8 +150,10 @@ def run(ctx: StageContext) -> None:
     opts = fit_options({k: p[k] for k in FIT_SETTINGS if p.get(k) is not None} | {"name": FIT},
                        f"[{NAME}]")
     model_path = str(ctx.path(p["model"]))
+    ctx.progress.task(f"global fit over {len(segments)} segments")
     try:
-        fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT, PI.calibration_moves(table, segments))
+        with progress.naming(FIT):
+            fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT, PI.calibration_moves(table, segments))
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
     r = fit.result
