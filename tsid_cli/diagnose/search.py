@@ -351,9 +351,9 @@ def _map(jobs: list, workers: int) -> list:
             return err
     if workers <= 1 or len(jobs) <= 1:
         return [one(j) for j in jobs]
-    from concurrent.futures import ProcessPoolExecutor
+    from ..common.workers import pool as worker_pool
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+    with worker_pool(min(workers, len(jobs))) as pool:         # workers die with this process
         futures = [pool.submit(_refit_job, j) for j in jobs]
         out = []
         for f in futures:
