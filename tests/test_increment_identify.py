@@ -237,3 +237,33 @@ def test_pipeline_increments_against_the_truth(pipeline):
 def test_pipeline_ramp_weathercock_increment(pipeline):
     r = pipeline[("ramp", "ramp", "dCn_beta")]
     assert abs(r.value - _truth("dCn_beta_ramp")) < 3 * r.std_total
+
+
+@pytest.mark.slow
+def test_load_drop_mass_properties_on_the_simulator(tmp_path):
+    """The airdrop of sample_logs (4.6 t at 2,000 ft, 130 KCAS, flap 20; calibrated pooled with
+    an identification flight): on the simulator database with the load's motion withheld
+    (k_load = 0: mass, c.g. and inertias held as if the load stayed at its anchor until it left;
+    m_load from the loading sheet), the load_drop candidate's share k (Eqs. 2-3 applied to the
+    model's mass properties) comes back 1 within 3 sigma, and accounting for it fits pitch rate
+    and attitude many times better than neglecting it (the seed's Fig. 7a against 7b)."""
+    drop = "drop4600_h02_v130_f20"
+    work = Workspace(tmp_path / "work")
+    cfg = load_pipeline(TRANSALL).config
+    run_stage_in(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz")
+                                                           for n in (drop, "sysid_h08_v190_f00_cg28")]})
+    run_stage_in(work, calibrate, {**cfg["calibrate"], "figures": False, "decimate": 4})
+    run_stage_in(work, trim, cfg["trim"])
+    base = tmp_path / "no-drop.toml"
+    base.write_text(load_model(TRANSALL / "simulator.toml").with_values({"k_load": 0.0, "m_load": 4600.0}).spec.source)
+    incr = tmp_path / "drop.toml"
+    incr.write_text(f'[[group]]\nname = "load_drop"\nwhere = "flight == \'{drop}\' and (kind == \'load_drop\' or '
+                    'kind == \'other\')"\neffects = ["load_drop"]\n')
+    run_stage_in(work, increment_identify, {"model": str(incr), "base": str(base)})
+    folder = work.stage_dir("increment-identify")
+    k = pd.read_parquet(folder / "increments.parquet").set_index("parameter").loc["k"]
+    assert abs(k.value - 1.0) < 3 * k.std_total, (k.value, k.std_total)
+    fits = pd.read_parquet(folder / "fits.parquet")
+    whole = fits[fits.segment == "all"].pivot(index="output", columns="model", values="rms")
+    for out in ("q", "theta", "alpha", "az_cg"):
+        assert whole.loc[out, "accounting for"] < 0.2 * whole.loc[out, "neglecting"], whole.loc[out]
