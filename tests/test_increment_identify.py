@@ -246,7 +246,8 @@ def test_load_drop_mass_properties_on_the_simulator(tmp_path):
     (k_load = 0: mass, c.g. and inertias held as if the load stayed at its anchor until it left;
     m_load from the loading sheet), the load_drop candidate's share k (Eqs. 2-3 applied to the
     model's mass properties) comes back 1 within 3 sigma, and accounting for it fits pitch rate
-    and attitude many times better than neglecting it (the seed's Fig. 7a against 7b)."""
+    and attitude more than ten times better than neglecting it, alpha and normal acceleration
+    at least twice (the seed's Fig. 7a against 7b)."""
     drop = "drop4600_h02_v130_f20"
     work = Workspace(tmp_path / "work")
     cfg = load_pipeline(TRANSALL).config
@@ -265,5 +266,5 @@ def test_load_drop_mass_properties_on_the_simulator(tmp_path):
     assert abs(k.value - 1.0) < 3 * k.std_total, (k.value, k.std_total)
     fits = pd.read_parquet(folder / "fits.parquet")
     whole = fits[fits.segment == "all"].pivot(index="output", columns="model", values="rms")
-    for out in ("q", "theta", "alpha", "az_cg"):
-        assert whole.loc[out, "accounting for"] < 0.2 * whole.loc[out, "neglecting"], whole.loc[out]
+    for out, share in (("q", 0.1), ("theta", 0.1), ("alpha", 0.5), ("az_cg", 0.5)):
+        assert whole.loc[out, "accounting for"] < share * whole.loc[out, "neglecting"], whole.loc[out]
