@@ -111,13 +111,30 @@ def reach_ins(source: str, module: str | None, is_package: bool = False, outside
     return out
 
 
-def test_nothing_outside_the_model_package_reaches_in():
+def scan() -> list[str]:
+    """Every reach-in of the shipped modules, one line each."""
     files = shipped()
     assert len(files) > 30 and not any(MODEL in p.parents for p in files)
     trees = {p: p.read_text() for p in files}
     outside = set().union(*(defined(ast.parse(t)) for t in trees.values()))
-    bad = [f"{p.relative_to(ROOT)}: {v}" for p, t in trees.items()
-           for v in reach_ins(t, module_name(p), p.name == "__init__.py", outside)]
+    return [f"{p.relative_to(ROOT)}: {v}" for p, t in trees.items()
+            for v in reach_ins(t, module_name(p), p.name == "__init__.py", outside)]
+
+
+def test_nothing_outside_the_model_package_reaches_in():
+    """Scanned in a fresh interpreter: after a RecursionError inside ast.parse (the parser
+    property tests feed it deep expressions) CPython 3.11 may fail later parses with
+    'AST constructor recursion depth mismatch' (python/cpython#106905)."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_model_api as t; "
+            "print(json.dumps(t.scan()))")
+    res = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent)], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    bad = json.loads(res.stdout.strip().splitlines()[-1])
     assert not bad, "\n".join(bad)
 
 
