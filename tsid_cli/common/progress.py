@@ -195,7 +195,8 @@ class Lines(Progress):
 
 class Relay(Progress):
     """In a worker process: tasks and fit steps sent to the parent over `queue` (a
-    multiprocessing queue) as tuples, replayed there by `replay`."""
+    multiprocessing SimpleQueue: written before put returns; the parent drains it while it
+    waits, common.workers.gather) as tuples, replayed there by `replay`."""
 
     def __init__(self, queue: Any):
         self.queue = queue
@@ -205,8 +206,8 @@ class Relay(Progress):
         self.item = label
 
     def note(self, iteration: int, cost: float, item: str = "") -> None:
-        with contextlib.suppress(Exception):  # a full or closed queue never fails a fit
-            self.queue.put_nowait(("note", int(iteration), float(cost), item or self.item))
+        with contextlib.suppress(Exception):  # a closed queue never fails a fit
+            self.queue.put(("note", int(iteration), float(cost), item or self.item))
 
 
 def replay(message: tuple, into: Progress) -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
-import queue as queues
 import signal
 import sys
 import threading
@@ -40,7 +39,9 @@ def pool(workers: int, progress: progress_.Progress | None = None) -> Iterator[P
     for the work) when the block ends, killed at once when it raises. With `progress`, the
     workers' fit steps are relayed to it (read by `gather`)."""
     mp = multiprocessing.get_context()
-    relay = mp.Queue() if progress is not None and type(progress) is not progress_.Progress else None
+    # a SimpleQueue writes each step to its pipe before put() returns (a Queue hands it to a
+    # feeder thread), so a finished future's steps are all readable when gather sees it done
+    relay = mp.SimpleQueue() if progress is not None and type(progress) is not progress_.Progress else None
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp, initializer=_start_worker,
                              initargs=(os.getpid(), relay))
     ex.relay = relay  # type: ignore[attr-defined]
@@ -52,9 +53,6 @@ def pool(workers: int, progress: progress_.Progress | None = None) -> Iterator[P
                 proc.kill()
         ex.shutdown(wait=True, cancel_futures=True)  # returns at once: the pool is broken now
         raise
-    finally:
-        if relay is not None:
-            relay.cancel_join_thread()
     ex.shutdown(wait=True)
 
 
@@ -78,8 +76,10 @@ def gather(running: ProcessPoolExecutor, futures: list[Future], progress: progre
 def _drain(relay, progress: progress_.Progress) -> None:
     while relay is not None:
         try:
-            message = relay.get_nowait()
-        except (queues.Empty, OSError, ValueError):
+            if relay.empty():
+                return
+            message = relay.get()
+        except (OSError, ValueError, EOFError):
             return
         progress_.replay(message, progress)
 
