@@ -43,7 +43,8 @@ TOP_COMMON = {
 }
 TOP_AIRCRAFT = {"geometry", "mass", "engines", "wind", "aero", "trim", "measured"}
 OPTION_KEYS = {"method", "input_hold", "initial_state", "biases", "start", "position", "integrate",
-               "air_data"}
+               "air_data", "backend"}
+BACKENDS = ("numpy", "compiled")
 INCLUDE_TABLES = ("geometry", "mass", "constants", "tables")
 INCLUDE_META = ("name", "description")
 AIR_DATA = ("isa", "measured")
@@ -381,11 +382,14 @@ class _Loader:
             "position": opts.get("position", False),
             "integrate": opts.get("integrate"),
             "air_data": opts.get("air_data", "isa"),
+            "backend": opts.get("backend"),
         }
         for key, allowed in (("method", METHODS), ("input_hold", HOLDS), ("initial_state", INITIAL),
                              ("start", STARTS)):
             if out[key] not in allowed:
                 self.fail(f"[options] {key} = {out[key]!r}: expected one of {', '.join(map(repr, allowed))}")
+        if out["backend"] is not None and out["backend"] not in BACKENDS:
+            self.fail(f"[options] backend = {out['backend']!r}: expected one of {', '.join(map(repr, BACKENDS))}")
         if not (isinstance(out["biases"], list) and all(isinstance(b, str) for b in out["biases"])):
             self.fail("[options] biases: expected a list of output names")
         if not isinstance(out["position"], bool):

@@ -197,6 +197,7 @@ class System:
         self.stacked = stacked           # slot receiving the whole state array [nx, ...]
         self.linear_fast_path = True     # False: always the generic integration (tests compare both)
         self._linear_ok: bool | None = None   # the affine hook's verdict, once asked
+        self.kernel = None               # compiled backend (compiled.Kernel): replaces the generic integration
 
     # -- set-up ------------------------------------------------------------------------------
     def fresh(self, thetaM: np.ndarray, overrides: dict[str, float] | None = None) -> tuple[list, Ctx]:
@@ -264,6 +265,8 @@ class System:
             res = self._linear(theta, E, t0, dt, n, x0, detail)
             if res is not None:
                 return res
+        if self.kernel is not None:
+            return self._compiled(theta, E, t0, dt, n, x0, detail)
         M = B * S
         seg = np.tile(np.arange(S), B)
         thetaM = np.repeat(theta, S, axis=0)
@@ -358,6 +361,17 @@ class System:
             rhs(X[N - 1], N - 1, 0.0)
         return self._package(Y.transpose(2, 0, 1), X.transpose(2, 0, 1), n[seg], B, S, keep,
                              {k: a.T for k, a in EX.items()}, False)
+
+    def _compiled(self, theta, E, t0, dt, n, x0, detail) -> SimResult:
+        """The generic integration by the compiled kernel (compiled.py): same members, same order."""
+        B = theta.shape[0]
+        S = E.shape[0]
+        M = B * S
+        X, Y, D = self.kernel.run(theta, E, t0, dt, x0.reshape(M, -1), detail)
+        keep = self.extras if detail else {}
+        names = list(keep.get("definitions", {}))
+        EX = {k: D[:, :, i] for i, k in enumerate(names)} if detail and D.shape[2] else {}
+        return self._package(Y, X, n[np.tile(np.arange(S), B)], B, S, keep, EX, False)
 
     def _exo_series(self, v, wslots, Wx, tt, eslots) -> np.ndarray:
         """Exogenous values at K points: Wx [K, nw, M] data, tt [K, M] times -> [K, n_exo, M]."""
