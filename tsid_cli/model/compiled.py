@@ -12,7 +12,7 @@ the same operation order as the numpy runtime (system.py), so the two agree to r
 second process loads machine code instead of compiling. `Kernel.run(theta [B, P], E [S, N, nw],
 t0 [S] s, dt s, x0 [M, nx], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd]`.
 `backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
-`TSID_BACKEND` environment variable, else "numpy".
+`TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
 """
 
 from __future__ import annotations
@@ -96,6 +96,21 @@ def backend(spec: Spec) -> str:
         if b not in BACKENDS:
             raise TsidError(f"TSID_BACKEND = {b!r}: expected one of {', '.join(map(repr, BACKENDS))}")
     return b
+
+
+def wanted(spec: Spec) -> bool:
+    """True when the model runs on the compiled backend: asked for (`backend`) and supported. A
+    file asking for it (options.backend) that it cannot serve is an error; the environment's
+    TSID_BACKEND is a preference, so such a model stays on numpy."""
+    if backend(spec) != "compiled":
+        return False
+    why = unsupported(spec)
+    if why is None:
+        return True
+    if spec.options.get("backend") == "compiled":
+        raise TsidError(f"{spec.path}: [options] backend = 'compiled' does not support {why}; "
+                        "use backend = 'numpy'")
+    return False
 
 
 def cache_dir() -> Path:

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..common.expr import build, names, substitute
 from ..errors import TsidError
+from .compiled import wanted
 from .spec import Parameter, Spec, load_spec, model_files, spec_from_text
 from .statespace import build_statespace
 from .system import Point, SimResult
@@ -86,6 +87,8 @@ class Model:
         self.signals = list(spec.signals)
         self.options = dict(spec.options)
         self.aircraft = None
+        if spec.kind != "state-space":
+            wanted(spec)                  # refuses options.backend = 'compiled' (state-space only)
         if spec.kind == "state-space":
             self.system, self.exo = build_statespace(spec)
             self.states = list(spec.states)

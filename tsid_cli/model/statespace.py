@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..common.expr import names
-from .compiled import Kernel, backend
+from .compiled import Kernel, wanted
 from .spec import Spec
 from .system import Builder, NotAffine, Program, System, affine_forms
 
@@ -83,6 +83,6 @@ def build_statespace(spec: Spec) -> tuple[System, list[str]]:
         return Kx[:, :, :nx], Kx[:, :, nx:], c, Ky[:, :, :nx], Ky[:, :, nx:], e
 
     system.affine = affine
-    if backend(spec) == "compiled":
+    if wanted(spec):
         system.kernel = Kernel(spec)
     return system, exo

@@ -1,0 +1,181 @@
+"""The compiled backend (tsid_cli/model/compiled.py) against the numpy runtime, the reference.
+
+Checked: every state-space model file of the repository (pipelines/*/*.toml; the affine ones
+through the generic integration, which is what the kernel replaces) and a model using every
+operator, function and table form, for each integration method and input hold, over a batch of
+parameter vectors and segments of unequal length: outputs, states and definitions agree to
+1e-10 relative. The aircraft-kind files and models with delay() are not supported: the backend
+says why, a file asking for it is refused, TSID_BACKEND leaves them on numpy. Kernels are cached
+on disk by the hash of their source.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tsid_cli.errors import TsidError
+from tsid_cli.model import compiled, load_model, model_from_text
+
+ROOT = Path(__file__).resolve().parents[1]
+REL = 1e-10
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    folder = tmp_path_factory.mktemp("tsid-cache")
+    mp.setenv("TSID_CACHE", str(folder))
+    yield folder
+    mp.undo()
+
+
+def model_files() -> list[Path]:
+    return sorted(p for p in ROOT.glob("pipelines/*/*.toml")
+                  if p.name not in ("pipeline.toml", "reference.toml") and "kind" in p.read_text())
+
+
+def state_space_files() -> list[Path]:
+    return [p for p in model_files() if 'kind = "state-space"' in p.read_text()]
+
+
+def segments(m, lengths, dt, seed):
+    """Smooth random channels for every exogenous, first-sample and output channel."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, n in enumerate(lengths):
+        t = 0.3 * i + dt * np.arange(n)
+        seg = {"t": t}
+        for c in dict.fromkeys(m.exo + m.first_sample_channels() + m.outputs + m.signals):
+            f, ph = rng.uniform(0.2, 1.5), rng.uniform(0, 6)
+            scale = 2000.0 if "thrust" in c else 0.05
+            seg[c] = scale * (np.sin(f * t + ph) + 0.3 * np.sign(np.sin(2.1 * f * t))) + (
+                5000.0 if "thrust" in c else 0.0)
+        out.append(seg)
+    return out
+
+
+def compare(m, data, theta):
+    """Numpy generic integration against the kernel: worst relative difference."""
+    m.system.linear_fast_path = False
+    kernel = compiled.Kernel(m.spec)
+    m.system.kernel = None
+    ref = m.simulate(theta, data)
+    m.system.kernel = kernel
+    new = m.simulate(theta, data)
+    assert not ref.diverged.any()
+    assert np.array_equal(ref.diverged, new.diverged)
+    worst = 0.0
+    pairs = [(ref.y, new.y), (ref.x, new.x)] + [(ref.definitions[k], new.definitions[k][..., None])
+                                                 for k in ref.definitions]
+    for a, b in pairs:
+        a = a if a.ndim == 4 else a[..., None]
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        scale = np.nanmax(np.abs(a), axis=(0, 1, 2)) + 1e-300
+        worst = max(worst, float(np.nanmax(np.abs(a - b) / scale, initial=0.0)))
+    assert set(new.definitions) == set(ref.definitions)
+    return worst
+
+
+@pytest.mark.parametrize("path", state_space_files(), ids=lambda p: p.parent.name)
+def test_every_state_space_file_agrees_with_numpy(path):
+    m = load_model(path)
+    assert compiled.unsupported(m.spec) is None
+    data = m.prepare(segments(m, [120, 87], 0.05, 1))
+    rng = np.random.default_rng(2)
+    theta = m.theta0 * (1 + 0.02 * rng.standard_normal((3, len(m.theta0))))
+    assert compare(m, data, theta) < REL
+
+
+EVERY_OP = """
+kind = "state-space"
+inputs = ["u", "v"]
+signals = ["s"]
+[options]
+method = "{method}"
+input_hold = "{hold}"
+initial_state = "given"
+[initial]
+x1 = 0.1
+x2 = -0.2
+x3 = 0.05
+[constants]
+k0 = 0.5
+[tables.one]
+x = [-1.0, 0.0, 0.5, 2.0]
+y = [1.0, 0.0, 0.3, 2.0]
+[tables.two]
+x = [-1.0, 0.0, 1.0]
+y = [0.0, 1.0]
+z = [[0.0, 1.0], [0.5, 2.0], [1.0, -1.0]]
+[definitions]
+a = "table('one', u + x1) + table('two', v, x2 + 0.5) * k0"
+b = "where(x1 > 0 and not (x2 >= 0.3), sin(x1) * cos(x2), tanh(x2) - abs(x1))"
+c = "clip(x3, -0.04, 0.04) + min(x1, x2, 0.01) - max(x1, -x2) + sign(x2) * 0.01"
+e = "exp(-x1**2) + log(1 + x3**2) + sqrt(abs(x2)) + x1**3 + abs(x2)**1.7 + abs(x1)**0.5"
+f = "atan(x1) + atan2(x2, 1 + x1) + hypot(x1, x3) + asin(0.5 * tanh(x3)) + acos(0.5 * tanh(x1))"
+g = "tan(0.3 * x2) + (x1 < x2 or x3 != 0) - (x1 <= x3) + (x2 == x2) + 0.1 * s + 0.01 * t"
+[states]
+x1 = "x2"
+x2 = "-p1 * x1 - p2 * x2 + p3 * a + 0.1 * b + c / (1 + x3**2)"
+x3 = "-x3 / p4 + 0.05 * e + 0.02 * f - 0.01 * g + 0.02 * v"
+[outputs]
+y1 = "x1"
+y2 = "a + b * c"
+y3 = "e - f / (2 + g)"
+y4 = "p5 * x3 + 0.5 * u"
+[parameters]
+p1 = 4.0
+p2 = 0.8
+p3 = 1.5
+p4 = 0.7
+p5 = 2.0
+"""
+
+
+@pytest.mark.parametrize("method,hold", [("rk4", "linear"), ("rk2", "average"), ("euler", "zoh")])
+def test_every_operator_function_table_method_and_hold_agrees(method, hold):
+    m = model_from_text(EVERY_OP.format(method=method, hold=hold), "every_op.toml")
+    assert compiled.unsupported(m.spec) is None
+    data = m.prepare(segments(m, [150, 101], 0.04, 3))
+    rng = np.random.default_rng(4)
+    theta = m.theta0 * (1 + 0.05 * rng.standard_normal((2, len(m.theta0))))
+    assert compare(m, data, theta) < REL
+
+
+def test_unsupported_models_are_named_refused_when_asked_and_left_on_numpy(monkeypatch):
+    aircraft = [p for p in model_files() if 'kind = "aircraft"' in p.read_text()]
+    assert aircraft
+    for p in aircraft:
+        why = compiled.unsupported(load_model(p).spec)
+        assert why is not None and "aircraft" in why
+    delayed = EVERY_OP.format(method="rk4", hold="linear").replace('"x2"\nx2 =', '"delay(x2, 0.1)"\nx2 =', 1)
+    assert "delay()" in compiled.unsupported(model_from_text(delayed).spec)
+    asked = delayed.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "compiled"')
+    with pytest.raises(TsidError, match=r"backend = 'compiled' does not support delay\(\)"):
+        model_from_text(asked, "m.toml")
+    monkeypatch.setenv("TSID_BACKEND", "compiled")
+    assert model_from_text(delayed).system.kernel is None
+    assert model_from_text(EVERY_OP.format(method="rk4", hold="linear")).system.kernel is not None
+    monkeypatch.setenv("TSID_BACKEND", "fortran")
+    with pytest.raises(TsidError, match="TSID_BACKEND"):
+        model_from_text(delayed)
+    with pytest.raises(TsidError, match=r"\[options\] backend = 'fast'"):
+        model_from_text(delayed.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "fast"'))
+
+
+def test_kernels_are_cached_on_disk_by_source_hash(cache):
+    text = EVERY_OP.format(method="rk4", hold="linear")
+    a = compiled.Kernel(model_from_text(text).spec)
+    a.module()
+    files = sorted((cache / "kernels").glob("k_*.py"))
+    assert [f.read_text() for f in files].count(a.source) == 1
+    b = compiled.Kernel(model_from_text(text.replace("p5 = 2.0", "p5 = 3.0")).spec)
+    assert b.source == a.source                      # parameter values are data, not code
+    c = compiled.Kernel(model_from_text(text.replace("k0 = 0.5", "k0 = 0.25")).spec)
+    assert c.source != a.source                      # constants are compiled in
+    c.module()
+    assert len(list((cache / "kernels").glob("k_*.py"))) == len(files) + 1
+    assert any((cache / "kernels" / "__pycache__").glob("*.nbi"))
