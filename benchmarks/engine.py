@@ -7,14 +7,27 @@ linear solve for the rotational equations). Both are checked to reproduce the en
 before they are timed. Prints, for batch sizes 1, 64, 256, 1024: engine seconds, member-steps/s,
 microseconds per member-step, and the ratio of each loop's cost per member-step to the engine's.
 Target: ratio >= 50 at batch >= 256.
-Run: .venv/bin/python benchmarks/engine.py [--steps N]
+
+Then the backend comparison, each as a ratio against the numpy backend in the same process: the
+HFB-320 state-space model (nonlinear: the generic integration) simulated by the numpy runtime and
+by the compiled backend (tsid_cli/model/compiled.py) at batch 1, 64, 256, 1024, 4096 (us per
+member-step), the kernel's cold compile and warm load (fresh processes, empty and filled
+TSID_CACHE), and one HFB-320 output-error fit on the sample log with each backend; and a numba
+prototype of the 6-DoF equations above (the same scalar equations, jitted by hand: what a compiled
+aircraft kind would cost; the aircraft kind itself stays on numpy).
+Run: .venv/bin/python benchmarks/engine.py [--steps N] [--no-backends]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -245,9 +258,211 @@ def loop_member(x0, W, P, dt):
     return np.array(out)
 
 
+ROOT = Path(__file__).resolve().parents[1]
+HFB = ROOT / "pipelines" / "hfb320"
+
+
+def hfb_data(work: Path):
+    """The HFB-320 model and its sample log, ingested into `work`."""
+    import pandas as pd
+
+    from tsid_cli.model import load_model
+    from tsid_cli.pipeline import load_pipeline, run_pipeline
+    from tsid_cli.workspace import Workspace
+
+    run_pipeline(load_pipeline(HFB), Workspace(work), only="ingest")
+    m = load_model(HFB / "model.toml")
+    seg = {c: v.to_numpy() for c, v in pd.read_parquet(work / "ingest" / "hfb320_1_10.parquet").items()}
+    return m, m.prepare([seg], names=["hfb320_1_10"], dt=0.1), seg
+
+
+LOAD = """
+import time, numpy as np
+from tsid_cli.model import load_model
+from tsid_cli.model.compiled import Kernel
+m = load_model({path!r})
+t0 = time.perf_counter()
+Kernel(m.spec).run(m.theta0[None], np.zeros((1, 3, 2)), np.zeros(1), 0.1, np.ones((1, 4)), False)
+print(time.perf_counter() - t0)
+"""
+
+
+def kernel_load_seconds(cache: Path) -> float:
+    """Kernel ready for its first call in a fresh process (numba import, compile or cache load)."""
+    env = dict(os.environ, TSID_CACHE=str(cache))
+    out = subprocess.run([sys.executable, "-c", LOAD.format(path=str(HFB / "model.toml"))], env=env,
+                         capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def backends(steps: int) -> None:
+    from tsid_cli.estimation.problem import FitOptions, run_fit
+    from tsid_cli.model.compiled import Kernel
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "cache"
+        cold = kernel_load_seconds(cache)
+        warm = min(kernel_load_seconds(cache) for _ in range(2))
+        os.environ["TSID_CACHE"] = str(cache)
+        m, data, _ = hfb_data(Path(tmp) / "work")
+        kernel = Kernel(m.spec)
+        kernel.module()
+        print(f"\nHFB-320 state-space model (nonlinear, RK4, {data.N - 1} steps): numpy runtime against the "
+              "compiled backend")
+        print(f"kernel ready in a fresh process: cold (compile) {cold:.2f} s, warm (disk cache) {warm:.2f} s")
+        print(f"{'batch':>6} {'numpy us/member-step':>21} {'compiled us/member-step':>24} {'numpy/compiled':>15}")
+        rng = np.random.default_rng(0)
+        for B in (1, 64, 256, 1024, 4096):
+            theta = m.theta0 * (1 + 0.01 * rng.standard_normal((B, len(m.theta0))))
+            cost = {}
+            for name, k in (("numpy", None), ("compiled", kernel)):
+                m.system.kernel = k
+                m.simulate(theta[:1], data, detail=False)
+                reps = 3 if (k is not None or B <= 256) else 1
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    m.simulate(theta, data, detail=False)
+                cost[name] = (time.perf_counter() - t0) / reps / (B * (data.N - 1))
+            print(f"{B:>6} {cost['numpy'] * 1e6:>21.3f} {cost['compiled'] * 1e6:>24.3f} "
+                  f"{cost['numpy'] / cost['compiled']:>15.1f}")
+        fit_s, fits = {}, {}
+        for name, k in (("numpy", None), ("compiled", kernel)):
+            m.system.kernel = k
+            best = np.inf
+            for _ in range(3):
+                t0 = time.perf_counter()
+                fits[name] = run_fit(m, data, FitOptions(), ["hfb320_1_10"])
+                best = min(best, time.perf_counter() - t0)
+            fit_s[name] = best
+        a, b = fits["numpy"].result, fits["compiled"].result
+        dev = float(np.max(np.abs(a.value - b.value) / a.std))
+        print(f"HFB-320 output-error fit (best of 3): numpy {fit_s['numpy']:.3f} s, compiled "
+              f"{fit_s['compiled']:.3f} s, ratio {fit_s['numpy'] / fit_s['compiled']:.1f}; estimates differ by "
+              f"{dev:.1e} sigma")
+    six_dof_numba(steps)
+
+
+def six_dof_numba(steps: int) -> None:
+    """The 6-DoF equations of rhs_scalar jitted by numba (parameters as an array), RK4 with linear
+    hold over every member: checked against the engine, then timed against it."""
+    import numba
+
+    rhs = numba.njit(cache=False, error_model="numpy")(_rhs_nb)
+
+    @numba.njit(cache=False, error_model="numpy")
+    def run(X0, W, P, dt):
+        M, nx = X0.shape
+        N = W.shape[0]
+        out = np.empty((M, N, nx))
+        wm = np.empty(W.shape[1])
+        for m in range(M):
+            x = X0[m].copy()
+            out[m, 0] = x
+            p = P[m]
+            for k in range(N - 1):
+                for j in range(W.shape[1]):
+                    wm[j] = 0.5 * (W[k, j] + W[k + 1, j])
+                k1 = rhs(x, W[k], p)
+                k2 = rhs(x + 0.5 * dt * k1, wm, p)
+                k3 = rhs(x + 0.5 * dt * k2, wm, p)
+                k4 = rhs(x + dt * k3, W[k + 1], p)
+                x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                out[m, k + 1] = x
+        return out
+
+    from tsid_cli.model import model_from_text
+
+    dt, n = 0.02, steps + 1
+    m = model_from_text(MODEL, "bench.toml")
+    data = m.prepare([inputs(n, dt)])
+    W = np.ascontiguousarray(data.E[0])
+    x0 = m.initial_state(m.theta0, data)[0, 0]
+    t0 = time.perf_counter()
+    got = run(x0[None], W, m.theta0[None], dt)[0]
+    compile_s = time.perf_counter() - t0
+    eng = m.simulate(m.theta0, data, detail=False).x[0, 0]
+    err = np.max(np.abs(eng - got) / (np.abs(eng).max(axis=0) + 1e-9))
+    assert err < 1e-9, f"numba prototype and engine disagree ({err:.2e})"
+    print(f"\n6-DoF aircraft: numba prototype of the same equations (checked to {err:.1e}; compile {compile_s:.1f} s)")
+    print(f"{'batch':>6} {'engine us/member-step':>22} {'numba us/member-step':>21} {'engine/numba':>13}")
+    rng = np.random.default_rng(0)
+    for B in (1, 64, 256, 1024, 4096):
+        theta = m.theta0 * (1 + 0.05 * rng.standard_normal((B, len(m.theta0))))
+        X0 = np.repeat(x0[None], B, axis=0)
+        m.simulate(theta[:1], data, detail=False)
+        reps = 3 if B <= 256 else 1
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            m.simulate(theta, data, detail=False)
+        e = (time.perf_counter() - t0) / reps / (B * (n - 1))
+        t0 = time.perf_counter()
+        for _ in range(3):
+            run(X0, W, theta, dt)
+        c = (time.perf_counter() - t0) / 3 / (B * (n - 1))
+        print(f"{B:>6} {e * 1e6:>22.3f} {c * 1e6:>21.3f} {e / c:>13.1f}")
+
+
+def _rhs_nb(x, w, P):
+    """rhs_scalar with the parameters as an array in MODEL's order (numba has no dict of floats)."""
+    u, v, wv, p, q, r, phi, th = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]
+    h = x[9]
+    de, da, dr, T1, T2 = w[0], w[1], w[2], w[3], w[4]
+    (CL0, CL_alpha, CL_q, CL_de, CD0, k_CD, CY_beta, CY_dr, Cl_beta, Cl_p, Cl_r, Cl_da, Cm0, Cm_alpha,
+     Cm_q, Cm_de, Cn_beta, Cn_r, Cn_p, Cn_dr) = (P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], P[9],
+                                                P[10], P[11], P[12], P[13], P[14], P[15], P[16], P[17], P[18],
+                                                P[19])
+    S, b, c, m = 160.0, 40.0, 4.2, 42000.0
+    xcg, ycg, zcg = 0.05, 0.0, 0.3
+    Ixx, Iyy, Izz, Ixz = 1.3e6, 2.2e6, 3.3e6, 1.0e5
+    V = math.sqrt(u * u + v * v + wv * wv)
+    alpha = math.atan2(wv, u)
+    beta = math.asin(v / V)
+    T = 288.15 - 0.0065 * min(h, 11000.0)
+    pa = 101325.0 * (T / 288.15) ** (9.80665 / (0.0065 * 287.05287))
+    if h > 11000.0:
+        pa = pa * math.exp(-9.80665 * (h - 11000.0) / (287.05287 * T))
+    rho = pa / (287.05287 * T)
+    qbar = 0.5 * rho * V * V
+    ph, qh, rh = p * b / (2 * V), q * c / (2 * V), r * b / (2 * V)
+    CL = CL0 + CL_alpha * alpha + CL_q * qh + CL_de * de
+    CD = CD0 + k_CD * (CL0 + CL_alpha * alpha) ** 2
+    CY = CY_beta * beta + CY_dr * dr
+    Cl = Cl_beta * beta + Cl_p * ph + Cl_r * rh + Cl_da * da
+    Cm = Cm0 + Cm_alpha * alpha + Cm_q * qh + Cm_de * de
+    Cn = Cn_beta * beta + Cn_r * rh + Cn_p * ph + Cn_dr * dr
+    sa, ca = math.sin(alpha), math.cos(alpha)
+    CX, CZ = CL * sa - CD * ca, -CL * ca - CD * sa
+    qS = qbar * S
+    Xa, Ya, Za = qS * CX, qS * CY, qS * CZ
+    dx, dy, dz = -xcg, -ycg, -zcg
+    L = qS * b * Cl + dy * Za - dz * Ya
+    M = qS * c * Cm + dz * Xa - dx * Za
+    N = qS * b * Cn + dx * Ya - dy * Xa
+    ci, si = math.cos(0.03), math.sin(0.03)
+    X, Y, Z = Xa + (T1 + T2) * ci, Ya, Za - (T1 + T2) * si
+    for Ti, py in ((T1, -5.0), (T2, 5.0)):
+        ex, ez = Ti * ci, -Ti * si
+        rx, ry, rz = 3.0 - xcg, py - ycg, -0.5 - zcg
+        L += ry * ez
+        M += rz * ex - rx * ez
+        N += -ry * ex
+    sphi, cphi, sth, cth = math.sin(phi), math.cos(phi), math.sin(th), math.cos(th)
+    g = 9.80665
+    L1 = L + (Iyy - Izz) * q * r + Ixz * p * q
+    N1 = N + (Ixx - Iyy) * p * q - Ixz * q * r
+    det = Ixx * Izz - Ixz * Ixz
+    qs = q * sphi + r * cphi
+    return np.array([r * v - q * wv + X / m - g * sth, p * wv - r * u + Y / m + g * cth * sphi,
+                     q * u - p * v + Z / m + g * cth * cphi, (Izz * L1 + Ixz * N1) / det,
+                     (M + (Izz - Ixx) * p * r + Ixz * (r * r - p * p)) / Iyy, (Ixz * L1 + Ixx * N1) / det,
+                     p + qs * sth / cth, q * cphi - r * sphi, qs / cth,
+                     u * sth - v * sphi * cth - wv * cphi * cth])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--no-backends", action="store_true", help="only the numpy engine against the loops")
     args = ap.parse_args()
     dt, n = 0.02, args.steps + 1
     m = model_from_text(MODEL, "bench.toml")
@@ -292,6 +507,8 @@ def main() -> None:
         per = sec / (B * (n - 1))
         print(f"{B:>6} {sec:>9.3f} {1 / per:>15,.0f} {per * 1e6:>15.2f} {loop_cost / per:>18.1f} "
               f"{np_cost / per:>18.1f}")
+    if not args.no_backends:
+        backends(args.steps)
 
 
 if __name__ == "__main__":
