@@ -179,3 +179,35 @@ def test_kernels_are_cached_on_disk_by_source_hash(cache):
     c.module()
     assert len(list((cache / "kernels").glob("k_*.py"))) == len(files) + 1
     assert any((cache / "kernels" / "__pycache__").glob("*.nbi"))
+
+
+def test_diverging_members_are_masked_alike():
+    """A member that blows up inside its segment: NaN from that sample on, the others unchanged;
+    one that blows up only in the padding past its segment is not diverged."""
+    m = model_from_text("""
+kind = "state-space"
+inputs = ["u"]
+[options]
+initial_state = "given"
+[initial]
+x = 1.0
+[definitions]
+r = "a * x"
+[states]
+x = "r + u"
+[outputs]
+y = "x + 0.5 * r"
+[parameters]
+a = 1.0
+""")
+    data = m.prepare([{"t": 0.1 * np.arange(n), "u": np.zeros(n)} for n in (400, 120)])
+    theta = np.array([[-1.0], [1.0], [0.3]])       # decays; past 1e10 at 23 s; at 77 s (never)
+    m.system.linear_fast_path = False
+    ref = m.simulate(theta, data)
+    m.system.kernel = compiled.Kernel(m.spec)
+    new = m.simulate(theta, data)
+    assert ref.diverged.tolist() == new.diverged.tolist() == [[False, False], [True, False], [False, False]]
+    for a, b in [(ref.y, new.y), (ref.x, new.x), (ref.definitions["r"], new.definitions["r"])]:
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        assert np.allclose(a, b, rtol=REL, atol=0.0, equal_nan=True)
+    assert np.isnan(new.y[1, 1, 120:]).all() and not np.isnan(new.x[1, 1]).any()

@@ -10,7 +10,8 @@ the same operation order as the numpy runtime (system.py), so the two agree to r
 `Kernel(spec)` loads the kernel: compiled once and cached on disk under `cache_dir()`
 (`TSID_CACHE`, else the user's cache folder, `tsid/kernels/<sha256 of the source>.py`), so a
 second process loads machine code instead of compiling. `Kernel.run(theta [B, P], E [S, N, nw],
-t0 [S] s, dt s, x0 [M, nx], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd]`.
+t0 [S] s, dt s, x0 [M, nx], n [S], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd],
+first [M]`, masked as system.py's SimResult (a diverged member stops integrating there).
 `backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
 `TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
 """
@@ -29,7 +30,9 @@ from ..common.expr import COMPARE, Node, fold, substitute, walk
 from ..errors import TsidError
 from .spec import BACKENDS, Spec
 
-VERSION = "1"        # bump when the generated code changes meaning: new cache keys
+DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
+
+VERSION = "2"        # bump when the generated code changes meaning: new cache keys
 
 # expression function -> numba-supported scalar function (the same numpy functions the numpy
 # runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf)
@@ -251,13 +254,14 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
 
     body = [
         '@njit(cache=True, error_model="numpy")',
-        "def run(theta, E, t0, dt, x0, detail):",
+        "def run(theta, E, t0, dt, x0, n, detail):",
         "    B = theta.shape[0]",
         "    S, N, nw = E.shape",
         "    M = B * S",
         f"    X = np.empty((M, N, {nx}))",
         f"    Y = np.empty((M, N, {ny}))",
         f"    D = np.empty((M, N if detail else 0, {nd}))",
+        "    first = np.full(M, N)",
         f"    x = np.empty({nx})",
         f"    xs = np.empty({nx})",
         *(f"    k{i + 1} = np.empty({nx})" for i in range(len(cs))),
@@ -272,18 +276,34 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
         "        p = theta[m // S]",
         "        T0 = t0[s]",
         "        Es = E[s]",
+        "        ns = n[s]",
         f"        for j in range({nx}):",
         "            x[j] = x0[m, j]",
         "        for k in range(N):",
         "            w0 = Es[k]",
+        "            bad = False",
         f"            for j in range({nx}):",
         "                X[m, k, j] = x[j]",
-        "            out(x, w0, p, T0 + (k + 0.0) * h, y, dv, detail)",
-        f"            for j in range({ny}):",
-        "                Y[m, k, j] = y[j]",
-        "            if detail:",
-        f"                for j in range({nd}):",
-        "                    D[m, k, j] = dv[j]",
+        f"                if not (abs(x[j]) <= {DIVERGED!r}):",
+        "                    bad = True",
+        "            if bad and k < ns:",
+        "                first[m] = k",
+        "                X[m, k:] = np.nan",
+        "                Y[m, k:] = np.nan",
+        "                if detail:",
+        "                    D[m, k:] = np.nan",
+        "                break",
+        "            if k < ns:",
+        "                out(x, w0, p, T0 + (k + 0.0) * h, y, dv, detail)",
+        f"                for j in range({ny}):",
+        "                    Y[m, k, j] = y[j]",
+        "                if detail:",
+        f"                    for j in range({nd}):",
+        "                        D[m, k, j] = dv[j]",
+        "            else:",
+        "                Y[m, k] = np.nan",
+        "                if detail:",
+        "                    D[m, k] = np.nan",
         "            if k == N - 1:",
         "                break",
         "            w1 = Es[k + 1]",
@@ -320,7 +340,7 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
             f"            for j in range({nx}):",
             "                x[j] = x[j] + h * k1[j]",
         ]
-    body += ["    return X, Y, D", ""]
+    body += ["    return X, Y, D, first", ""]
     return body
 
 
@@ -370,8 +390,11 @@ class Kernel:
         return self._mod
 
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
-            detail: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            n: np.ndarray, detail: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
+        also past its segment's n samples), first [M] sample of divergence (N: none)."""
         mod = self.module()
         return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
                        np.ascontiguousarray(t0, dtype=float), float(dt),
-                       np.ascontiguousarray(x0, dtype=float), bool(detail and self.nd > 0))
+                       np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
+                       bool(detail and self.nd > 0))

@@ -363,15 +363,16 @@ class System:
                              {k: a.T for k, a in EX.items()}, False)
 
     def _compiled(self, theta, E, t0, dt, n, x0, detail) -> SimResult:
-        """The generic integration by the compiled kernel (compiled.py): same members, same order."""
+        """The generic integration by the compiled kernel (compiled.py): same members, same
+        order, masked in the kernel as `_package` masks."""
         B = theta.shape[0]
-        S = E.shape[0]
-        M = B * S
-        X, Y, D = self.kernel.run(theta, E, t0, dt, x0.reshape(M, -1), detail)
-        keep = self.extras if detail else {}
-        names = list(keep.get("definitions", {}))
-        EX = {k: D[:, :, i] for i, k in enumerate(names)} if detail and D.shape[2] else {}
-        return self._package(Y, X, n[np.tile(np.arange(S), B)], B, S, keep, EX, False)
+        S, N, _ = E.shape
+        X, Y, D, first = self.kernel.run(theta, E, t0, dt, x0.reshape(B * S, -1), n, detail)
+        names = list(self.extras.get("definitions", {})) if detail else []
+        shape = (B, S, N)
+        defs = {k: D[:, :, i].reshape(shape) for i, k in enumerate(names)} if D.shape[2] else {}
+        return SimResult(y=Y.reshape(B, S, N, -1), x=X.reshape(B, S, N, -1),
+                         diverged=(first < N).reshape(B, S), coefficients={}, definitions=defs)
 
     def _exo_series(self, v, wslots, Wx, tt, eslots) -> np.ndarray:
         """Exogenous values at K points: Wx [K, nw, M] data, tt [K, M] times -> [K, n_exo, M]."""
