@@ -12,7 +12,8 @@ Then the backend comparison, each as a ratio against the numpy backend in the sa
 HFB-320 state-space model (nonlinear: the generic integration) simulated by the numpy runtime and
 by the compiled backend (tsid_cli/model/compiled.py) at batch 1, 64, 256, 1024, 4096 (us per
 member-step), the kernel's cold compile and warm load (fresh processes, empty and filled
-TSID_CACHE), and one HFB-320 output-error fit on the sample log with each backend; and a numba
+TSID_CACHE), and one HFB-320 output-error fit on the sample log with each backend (and with the
+exact sensitivities of the compiled backend instead of forward differences); and a numba
 prototype of the 6-DoF equations above (the same scalar equations, jitted by hand: what a compiled
 aircraft kind would cost; the aircraft kind itself stays on numpy).
 Run: .venv/bin/python benchmarks/engine.py [--steps N] [--no-backends]
@@ -279,10 +280,11 @@ def hfb_data(work: Path):
 LOAD = """
 import time, numpy as np
 from tsid_cli.model import load_model
-from tsid_cli.model.compiled import Kernel
-m = load_model({path!r})
+m = load_model({path!r}).use_backend("compiled")
+data = m.prepare([{{"t": 0.1 * np.arange(3), "de": np.zeros(3), "thrust": np.zeros(3)}}])
+m.simulate(m.theta0, data)                       # affine check: the generic path from here on
 t0 = time.perf_counter()
-Kernel(m.spec).run(m.theta0[None], np.zeros((1, 3, 2)), np.zeros(1), 0.1, np.ones((1, 4)), False)
+m.simulate(m.theta0, data)
 print(time.perf_counter() - t0)
 """
 
@@ -297,7 +299,6 @@ def kernel_load_seconds(cache: Path) -> float:
 
 def backends(steps: int) -> None:
     from tsid_cli.estimation.problem import FitOptions, run_fit
-    from tsid_cli.model.compiled import Kernel
 
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache"
@@ -305,8 +306,7 @@ def backends(steps: int) -> None:
         warm = min(kernel_load_seconds(cache) for _ in range(2))
         os.environ["TSID_CACHE"] = str(cache)
         m, data, _ = hfb_data(Path(tmp) / "work")
-        kernel = Kernel(m.spec)
-        kernel.module()
+        m.use_backend("compiled").simulate(m.theta0, data)
         print(f"\nHFB-320 state-space model (nonlinear, RK4, {data.N - 1} steps): numpy runtime against the "
               "compiled backend")
         print(f"kernel ready in a fresh process: cold (compile) {cold:.2f} s, warm (disk cache) {warm:.2f} s")
@@ -315,10 +315,10 @@ def backends(steps: int) -> None:
         for B in (1, 64, 256, 1024, 4096):
             theta = m.theta0 * (1 + 0.01 * rng.standard_normal((B, len(m.theta0))))
             cost = {}
-            for name, k in (("numpy", None), ("compiled", kernel)):
-                m.system.kernel = k
+            for name in ("numpy", "compiled"):
+                m.use_backend(name)
                 m.simulate(theta[:1], data, detail=False)
-                reps = 3 if (k is not None or B <= 256) else 1
+                reps = 3 if (name == "compiled" or B <= 256) else 1
                 t0 = time.perf_counter()
                 for _ in range(reps):
                     m.simulate(theta, data, detail=False)
@@ -326,19 +326,21 @@ def backends(steps: int) -> None:
             print(f"{B:>6} {cost['numpy'] * 1e6:>21.3f} {cost['compiled'] * 1e6:>24.3f} "
                   f"{cost['numpy'] / cost['compiled']:>15.1f}")
         fit_s, fits = {}, {}
-        for name, k in (("numpy", None), ("compiled", kernel)):
-            m.system.kernel = k
+        for name, backend, sens in (("numpy", "numpy", "differences"), ("compiled", "compiled", "differences"),
+                                    ("compiled, exact sensitivities", "compiled", "exact")):
+            m.use_backend(backend)
             best = np.inf
             for _ in range(3):
                 t0 = time.perf_counter()
-                fits[name] = run_fit(m, data, FitOptions(), ["hfb320_1_10"])
+                fits[name] = run_fit(m, data, FitOptions(sensitivities=sens), ["hfb320_1_10"])
                 best = min(best, time.perf_counter() - t0)
             fit_s[name] = best
-        a, b = fits["numpy"].result, fits["compiled"].result
-        dev = float(np.max(np.abs(a.value - b.value) / a.std))
-        print(f"HFB-320 output-error fit (best of 3): numpy {fit_s['numpy']:.3f} s, compiled "
-              f"{fit_s['compiled']:.3f} s, ratio {fit_s['numpy'] / fit_s['compiled']:.1f}; estimates differ by "
-              f"{dev:.1e} sigma")
+        a = fits["numpy"].result
+        print("HFB-320 output-error fit (best of 3):")
+        for name, f in fits.items():
+            dev = float(np.max(np.abs(f.result.value - a.value) / a.std))
+            print(f"  {name:30s} {fit_s[name]:.3f} s  numpy/this {fit_s['numpy'] / fit_s[name]:6.1f}  "
+                  f"{f.result.iterations} iterations, det R {f.result.det_r:.10g}, {dev:.1e} sigma from numpy's")
     six_dof_numba(steps)
 
 

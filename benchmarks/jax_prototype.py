@@ -1,11 +1,12 @@
 """Prototype (measurement only): the HFB-320 kernel in JAX, for the backend choice of issue 13.
 
-The expressions the compiled backend generates (tsid_cli/model/compiled.py's emitter, with
-jax.numpy in place of numpy), RK4 with linear hold as a lax.scan over time, vmap over members,
+The model's expression trees written out as jax.numpy expressions (as the compiled backend,
+tsid_cli/model/compiled.py, writes them for numba; the arithmetic and functions the HFB-320 file
+uses), RK4 with linear hold as a lax.scan over time, vmap over members,
 jit; and forward-mode sensitivities (jacfwd) of one member's outputs over every parameter.
 Prints the import time, the first call (compile) and warm call per batch size, the agreement with
 the numpy runtime, and jacfwd's cost. The HFB-320 equations have no comparison or where(), which
-this prototype's Python conditionals could not trace. Needs jax, which is not a dependency
+this prototype does not write. Needs jax, which is not a dependency
 (pip install jax jaxlib); without it, says so and exits.
 Run: .venv/bin/python benchmarks/jax_prototype.py
 """
@@ -22,6 +23,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+INFIX = {"add": "+", "sub": "-", "mul": "*", "div": "/", "pow": "**"}
+FUNCS = {"sin": "np.sin", "cos": "np.cos", "sqrt": "np.sqrt", "exp": "np.exp", "tan": "np.tan", "abs": "np.abs"}
+
+
+def emit(node, ids: dict[str, str]) -> str:
+    """A validated expression tree as jax.numpy text over generated identifiers."""
+    if node.op == "num":
+        return f"({float(node.value)!r})"
+    if node.op == "name":
+        return ids[node.value]
+    a = [emit(x, ids) for x in node.args]
+    if node.op == "neg":
+        return f"(-{a[0]})"
+    if node.op in INFIX:
+        return f"({a[0]} {INFIX[node.op]} {a[1]})"
+    if node.op in FUNCS:
+        return f"{FUNCS[node.op]}({a[0]})"
+    raise SystemExit(f"the prototype does not write '{node.op}'")
+
 
 def main() -> None:
     if importlib.util.find_spec("jax") is None:
@@ -30,8 +50,6 @@ def main() -> None:
     from engine import hfb_data
 
     from tsid_cli.common.expr import Node, fold, substitute
-    from tsid_cli.model.compiled import _Emitter
-    from tsid_cli.model.statespace import equation_signals
 
     t0 = time.perf_counter()
     import jax
@@ -42,8 +60,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         m, data, _ = hfb_data(Path(tmp))
     spec = m.spec
-    exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
-    exo = list(spec.inputs) + equation_signals(spec, exprs) + list(spec.references)
+    exo = m.exo
     consts = spec.constants
 
     def prep(e):
@@ -53,7 +70,10 @@ def main() -> None:
     ids = {"t": "t"} | {n: f"x[{i}]" for i, n in enumerate(spec.states)}
     ids |= {n: f"w[{i}]" for i, n in enumerate(exo)} | {n: f"p[{i}]" for i, n in enumerate(m.param_names)}
     ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
-    em = _Emitter(ids, {}, spec)
+
+    def em(e):
+        return emit(e, ids)
+
     defs = "".join(f"    d{i} = {em(prep(e))}\n" for i, e in enumerate(spec.definitions.values()))
     src = ("def rhs(x, w, p, t):\n" + defs + "    return np.stack([" +
            ", ".join(em(prep(e)) for e in spec.states.values()) + "])\n")

@@ -211,3 +211,74 @@ a = 1.0
         assert np.array_equal(np.isnan(a), np.isnan(b))
         assert np.allclose(a, b, rtol=REL, atol=0.0, equal_nan=True)
     assert np.isnan(new.y[1, 1, 120:]).all() and not np.isnan(new.x[1, 1]).any()
+
+
+# -- exact sensitivities ------------------------------------------------------------------------
+
+def central_differences(m, data, theta, cols, rel=1e-5):
+    out = []
+    for j in cols:
+        h = rel * max(abs(theta[j]), 1e-3)
+        tp, tm = theta.copy(), theta.copy()
+        tp[j] += h
+        tm[j] -= h
+        out.append((m.simulate(tp, data, detail=False).y[0] - m.simulate(tm, data, detail=False).y[0]) / (2 * h))
+    return np.stack(out, axis=-1)                                      # [S, N, ny, nf]
+
+
+def worst_relative(a, b):
+    scale = np.nanmax(np.abs(b), axis=(0, 1)) + 1e-300                 # per output and column
+    return float(np.nanmax(np.abs(a - b) / scale))
+
+
+INITIAL_PARAM = (EVERY_OP.format(method="rk4", hold="linear").replace("x1 = 0.1\n", 'x1 = "x10"\n')
+                 .replace("p5 = 2.0\n", "p5 = 2.0\nx10 = 0.1\n"))
+
+
+@pytest.mark.parametrize("path", [ROOT / "pipelines" / "hfb320" / "model.toml", None],
+                         ids=["hfb320", "every-op"])
+def test_exact_sensitivities_are_the_limit_of_differences(path):
+    """Forward mode through the RK4 step against central differences of simulate: they agree to
+    the differences' error, which shrinks as h^2 (on the HFB-320 file and on the every-operator
+    model with tables, branches and a parameter in [initial])."""
+    from tsid_cli.estimation.problem import exact_jacobian
+
+    m = load_model(path) if path else model_from_text(INITIAL_PARAM, "initial_param.toml")
+    data = m.prepare(segments(m, [140, 90], 0.04 if path is None else 0.1, 5))
+    m.use_backend("compiled")
+    assert m.sensitivities(m.theta0, data, [0]) is None or m.system.exact_sensitivities()
+    m.simulate(m.theta0, data)                                          # settles the affine check
+    theta = m.theta0 * 1.01
+    cols = np.arange(len(theta))
+    y, dy, diverged = exact_jacobian(m, data, theta, cols, None, 1e-7)
+    ref = m.simulate(theta, data, detail=False)
+    assert not diverged.any() and np.array_equal(y, ref.y[0], equal_nan=True)
+    coarse = worst_relative(dy, central_differences(m, data, theta, cols, 1e-5))
+    fine = worst_relative(dy, central_differences(m, data, theta, cols, 1e-6))
+    # equal to the differences' rounding, or their error falls as h^2
+    assert fine < 1e-5 and (min(coarse, fine) < 1e-7 or fine < coarse / 30)
+    assert m.use_backend("numpy").sensitivities(theta, data, cols) is None
+
+
+def test_exact_sensitivities_in_the_hfb320_fit(tmp_path):
+    """The published HFB-320 fit with exact sensitivities: forward differences (rel_step 1e-6)
+    stop off the optimum by an error proportional to their step, exact ones reach a det R at
+    least as low; they agree to a small fraction of a sigma."""
+    import pandas as pd
+
+    from tsid_cli.estimation.problem import FitOptions, fit_options, run_fit
+    from tsid_cli.pipeline import load_pipeline, run_pipeline
+    from tsid_cli.workspace import Workspace
+
+    run_pipeline(load_pipeline(ROOT / "pipelines" / "hfb320"), Workspace(tmp_path), only="ingest")
+    seg = {c: v.to_numpy() for c, v in pd.read_parquet(tmp_path / "ingest" / "hfb320_1_10.parquet").items()}
+    m = load_model(ROOT / "pipelines" / "hfb320" / "model.toml").use_backend("compiled")
+    data = m.prepare([seg], names=["hfb320_1_10"], dt=0.1)
+    fd = run_fit(m, data, FitOptions(tol=1e-9), ["hfb320_1_10"]).result
+    ex = run_fit(m, data, FitOptions(tol=1e-9, sensitivities="exact"), ["hfb320_1_10"]).result
+    assert ex.converged and ex.det_r <= fd.det_r
+    shift = np.abs(ex.value - fd.value) / fd.std
+    assert 0 < shift.max() < 1e-2
+    assert np.allclose(ex.std, fd.std, rtol=1e-4)
+    with pytest.raises(TsidError, match="'sensitivities' must be one of"):
+        fit_options({"sensitivities": "adjoint"}, "fits[0]")

@@ -176,8 +176,13 @@ class _Problem:
 
     def sensitivities(self, theta: np.ndarray, strict: bool = True) -> tuple[Blocks, np.ndarray] | None:
         """dy/dtheta per segment over the free parameters it sees, and y [S,N,ny] at theta (None
-        when the simulation at theta itself diverges and not strict)."""
+        when the simulation at theta itself diverges and not strict); exact when the simulate
+        has a `jacobian` that serves it, else forward differences."""
         idx = self.idx_model
+        jacobian = getattr(self.simulate, "jacobian", None)
+        exact = jacobian(np.ascontiguousarray(theta[: self.n_model]), idx) if jacobian is not None else None
+        if exact is not None:
+            return self._exact(theta, exact, strict)
         d = self.rel_step * np.abs(theta[idx])
         d[d == 0] = self.rel_step
         d = np.where(theta[idx] + d > self.upper[idx], -d, d)
@@ -223,6 +228,41 @@ class _Problem:
             cols.append(np.asarray(c, int))
             blocks.append(blk)
         return Blocks(cols, blocks, len(self.idx)), y0
+
+    def _bias_columns(self) -> dict[int, list[tuple[int, int]]]:
+        """Per segment: (column, output) of each free bias parameter."""
+        out = {s: [] for s in range(self.z.shape[0])}
+        for j, (s, k) in enumerate(self.bias_at[self.idx[len(self.idx_model):] - self.n_model]):
+            out[s].append((len(self.idx_model) + j, k))
+        return out
+
+    def _exact(self, theta: np.ndarray, exact, strict: bool) -> tuple[Blocks, np.ndarray] | None:
+        """`sensitivities` from the simulate's exact jacobian (y, dy/dtheta over idx_model, diverged)."""
+        y, J, diverged = exact
+        y = np.array(y, dtype=float)
+        if len(self.bias_at):
+            s, k = self.bias_at[:, 0], self.bias_at[:, 1]
+            y[s, :, k] += theta[self.n_model:][:, None]
+        bad = np.asarray(diverged, bool) | ~np.isfinite(np.where(self.m3, y, 0.0)).all(axis=(1, 2))
+        if bad.any():
+            if not strict:
+                return None
+            raise FitFailed(f"simulation diverges in segment(s) {self.where(bad)} at the current estimate")
+        bias_cols = self._bias_columns()
+        cols, blocks = [], []
+        for s in range(self.z.shape[0]):
+            Js = np.where(self.m3[s][..., None], J[s], 0.0)
+            c = np.flatnonzero(np.any(Js != 0.0, axis=(0, 1)))
+            blk = Js[..., c]
+            if bias_cols[s]:
+                extra = np.zeros(blk.shape[:-1] + (len(bias_cols[s]),))
+                for i, (_, k) in enumerate(bias_cols[s]):
+                    extra[:, k, i] = 1.0
+                blk = np.concatenate([blk, extra], axis=-1)
+                c = np.concatenate([c, [col for col, _ in bias_cols[s]]])
+            cols.append(np.asarray(c, int))
+            blocks.append(blk)
+        return Blocks(cols, blocks, len(self.idx)), y
 
     def where(self, bad: np.ndarray) -> str:
         return ", ".join(self.segments[i] for i in np.flatnonzero(bad))

@@ -29,8 +29,9 @@ REGRESSION_KEYS = {"equations", "trim", "f_in", "f_out"}     # regression.py; re
 FIT_KEYS = {
     "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
     "free", "x0_states", "horizon", "input_noise", "input_noise_members", "colored", "tol_sigma",
-    "method", *REGRESSION_KEYS,
+    "method", "sensitivities", *REGRESSION_KEYS,
 }
+SENSITIVITIES = ("differences", "exact")
 F_FLIGHT = 20.0   # partial F to enter and to stay (stepwise) for flight data with colored residuals
 
 
@@ -85,6 +86,7 @@ class FitOptions:
     f_in: float = F_FLIGHT
     f_out: float = F_FLIGHT
     x0_start: np.ndarray | None = None
+    sensitivities: str = "differences"
 
 
 def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None = None) -> FitOptions:
@@ -105,6 +107,8 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
         opt.colored = _choice(merged["colored"], stats.COLORED, f"{where}: 'colored'")
     if "method" in merged:
         opt.method = _choice(merged["method"], METHODS, f"{where}: 'method'")
+    if "sensitivities" in merged:
+        opt.sensitivities = _choice(merged["sensitivities"], SENSITIVITIES, f"{where}: 'sensitivities'")
     if opt.method == "output-error":
         given = sorted(REGRESSION_KEYS & set(raw))
         if given:
@@ -309,6 +313,8 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
                 res = model.simulate(theta[:, :p], d, x0=x0, detail=False)
             return res.y, res.diverged
 
+        if options.sensitivities == "exact" and not n_x0 and hasattr(model, "sensitivities"):
+            simulate.jacobian = lambda theta, cols: exact_jacobian(model, d, theta, cols, x0_fixed, options.rel_step)
         return simulate
 
     names = pnames + [f"{states[k]}0_{segment_names[s]}" for s, k in x0_idx]
@@ -355,6 +361,24 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
         warnings=warnings + result.warnings, equation_error=ee_start,
         x0=x0_final, x0_index=list(x0_idx), bias_index=biased,
     )
+
+
+def exact_jacobian(model, data, theta: np.ndarray, cols: np.ndarray, x0_fixed: np.ndarray | None,
+                   rel_step: float):
+    """(y [S, N, ny], dy/dtheta[cols] [S, N, ny, nf], diverged [S]) from the model's exact
+    sensitivities (`Model.sensitivities`), or None where it has none. The initial states'
+    dependence on theta (an [initial] expression of parameters) is taken by differences of
+    `initial_state` (exact for the affine expressions it usually is)."""
+    if x0_fixed is not None:
+        return model.sensitivities(theta, data, cols, x0=x0_fixed)
+    x0 = np.asarray(model.initial_state(theta[None], data), float)[0]
+    dx0 = np.zeros(x0.shape + (len(cols),))
+    for c, j in enumerate(cols):
+        h = rel_step * abs(theta[j]) or rel_step
+        tp = theta.copy()
+        tp[j] += h
+        dx0[:, :, c] = (np.asarray(model.initial_state(tp[None], data), float)[0] - x0) / h
+    return model.sensitivities(theta, data, cols, x0=x0, dx0=dx0)
 
 
 def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):

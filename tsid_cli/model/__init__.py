@@ -4,7 +4,8 @@ Public API: `load_model(path) -> Model` (also `model_from_text`; `model_files(pa
 the files it includes; `TRIM_ROW`: the segment key holding its trim-table row); `Model` (kind, parameters,
 param_names, theta0, free, lower, upper, states, inputs, exo, outputs, signals, variables, terms,
 options, spec; prepare, simulate, initial_state, evaluate -> `Point`, trim -> `TrimResult`,
-local_derivatives, with_terms -> Model, with_values -> Model); `Parameter`, `Prepared`,
+local_derivatives, with_terms -> Model, with_values -> Model; backend, use_backend(name) -> Model
+and sensitivities(theta, data, cols) for the compiled backend, docs/models.md); `Parameter`, `Prepared`,
 `SimResult` (with `terms`), `Point`, `Spec`, `TrimResult`; `toml_text(doc)` writes a model file's
 tables as TOML text. Everything else in the package is internal.
 """

@@ -88,6 +88,29 @@ def _interp2(xg, yg, z, x, y):
     j, fy = _cell(yg, y)
     z00, z01, z10, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
     return (z00 * (1 - fx) + z10 * fx) * (1 - fy) + (z01 * (1 - fx) + z11 * fx) * fy
+
+
+@njit(cache=True, error_model="numpy")
+def _dinterp1(xg, yg, x):
+    n = xg.shape[0]
+    if not (x > xg[0] and x < xg[n - 1]):
+        return 0.0
+    i = np.searchsorted(xg, x, side="right") - 1
+    return (yg[i + 1] - yg[i]) / (xg[i + 1] - xg[i])
+
+
+@njit(cache=True, error_model="numpy")
+def _dinterp2(xg, yg, z, x, y, wrt_y):
+    i, fx = _cell(xg, x)
+    j, fy = _cell(yg, y)
+    z00, z01, z10, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+    if wrt_y:
+        if not (y > yg[0] and y < yg[yg.shape[0] - 1]):
+            return 0.0
+        return ((z01 * (1 - fx) + z11 * fx) - (z00 * (1 - fx) + z10 * fx)) / (yg[j + 1] - yg[j])
+    if not (x > xg[0] and x < xg[xg.shape[0] - 1]):
+        return 0.0
+    return ((z10 - z00) * (1 - fy) + (z11 - z01) * fy) / (xg[i + 1] - xg[i])
 '''
 
 
@@ -177,6 +200,11 @@ class _Emitter:
             return f"({a[1]} if {a[0]} != 0.0 else {a[2]})"
         if op == "clip":
             return f"_fmin(_fmax({a[0]}, {a[1]}), {a[2]})"
+        if op in ("dtable1", "dtable2x", "dtable2y"):
+            i = self.tables.setdefault(node.value, len(self.tables))
+            if op == "dtable1":
+                return f"_dinterp1(_TX{i}, _TY{i}, {a[0]})"
+            return f"_dinterp2(_TX{i}, _TY{i}, _TZ{i}, {a[0]}, {a[1]}, {op == 'dtable2y'})"
         if op == "table":
             i = self.tables.setdefault(node.value, len(self.tables))
             if len(a) == 1:
@@ -377,7 +405,9 @@ class Kernel:
             raise TsidError(f"{spec.path}: options.backend = 'compiled' does not support {why}")
         self.source = kernel_source(spec)
         self.nd = len(spec.definitions)
+        self.spec = spec
         self._mod = None
+        self._sens = None
 
     def module(self):
         if self._mod is None:
@@ -389,6 +419,23 @@ class Kernel:
             self._mod = _load(self.source)
         return self._mod
 
+    def sensitivities(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
+                      S0: np.ndarray, cols: np.ndarray, n: np.ndarray):
+        """Outputs and their exact derivatives for one parameter vector theta [P] on S segments:
+        x0 [S, nx], S0 [S, nx, nf] d x0 / d theta[cols], cols [nf] parameter indices ->
+        y [S, N, ny], dy [S, N, ny, nf] (NaN from divergence and past each segment's end),
+        first [S] sample of divergence (N: none). The derivative is that of the discrete
+        Runge-Kutta map (forward mode through every stage), not of the continuous solution."""
+        if self._sens is None:
+            self.module()
+            self._sens = _load(sensitivity_source(self.spec))
+        col = np.full(len(theta), -1, dtype=np.int64)
+        col[np.asarray(cols, dtype=np.int64)] = np.arange(len(cols))
+        return self._sens.run_sens(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
+                                   np.ascontiguousarray(t0, dtype=float), float(dt),
+                                   np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(S0, dtype=float),
+                                   col, np.ascontiguousarray(n, dtype=np.int64))
+
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
             n: np.ndarray, detail: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
@@ -398,3 +445,298 @@ class Kernel:
                        np.ascontiguousarray(t0, dtype=float), float(dt),
                        np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
                        bool(detail and self.nd > 0))
+
+
+# -- exact sensitivities: forward mode through the same Runge-Kutta step --------------------------
+
+def _n(x: float) -> Node:
+    return Node("num", (), float(x))
+
+
+def _zero(a: Node) -> bool:
+    return a.op == "num" and a.value == 0.0
+
+
+def _one(a: Node) -> bool:
+    return a.op == "num" and a.value == 1.0
+
+
+def _add(a: Node, b: Node) -> Node:
+    if _zero(a):
+        return b
+    if _zero(b):
+        return a
+    return Node("add", (a, b))
+
+
+def _sub(a: Node, b: Node) -> Node:
+    if _zero(b):
+        return a
+    if _zero(a):
+        return Node("neg", (b,))
+    return Node("sub", (a, b))
+
+
+def _mul(a: Node, b: Node) -> Node:
+    if _zero(a) or _zero(b):
+        return _n(0.0)
+    if _one(a):
+        return b
+    if _one(b):
+        return a
+    return Node("mul", (a, b))
+
+
+def _div(a: Node, b: Node) -> Node:
+    return _n(0.0) if _zero(a) else Node("div", (a, b))
+
+
+def _f(op: str, *args: Node) -> Node:
+    return Node(op, tuple(args))
+
+
+def diff(node: Node, v: str) -> Node:
+    """d node / d v (v a name; other names held constant), an expression tree; comparisons,
+    sign and where's condition have derivative 0, min/max/clip/abs the branch taken's."""
+    op, a = node.op, node.args
+    if op == "num":
+        return _n(0.0)
+    if op == "name":
+        return _n(1.0 if node.value == v else 0.0)
+    if op in ("lt", "le", "gt", "ge", "eq", "ne", "and", "or", "not", "sign"):
+        return _n(0.0)
+    d = [diff(x, v) for x in a]
+    if all(_zero(x) for x in d):
+        return _n(0.0)
+    if op == "neg":
+        return _f("neg", d[0]) if not _zero(d[0]) else d[0]
+    if op == "add":
+        return _add(d[0], d[1])
+    if op == "sub":
+        return _sub(d[0], d[1])
+    if op == "mul":
+        return _add(_mul(d[0], a[1]), _mul(a[0], d[1]))
+    if op == "div":
+        return _sub(_div(d[0], a[1]), _mul(_div(a[0], _mul(a[1], a[1])), d[1]))
+    if op == "pow":
+        base, ex = a
+        if ex.op == "num":
+            return _mul(_mul(_n(ex.value), _f("pow", base, _n(ex.value - 1.0))), d[0])
+        return _mul(node, _add(_mul(d[1], _f("log", base)), _mul(ex, _div(d[0], base))))
+    x = a[0]
+    if op == "sqrt":
+        return _div(_mul(_n(0.5), d[0]), _f("sqrt", x))
+    if op == "exp":
+        return _mul(node, d[0])
+    if op == "log":
+        return _div(d[0], x)
+    if op == "sin":
+        return _mul(_f("cos", x), d[0])
+    if op == "cos":
+        return _mul(_f("neg", _f("sin", x)), d[0])
+    if op == "tan":
+        return _mul(_add(_n(1.0), _mul(node, node)), d[0])
+    if op == "asin":
+        return _div(d[0], _f("sqrt", _sub(_n(1.0), _mul(x, x))))
+    if op == "acos":
+        return _f("neg", _div(d[0], _f("sqrt", _sub(_n(1.0), _mul(x, x)))))
+    if op == "atan":
+        return _div(d[0], _add(_n(1.0), _mul(x, x)))
+    if op == "tanh":
+        return _mul(_sub(_n(1.0), _mul(node, node)), d[0])
+    if op == "abs":
+        return _mul(_f("sign", x), d[0])
+    if op == "atan2":
+        y, xx = a
+        return _div(_sub(_mul(xx, d[0]), _mul(y, d[1])), _add(_mul(xx, xx), _mul(y, y)))
+    if op == "hypot":
+        return _div(_add(_mul(a[0], d[0]), _mul(a[1], d[1])), node)
+    if op == "min":
+        return _f("where", _f("le", a[0], a[1]), d[0], d[1])
+    if op == "max":
+        return _f("where", _f("ge", a[0], a[1]), d[0], d[1])
+    if op == "clip":
+        return diff(_f("min", _f("max", a[0], a[1]), a[2]), v)
+    if op == "where":
+        return _f("where", a[0], d[1], d[2])
+    if op == "table":
+        if len(a) == 1:
+            return _mul(Node("dtable1", a, node.value), d[0])
+        return _add(_mul(Node("dtable2x", a, node.value), d[0]), _mul(Node("dtable2y", a, node.value), d[1]))
+    raise TsidError(f"internal: no derivative of '{op}'")
+
+
+def _tangent(target: str, e: Node, em: _Emitter, tangents: dict[str, str], params: dict[str, int],
+             indent: str) -> list[str]:
+    """Lines setting target[..., c] (c over the nf tangent columns; target and the tangents are
+    the text of an index before its last, e.g. 'Sx[2') to the derivative of e along them."""
+    from ..common.expr import names
+
+    out = [f"{indent}for c in range(nf):", f"{indent}    {target}, c] = 0.0"]
+    for v in sorted(names(e)):
+        if v not in tangents and v not in params:
+            continue
+        pe = fold(diff(e, v))
+        if _zero(pe):
+            continue
+        out.append(f"{indent}pe = {em(pe)}")
+        if v in params:
+            out += [f"{indent}c = col[{params[v]}]", f"{indent}if c >= 0:", f"{indent}    {target}, c] += pe"]
+        else:
+            out += [f"{indent}for c in range(nf):", f"{indent}    {target}, c] += pe * {tangents[v]}, c]"]
+    return out
+
+
+def sensitivity_source(spec: Spec) -> str | None:
+    """Numba source of the kernel with exact output sensitivities (None when unsupported)."""
+    base = kernel_source(spec)
+    if base is None:
+        return None
+    from .statespace import equation_signals
+
+    exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
+    exo = list(spec.inputs) + equation_signals(spec, exprs) + list(spec.references)
+    states = list(spec.states)
+    params = {p.name: i for i, p in enumerate(spec.parameters)}
+    consts = dict(spec.constants)
+
+    def prep(e: Node) -> Node:
+        return fold(substitute(e, lambda n: Node("num", (), float(consts[n.value]))
+                               if n.op == "name" and n.value in consts else None))
+
+    ids: dict[str, str] = {"t": "t"}
+    ids |= {n: f"x[{i}]" for i, n in enumerate(states)}
+    ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
+    ids |= {n: f"p[{i}]" for i, n in enumerate(params)}
+    ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
+    tangents = {n: f"Sx[{i}" for i, n in enumerate(states)}
+    tangents |= {n: f"TD[{i}" for i, n in enumerate(spec.definitions)}
+    em = _Emitter(ids, {}, spec)
+    dnodes = [prep(e) for e in spec.definitions.values()]
+    body = []
+    for i, e in enumerate(dnodes):
+        body.append(f"    d{i} = {em(e)}")
+        body += _tangent(f"TD[{i}", e, em, tangents, params, "    ")
+    rhs = ['@njit(cache=True, error_model="numpy")', "def rhs_t(x, Sx, w, p, t, col, nf, dx, Sdx, TD):", *body]
+    for i, e in enumerate(spec.states.values()):
+        e = prep(e)
+        rhs.append(f"    dx[{i}] = {em(e)}")
+        rhs += _tangent(f"Sdx[{i}", e, em, tangents, params, "    ")
+    rhs += ["    return", "", ""]
+    out = ['@njit(cache=True, error_model="numpy")', "def out_t(x, Sx, w, p, t, col, nf, y, Sy, TD):", *body]
+    for i, e in enumerate(spec.outputs.values()):
+        e = prep(e)
+        out.append(f"    y[{i}] = {em(e)}")
+        out += _tangent(f"Sy[{i}", e, em, tangents, params, "    ")
+    out += ["    return", "", ""]
+    tables = ""
+    for name, i in em.tables.items():
+        if f"_TX{i} = " not in base:
+            tab = spec.tables[name]
+            tables += f"_TX{i} = {_array_literal(tab.x)}\n_TY{i} = {_array_literal(tab.y)}\n"
+            if tab.z is not None:
+                tables += f"_TZ{i} = {_array_literal(tab.z)}\n"
+    nx, ny, nd = len(states), len(spec.outputs), len(spec.definitions)
+    return (base + "\n" + tables + "\n" + "\n".join(rhs + out)
+            + "\n".join(_sens_driver(spec.options["method"], spec.options["input_hold"], nx, ny, nd)) + "\n")
+
+
+def _sens_driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
+    """RK stages of states and tangents: the exact derivative of the discrete step."""
+    cs = TABLEAU_C[method]
+
+    def win(c: float) -> str:
+        if hold == "zoh":
+            return "w0"
+        if hold == "average" or c == 0.5:
+            return "wm"
+        return "w0" if c == 0.0 else "w1"
+
+    def stage(i: int, c: float, xs: str, Ss: str) -> str:
+        return f"            rhs_t({xs}, {Ss}, {win(c)}, p, T0 + (k + {c!r}) * h, col, nf, k{i}, K{i}, TD)"
+
+    def advance(coef: str, kk: str, KK: str) -> list[str]:
+        return [f"            for j in range({nx}):",
+                f"                xs[j] = x[j] + {coef} * {kk}[j]",
+                "                for c in range(nf):",
+                f"                    Ss[j, c] = Sx[j, c] + {coef} * {KK}[j, c]"]
+
+    body = [
+        "",
+        '@njit(cache=True, error_model="numpy")',
+        "def run_sens(theta, E, t0, dt, x0, S0, col, n):",
+        "    S, N, nw = E.shape",
+        "    nf = S0.shape[2]",
+        f"    Y = np.empty((S, N, {ny}))",
+        f"    SY = np.zeros((S, N, {ny}, nf))",
+        "    first = np.full(S, N)",
+        f"    x = np.empty({nx})",
+        f"    xs = np.empty({nx})",
+        f"    Sx = np.empty(({nx}, nf))",
+        f"    Ss = np.empty(({nx}, nf))",
+        *(f"    k{i + 1} = np.empty({nx})" for i in range(len(cs))),
+        *(f"    K{i + 1} = np.empty(({nx}, nf))" for i in range(len(cs))),
+        f"    TD = np.empty(({nd}, nf))",
+        f"    y = np.empty({ny})",
+        f"    Sy = np.empty(({ny}, nf))",
+        "    wm = np.empty(nw)",
+        "    h = dt",
+        "    h2 = 0.5 * dt",
+        "    h6 = dt / 6.0",
+        "    p = theta",
+        "    for s in range(S):",
+        "        T0 = t0[s]",
+        "        Es = E[s]",
+        "        ns = n[s]",
+        f"        for j in range({nx}):",
+        "            x[j] = x0[s, j]",
+        "            for c in range(nf):",
+        "                Sx[j, c] = S0[s, j, c]",
+        "        for k in range(N):",
+        "            w0 = Es[k]",
+        "            bad = False",
+        f"            for j in range({nx}):",
+        f"                if not (abs(x[j]) <= {DIVERGED!r}):",
+        "                    bad = True",
+        "            if bad and k < ns:",
+        "                first[s] = k",
+        "                Y[s, k:] = np.nan",
+        "                SY[s, k:] = np.nan",
+        "                break",
+        "            if k < ns:",
+        "                out_t(x, Sx, w0, p, T0 + (k + 0.0) * h, col, nf, y, Sy, TD)",
+        f"                for j in range({ny}):",
+        "                    Y[s, k, j] = y[j]",
+        "                    for c in range(nf):",
+        "                        SY[s, k, j, c] = Sy[j, c]",
+        "            else:",
+        "                Y[s, k] = np.nan",
+        "                SY[s, k] = np.nan",
+        "            if k == N - 1:",
+        "                break",
+        "            w1 = Es[k + 1]",
+        "            for j in range(nw):",
+        "                wm[j] = 0.5 * (w0[j] + w1[j])",
+    ]
+    if method == "rk4":
+        body += [stage(1, 0.0, "x", "Sx"), *advance("h2", "k1", "K1"), stage(2, 0.5, "xs", "Ss"),
+                 *advance("h2", "k2", "K2"), stage(3, 0.5, "xs", "Ss"), *advance("h", "k3", "K3"),
+                 stage(4, 1.0, "xs", "Ss"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h6 * ((K1[j, c] + (K2[j, c] + K3[j, c]) * 2.0) + K4[j, c])"]
+    elif method == "rk2":
+        body += [stage(1, 0.0, "x", "Sx"), *advance("h2", "k1", "K1"), stage(2, 0.5, "xs", "Ss"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h * k2[j]",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h * K2[j, c]"]
+    else:
+        body += [stage(1, 0.0, "x", "Sx"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h * k1[j]",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h * K1[j, c]"]
+    body += ["    return Y, SY, first", ""]
+    return body

@@ -296,6 +296,49 @@ class Model:
             raise ValueError(f"theta must be [B, {len(self.param_names)}], got {theta.shape}")
         return theta
 
+    # -- backends ------------------------------------------------------------------------------
+    @property
+    def backend(self) -> str:
+        """'compiled' when the compiled kernel integrates this model (compiled.py), else 'numpy'."""
+        return "compiled" if self.system.kernel is not None else "numpy"
+
+    def use_backend(self, name: str) -> Model:
+        """Switch this model to backend `name` ('numpy' | 'compiled'); returns the model. A model
+        the compiled backend cannot serve raises TsidError saying why."""
+        from .compiled import BACKENDS, Kernel, unsupported
+
+        if name not in BACKENDS:
+            raise TsidError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
+        if name == "numpy":
+            self.system.kernel = None
+        elif self.system.kernel is None:
+            why = unsupported(self.spec)
+            if why is not None:
+                raise TsidError(f"{self.path}: the compiled backend does not support {why}")
+            self.system.kernel = Kernel(self.spec)
+        return self
+
+    def sensitivities(self, theta, data: Prepared, cols, x0=None, dx0=None):
+        """Outputs and their exact derivatives for one parameter vector, or None where this model
+        has none (numpy backend, or the affine fast path integrates it).
+
+        theta [P]; cols [nf] indices of the parameters to differentiate by; x0 [S, nx] (default
+        the model's initial state) and dx0 [S, nx, nf] its derivative (default 0) -> (y [S, N, ny],
+        dy [S, N, ny, nf], diverged [S]); y and dy NaN from divergence on and past each segment's
+        end. The derivative is that of the discrete Runge-Kutta map (forward mode through every
+        stage), so it is what differences of `simulate` tend to as the step shrinks."""
+        if not self.system.exact_sensitivities():
+            return None
+        theta = np.asarray(theta, dtype=float).reshape(-1)
+        cols = np.asarray(cols, dtype=np.int64).reshape(-1)
+        if x0 is None:
+            x0 = self.initial_state(theta[None], data)[0]
+        x0 = np.asarray(x0, dtype=float)
+        dx0 = np.zeros(x0.shape + (len(cols),)) if dx0 is None else np.asarray(dx0, dtype=float)
+        y, dy, first = self.system.kernel.sensitivities(theta, data.E, data.t[:, 0].copy(), data.dt, x0, dx0,
+                                                        cols, data.n)
+        return y, dy, first < data.N
+
     def simulate(self, theta, data: Prepared, x0=None, detail: bool = True) -> SimResult:
         """Simulate parameter vectors theta [B, P] on every segment; x0 [B, S, nx] or None.
 

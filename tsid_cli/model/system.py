@@ -362,6 +362,12 @@ class System:
         return self._package(Y.transpose(2, 0, 1), X.transpose(2, 0, 1), n[seg], B, S, keep,
                              {k: a.T for k, a in EX.items()}, False)
 
+    def exact_sensitivities(self) -> bool:
+        """True when the compiled kernel integrates this model (not the linear fast path), so its
+        forward-mode sensitivities (compiled.Kernel.sensitivities) match what simulate gives."""
+        linear = self.linear_fast_path and self.affine is not None and self._linear_ok is not False
+        return self.kernel is not None and not linear
+
     def _compiled(self, theta, E, t0, dt, n, x0, detail) -> SimResult:
         """The generic integration by the compiled kernel (compiled.py): same members, same
         order, masked in the kernel as `_package` masks."""
