@@ -44,7 +44,7 @@ import numpy as np
 from ..common import channels
 from ..common.files import write_parquet
 from ..errors import TsidError
-from ..estimation.problem import FIT_KEYS, INITIAL_MODES, METHODS, START_MODES, TRIM_MODES
+from ..estimation.problem import FIT_KEYS, INITIAL_MODES, METHODS, SENSITIVITIES, START_MODES, TRIM_MODES
 from ..estimation.stats import COLORED
 from ..schema import REQUIRED, Key
 from ..workspace import StageContext, StageRequest, Workspace, abspath, recorded
@@ -80,6 +80,8 @@ FIT = {  # one fit's settings (estimation/problem.py FitOptions); at the stage l
     "colored": Key("choice", choices=COLORED, doc="colored-residual definition of std_corrected"),
     "max_iter": Key("int", ge=1, says="a positive integer", doc="iteration limit"),
     "rel_step": Key("number", gt=0, doc="relative step of the finite-difference sensitivities"),
+    "sensitivities": Key("choice", choices=SENSITIVITIES, doc="forward differences, or exact (forward mode, on the "
+                         "compiled backend; elsewhere differences)"),
     "values": Key("map", values=Key("number"), keys_are="parameter", says="a table of parameter = number",
                   doc="start values replacing the model's"),
     "fix": Key("list", items=Key("string"), says="a list of names", doc="parameters held at their values"),
