@@ -106,9 +106,11 @@ def main() -> None:
     E = jnp.asarray(data.E[0])
     ts, dt = float(data.t[0, 0]), data.dt
     x0 = m.initial_state(m.theta0[None], data)[:, 0]
-    print(f"{'batch':>6} {'first call (compile) s':>23} {'warm ms':>9} {'us/member-step':>15}")
+    print(f"{'batch':>6} {'first call (compile) s':>23} {'warm ms':>9} {'us/member-step':>15} "
+          f"{'numpy us/member-step':>21} {'numpy/jax':>10}")
     for B in (1, 12, 64, 256, 1024):
-        th = jnp.asarray(np.repeat(m.theta0[None], B, 0))
+        thn = np.repeat(m.theta0[None], B, 0)
+        th = jnp.asarray(thn)
         X0 = jnp.asarray(np.repeat(x0, B, 0))
         t0 = time.perf_counter()
         sim(th, E, ts, X0, dt)[1].block_until_ready()
@@ -116,8 +118,13 @@ def main() -> None:
         t0 = time.perf_counter()
         for _ in range(3):
             sim(th, E, ts, X0, dt)[1].block_until_ready()
-        warm = (time.perf_counter() - t0) / 3
-        print(f"{B:>6} {first:>23.2f} {warm * 1e3:>9.2f} {warm / (B * (data.N - 1)) * 1e6:>15.3f}")
+        warm = (time.perf_counter() - t0) / 3 / (B * (data.N - 1))
+        m.simulate(thn[:1], data, detail=False)
+        t0 = time.perf_counter()
+        m.simulate(thn, data, detail=False)
+        ref = (time.perf_counter() - t0) / (B * (data.N - 1))
+        print(f"{B:>6} {first:>23.2f} {warm * B * (data.N - 1) * 1e3:>9.2f} {warm * 1e6:>15.3f} {ref * 1e6:>21.3f} "
+              f"{ref / warm:>10.1f}")
     ref = m.simulate(m.theta0, data, detail=False).y[0, 0]
     got = np.asarray(sim(jnp.asarray(m.theta0[None]), E, ts, jnp.asarray(x0), dt)[1][0])
     print(f"largest relative difference from the numpy runtime: {np.nanmax(np.abs(got - ref) / np.abs(ref)):.1e}")
