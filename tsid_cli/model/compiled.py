@@ -12,6 +12,11 @@ the same operation order as the numpy runtime (system.py), so the two agree to r
 second process loads machine code instead of compiling. `Kernel.run(theta [B, P], E [S, N, nw],
 t0 [S] s, dt s, x0 [M, nx], n [S], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd],
 first [M]`, masked as system.py's SimResult (a diverged member stops integrating there).
+`Kernel.sensitivities(theta [P], E, t0, dt, x0 [S, nx], S0 [S, nx, nf], cols [nf], n)` gives
+the outputs and their exact derivatives by the parameters `cols`: forward mode through every
+Runge-Kutta stage (`diff` differentiates the expression trees symbolically; the tangents are
+integrated with the states), i.e. the derivative of the discrete simulation, in a second kernel
+compiled and cached the same way.
 `backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
 `TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
 """
