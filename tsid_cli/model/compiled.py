@@ -166,10 +166,11 @@ def unsupported(spec: Spec) -> str | None:
 class _Emitter:
     """Expression tree -> Python expression text over generated identifiers only."""
 
-    def __init__(self, ids: dict[str, str], tables: dict[str, int], spec: Spec):
+    def __init__(self, ids: dict[str, str], tables: dict[str, int], spec: Spec, prefix: str = "_T"):
         self.ids = ids
         self.tables = tables
         self.spec = spec
+        self.p = prefix              # of the module-level table arrays: <prefix>X<i>, <prefix>Y<i>, <prefix>Z<i>
 
     def __call__(self, node: Node) -> str:
         op = node.op
@@ -207,14 +208,16 @@ class _Emitter:
             return f"_fmin(_fmax({a[0]}, {a[1]}), {a[2]})"
         if op in ("dtable1", "dtable2x", "dtable2y"):
             i = self.tables.setdefault(node.value, len(self.tables))
+            t = self.p
             if op == "dtable1":
-                return f"_dinterp1(_TX{i}, _TY{i}, {a[0]})"
-            return f"_dinterp2(_TX{i}, _TY{i}, _TZ{i}, {a[0]}, {a[1]}, {op == 'dtable2y'})"
+                return f"_dinterp1({t}X{i}, {t}Y{i}, {a[0]})"
+            return f"_dinterp2({t}X{i}, {t}Y{i}, {t}Z{i}, {a[0]}, {a[1]}, {op == 'dtable2y'})"
         if op == "table":
             i = self.tables.setdefault(node.value, len(self.tables))
+            t = self.p
             if len(a) == 1:
-                return f"_interp1(_TX{i}, _TY{i}, {a[0]})"
-            return f"_interp2(_TX{i}, _TY{i}, _TZ{i}, {a[0]}, {a[1]})"
+                return f"_interp1({t}X{i}, {t}Y{i}, {a[0]})"
+            return f"_interp2({t}X{i}, {t}Y{i}, {t}Z{i}, {a[0]}, {a[1]})"
         if op in UNARY:
             return f"{UNARY[op]}({a[0]})"
         if op in BINARY_FN:
@@ -616,7 +619,7 @@ def sensitivity_source(spec: Spec) -> str | None:
     ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
     tangents = {n: f"Sx[{i}" for i, n in enumerate(states)}
     tangents |= {n: f"TD[{i}" for i, n in enumerate(spec.definitions)}
-    em = _Emitter(ids, {}, spec)
+    em = _Emitter(ids, {}, spec, prefix="_U")
     dnodes = [prep(e) for e in spec.definitions.values()]
     body = []
     for i, e in enumerate(dnodes):
@@ -636,11 +639,10 @@ def sensitivity_source(spec: Spec) -> str | None:
     out += ["    return", "", ""]
     tables = ""
     for name, i in em.tables.items():
-        if f"_TX{i} = " not in base:
-            tab = spec.tables[name]
-            tables += f"_TX{i} = {_array_literal(tab.x)}\n_TY{i} = {_array_literal(tab.y)}\n"
-            if tab.z is not None:
-                tables += f"_TZ{i} = {_array_literal(tab.z)}\n"
+        tab = spec.tables[name]
+        tables += f"_UX{i} = {_array_literal(tab.x)}\n_UY{i} = {_array_literal(tab.y)}\n"
+        if tab.z is not None:
+            tables += f"_UZ{i} = {_array_literal(tab.z)}\n"
     nx, ny, nd = len(states), len(spec.outputs), len(spec.definitions)
     return (base + "\n" + tables + "\n" + "\n".join(rhs + out)
             + "\n".join(_sens_driver(spec.options["method"], spec.options["input_hold"], nx, ny, nd)) + "\n")
