@@ -282,9 +282,8 @@ import time, numpy as np
 from tsid_cli.model import load_model
 m = load_model({path!r}).use_backend("compiled")
 data = m.prepare([{{"t": 0.1 * np.arange(3), "de": np.zeros(3), "thrust": np.zeros(3)}}])
-m.simulate(m.theta0, data)                       # affine check: the generic path from here on
 t0 = time.perf_counter()
-m.simulate(m.theta0, data)
+m.simulate(m.theta0, data)                       # numba imported, kernel compiled or loaded
 print(time.perf_counter() - t0)
 """
 
