@@ -11,6 +11,7 @@ on disk by the hash of their source.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,10 @@ def cache(tmp_path_factory):
     mp.setenv("TSID_CACHE", str(folder))
     yield folder
     mp.undo()
+    # this module's cyclic garbage (compiled models, numba objects) is collected here: left to a
+    # later collection, the full suite's tests/test_model_api.py met CPython 3.11's "AST
+    # constructor recursion depth mismatch" SystemError in ast.parse (cpython gh-106905)
+    gc.collect()
 
 
 def model_files() -> list[Path]:
