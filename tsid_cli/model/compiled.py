@@ -1,0 +1,749 @@
+"""Compiled backend (numba): a state-space model's equations as one machine-code kernel.
+
+`kernel_source(spec) -> str | None` writes Python source for numba from the validated expression
+trees of the spec (never from the file's text: names become generated identifiers, numbers their
+exact repr, functions come from a fixed table), for the state-space kind without `delay(...)`;
+None (with `unsupported(spec)` saying why) otherwise. The kernel integrates every member
+(B parameter vectors x S segments) with the file's Runge-Kutta method and input hold, scalar code
+per member, and evaluates the outputs (and with `detail` the definitions) at every sample, in
+the same operation order as the numpy runtime (system.py), so the two agree to rounding.
+`Kernel(spec)` loads the kernel: compiled once and cached on disk under `cache_dir()`
+(`TSID_CACHE`, else the user's cache folder, `tsid/kernels/<sha256 of the source>.py`), so a
+second process loads machine code instead of compiling. `Kernel.run(theta [B, P], E [S, N, nw],
+t0 [S] s, dt s, x0 [M, nx], n [S], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd],
+first [M]`, masked as system.py's SimResult (a diverged member stops integrating there).
+`Kernel.sensitivities(theta [P], E, t0, dt, x0 [S, nx], S0 [S, nx, nf], cols [nf], n)` gives
+the outputs and their exact derivatives by the parameters `cols`: forward mode through every
+Runge-Kutta stage (`diff` differentiates the expression trees symbolically; the tangents are
+integrated with the states), i.e. the derivative of the discrete simulation, in a second kernel
+compiled and cached the same way.
+`backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
+`TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..common.expr import COMPARE, Node, fold, substitute, walk
+from ..errors import TsidError
+from .spec import BACKENDS, Spec
+
+DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
+
+VERSION = "2"        # bump when the generated code changes meaning: new cache keys
+
+# expression function -> numba-supported scalar function (the same numpy functions the numpy
+# runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf)
+UNARY = {"abs": "np.abs", "sqrt": "np.sqrt", "exp": "np.exp", "log": "np.log", "sin": "np.sin",
+         "cos": "np.cos", "tan": "np.tan", "asin": "np.arcsin", "acos": "np.arccos",
+         "atan": "np.arctan", "tanh": "np.tanh", "sign": "_sign"}
+BINARY_FN = {"atan2": "np.arctan2", "hypot": "np.hypot", "min": "_fmin", "max": "_fmax"}
+INFIX = {"add": "+", "sub": "-", "mul": "*", "div": "/"}
+CMP = {"lt": "<", "le": "<=", "gt": ">", "ge": ">=", "eq": "==", "ne": "!="}
+TABLEAU_C = {"euler": (0.0,), "rk2": (0.0, 0.5), "rk4": (0.0, 0.5, 0.5, 1.0)}
+
+HELPERS = '''
+@njit(cache=True, error_model="numpy", inline="always")
+def _fmin(a, b):
+    if a != a or b != b:
+        return a + b
+    return a if a <= b else b
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fmax(a, b):
+    if a != a or b != b:
+        return a + b
+    return a if a >= b else b
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sign(a):
+    if a > 0.0:
+        return 1.0
+    if a < 0.0:
+        return -1.0
+    return a
+
+
+@njit(cache=True, error_model="numpy")
+def _interp1(xg, yg, x):
+    return np.interp(x, xg, yg)
+
+
+@njit(cache=True, error_model="numpy")
+def _cell(grid, x):
+    n = grid.shape[0]
+    xc = min(max(x, grid[0]), grid[n - 1])
+    i = np.searchsorted(grid, xc, side="right") - 1
+    i = min(max(i, 0), n - 2)
+    return i, (xc - grid[i]) / (grid[i + 1] - grid[i])
+
+
+@njit(cache=True, error_model="numpy")
+def _interp2(xg, yg, z, x, y):
+    i, fx = _cell(xg, x)
+    j, fy = _cell(yg, y)
+    z00, z01, z10, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+    return (z00 * (1 - fx) + z10 * fx) * (1 - fy) + (z01 * (1 - fx) + z11 * fx) * fy
+
+
+@njit(cache=True, error_model="numpy")
+def _dinterp1(xg, yg, x):
+    n = xg.shape[0]
+    if not (x > xg[0] and x < xg[n - 1]):
+        return 0.0
+    i = np.searchsorted(xg, x, side="right") - 1
+    return (yg[i + 1] - yg[i]) / (xg[i + 1] - xg[i])
+
+
+@njit(cache=True, error_model="numpy")
+def _dinterp2(xg, yg, z, x, y, wrt_y):
+    i, fx = _cell(xg, x)
+    j, fy = _cell(yg, y)
+    z00, z01, z10, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+    if wrt_y:
+        if not (y > yg[0] and y < yg[yg.shape[0] - 1]):
+            return 0.0
+        return ((z01 * (1 - fx) + z11 * fx) - (z00 * (1 - fx) + z10 * fx)) / (yg[j + 1] - yg[j])
+    if not (x > xg[0] and x < xg[xg.shape[0] - 1]):
+        return 0.0
+    return ((z10 - z00) * (1 - fy) + (z11 - z01) * fy) / (xg[i + 1] - xg[i])
+'''
+
+
+def backend(spec: Spec) -> str:
+    """The backend the model asks for: options.backend, else TSID_BACKEND, else 'numpy'."""
+    b = spec.options.get("backend")
+    if b is None:
+        b = os.environ.get("TSID_BACKEND", "").strip() or "numpy"
+        if b not in BACKENDS:
+            raise TsidError(f"TSID_BACKEND = {b!r}: expected one of {', '.join(map(repr, BACKENDS))}")
+    return b
+
+
+def wanted(spec: Spec) -> bool:
+    """True when the model runs on the compiled backend: asked for (`backend`) and supported. A
+    file asking for it (options.backend) that it cannot serve is an error; the environment's
+    TSID_BACKEND is a preference, so such a model stays on numpy."""
+    if backend(spec) != "compiled":
+        return False
+    why = unsupported(spec)
+    if why is None:
+        return True
+    if spec.options.get("backend") == "compiled":
+        raise TsidError(f"{spec.path}: [options] backend = 'compiled' does not support {why}; "
+                        "use backend = 'numpy'")
+    return False
+
+
+def cache_dir() -> Path:
+    """Folder of compiled kernels: $TSID_CACHE/kernels, else <user cache>/tsid/kernels."""
+    root = os.environ.get("TSID_CACHE")
+    if root:
+        return Path(root) / "kernels"
+    base = os.environ.get("XDG_CACHE_HOME") or (Path.home() / ".cache")
+    return Path(base) / "tsid" / "kernels"
+
+
+def unsupported(spec: Spec) -> str | None:
+    """Why the compiled backend cannot run this model (None: it can)."""
+    if spec.kind != "state-space":
+        return f"kind '{spec.kind}' (the compiled backend covers the state-space kind)"
+    exprs = [*spec.definitions.values(), *spec.states.values(), *spec.outputs.values()]
+    if any(n.op == "delay" for e in exprs for n in walk(e)):
+        return "delay() (the compiled backend has no delay buffers)"
+    return None
+
+
+class _Emitter:
+    """Expression tree -> Python expression text over generated identifiers only."""
+
+    def __init__(self, ids: dict[str, str], tables: dict[str, int], spec: Spec, prefix: str = "_T"):
+        self.ids = ids
+        self.tables = tables
+        self.spec = spec
+        self.p = prefix              # of the module-level table arrays: <prefix>X<i>, <prefix>Y<i>, <prefix>Z<i>
+
+    def __call__(self, node: Node) -> str:
+        op = node.op
+        if op == "num":
+            return f"({float(node.value)!r})"
+        if op == "name":
+            return self.ids[node.value]
+        a = [self(x) for x in node.args]
+        if op == "neg":
+            return f"(-{a[0]})"
+        if op == "pow":
+            e = node.args[1]
+            if e.op == "num" and e.value == 2.0:
+                return f"({a[0]} * {a[0]})"
+            if e.op == "num" and e.value == 3.0:
+                return f"({a[0]} * {a[0]} * {a[0]})"
+            if e.op == "num" and e.value == 0.5:
+                return f"np.sqrt({a[0]})"
+            if e.op == "num" and e.value == 1.0:
+                return a[0]
+            return f"({a[0]} ** {a[1]})"
+        if op in INFIX:
+            return f"({a[0]} {INFIX[op]} {a[1]})"
+        if op in COMPARE.values():
+            return f"(1.0 if {a[0]} {CMP[op]} {a[1]} else 0.0)"
+        if op == "and":
+            return f"(1.0 if ({a[0]} != 0.0) and ({a[1]} != 0.0) else 0.0)"
+        if op == "or":
+            return f"(1.0 if ({a[0]} != 0.0) or ({a[1]} != 0.0) else 0.0)"
+        if op == "not":
+            return f"(1.0 if {a[0]} == 0.0 else 0.0)"
+        if op == "where":
+            return f"({a[1]} if {a[0]} != 0.0 else {a[2]})"
+        if op == "clip":
+            return f"_fmin(_fmax({a[0]}, {a[1]}), {a[2]})"
+        if op in ("dtable1", "dtable2x", "dtable2y"):
+            i = self.tables.setdefault(node.value, len(self.tables))
+            t = self.p
+            if op == "dtable1":
+                return f"_dinterp1({t}X{i}, {t}Y{i}, {a[0]})"
+            return f"_dinterp2({t}X{i}, {t}Y{i}, {t}Z{i}, {a[0]}, {a[1]}, {op == 'dtable2y'})"
+        if op == "table":
+            i = self.tables.setdefault(node.value, len(self.tables))
+            t = self.p
+            if len(a) == 1:
+                return f"_interp1({t}X{i}, {t}Y{i}, {a[0]})"
+            return f"_interp2({t}X{i}, {t}Y{i}, {t}Z{i}, {a[0]}, {a[1]})"
+        if op in UNARY:
+            return f"{UNARY[op]}({a[0]})"
+        if op in BINARY_FN:
+            return f"{BINARY_FN[op]}({a[0]}, {a[1]})"
+        raise TsidError(f"{self.spec.path}: internal: no compiled form of '{op}'")
+
+
+def _array_literal(a: np.ndarray) -> str:
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        return "np.array([" + ", ".join(repr(float(x)) for x in a) + "])"
+    return "np.array([" + ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in a) + "])"
+
+
+def kernel_source(spec: Spec) -> str | None:
+    """Numba source of the model's kernel (module text), or None when `unsupported(spec)`."""
+    if unsupported(spec) is not None:
+        return None
+    from .statespace import equation_signals
+
+    exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
+    exo = list(spec.inputs) + equation_signals(spec, exprs) + list(spec.references)
+    states = list(spec.states)
+    params = [p.name for p in spec.parameters]
+    consts = dict(spec.constants)
+
+    def prep(e: Node) -> Node:
+        return fold(substitute(e, lambda n: Node("num", (), float(consts[n.value]))
+                               if n.op == "name" and n.value in consts else None))
+
+    ids: dict[str, str] = {"t": "t"}
+    ids |= {n: f"x[{i}]" for i, n in enumerate(states)}
+    ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
+    ids |= {n: f"p[{i}]" for i, n in enumerate(params)}
+    ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
+    tables: dict[str, int] = {}
+    em = _Emitter(ids, tables, spec)
+    defs = [f"    d{i} = {em(prep(e))}" for i, e in enumerate(spec.definitions.values())]
+    dx = [f"    dx[{i}] = {em(prep(e))}" for i, e in enumerate(spec.states.values())]
+    ys = [f"    y[{i}] = {em(prep(e))}" for i, e in enumerate(spec.outputs.values())]
+    dv = [f"    dv[{i}] = d{i}" for i in range(len(spec.definitions))]
+    nx, ny, nd = len(states), len(spec.outputs), len(spec.definitions)
+    method, hold = spec.options["method"], spec.options["input_hold"]
+    lines = ["import numpy as np", "from numba import njit", "", f"# tsid kernel v{VERSION}: "
+             f"{method}, {hold} hold, {nx} states, {ny} outputs", HELPERS]
+    for name, i in tables.items():
+        tab = spec.tables[name]
+        lines.append(f"_TX{i} = {_array_literal(tab.x)}")
+        lines.append(f"_TY{i} = {_array_literal(tab.y)}")
+        if tab.z is not None:
+            lines.append(f"_TZ{i} = {_array_literal(tab.z)}")
+    dec = '@njit(cache=True, error_model="numpy")'
+    lines += ["", "", dec, "def rhs(x, w, p, t, dx):", *defs, *dx, "    return", "", "",
+              dec, "def out(x, w, p, t, y, dv, detail):", *defs, *ys,
+              "    if detail:", *("    " + s for s in dv), "        pass", "    return", ""]
+    lines += _driver(method, hold, nx, ny, nd)
+    return "\n".join(lines) + "\n"
+
+
+def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
+    """The integration loop: every member, the method's stages with the hold's stage inputs."""
+    cs = TABLEAU_C[method]
+
+    def win(c: float) -> str:
+        if hold == "zoh":
+            return "w0"
+        if hold == "average" or c == 0.5:
+            return "wm"
+        return "w0" if c == 0.0 else "w1"
+
+    body = [
+        '@njit(cache=True, error_model="numpy")',
+        "def run(theta, E, t0, dt, x0, n, detail):",
+        "    B = theta.shape[0]",
+        "    S, N, nw = E.shape",
+        "    M = B * S",
+        f"    X = np.empty((M, N, {nx}))",
+        f"    Y = np.empty((M, N, {ny}))",
+        f"    D = np.empty((M, N if detail else 0, {nd}))",
+        "    first = np.full(M, N)",
+        f"    x = np.empty({nx})",
+        f"    xs = np.empty({nx})",
+        *(f"    k{i + 1} = np.empty({nx})" for i in range(len(cs))),
+        f"    y = np.empty({ny})",
+        f"    dv = np.empty({nd})",
+        "    wm = np.empty(nw)",
+        "    h = dt",
+        "    h2 = 0.5 * dt",
+        "    h6 = dt / 6.0",
+        "    for m in range(M):",
+        "        s = m % S",
+        "        p = theta[m // S]",
+        "        T0 = t0[s]",
+        "        Es = E[s]",
+        "        ns = n[s]",
+        f"        for j in range({nx}):",
+        "            x[j] = x0[m, j]",
+        "        for k in range(N):",
+        "            w0 = Es[k]",
+        "            bad = False",
+        f"            for j in range({nx}):",
+        "                X[m, k, j] = x[j]",
+        f"                if not (abs(x[j]) <= {DIVERGED!r}):",
+        "                    bad = True",
+        "            if bad and k < ns:",
+        "                first[m] = k",
+        "                X[m, k:] = np.nan",
+        "                Y[m, k:] = np.nan",
+        "                if detail:",
+        "                    D[m, k:] = np.nan",
+        "                break",
+        "            if k < ns:",
+        "                out(x, w0, p, T0 + (k + 0.0) * h, y, dv, detail)",
+        f"                for j in range({ny}):",
+        "                    Y[m, k, j] = y[j]",
+        "                if detail:",
+        f"                    for j in range({nd}):",
+        "                        D[m, k, j] = dv[j]",
+        "            else:",
+        "                Y[m, k] = np.nan",
+        "                if detail:",
+        "                    D[m, k] = np.nan",
+        "            if k == N - 1:",
+        "                break",
+        "            w1 = Es[k + 1]",
+        "            for j in range(nw):",
+        "                wm[j] = 0.5 * (w0[j] + w1[j])",
+    ]
+    if method == "rk4":
+        body += [
+            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            for j in range({nx}):",
+            "                xs[j] = x[j] + h2 * k1[j]",
+            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k2)",
+            f"            for j in range({nx}):",
+            "                xs[j] = x[j] + h2 * k2[j]",
+            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k3)",
+            f"            for j in range({nx}):",
+            "                xs[j] = x[j] + h * k3[j]",
+            f"            rhs(xs, {win(1.0)}, p, T0 + (k + 1.0) * h, k4)",
+            f"            for j in range({nx}):",
+            "                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])",
+        ]
+    elif method == "rk2":
+        body += [
+            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            for j in range({nx}):",
+            "                xs[j] = x[j] + h2 * k1[j]",
+            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k2)",
+            f"            for j in range({nx}):",
+            "                x[j] = x[j] + h * k2[j]",
+        ]
+    else:
+        body += [
+            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            for j in range({nx}):",
+            "                x[j] = x[j] + h * k1[j]",
+        ]
+    body += ["    return X, Y, D, first", ""]
+    return body
+
+
+def _load(source: str):
+    """The kernel module for `source`, from the disk cache (written on first use)."""
+    key = hashlib.sha256(source.encode()).hexdigest()[:32]
+    folder = cache_dir()
+    path = folder / f"k_{key}.py"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if not path.exists() or path.read_text() != source:
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(source)
+            os.replace(tmp, path)
+    except OSError as err:
+        raise TsidError(f"compiled backend: cannot write the kernel cache {folder} ({err.strerror}); "
+                        "set TSID_CACHE to a writable folder") from None
+    name = f"tsid_kernel_{key}"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class Kernel:
+    """A state-space model's compiled kernel (loaded lazily: numba imported on first run)."""
+
+    def __init__(self, spec: Spec):
+        why = unsupported(spec)
+        if why is not None:
+            raise TsidError(f"{spec.path}: options.backend = 'compiled' does not support {why}")
+        self.source = kernel_source(spec)
+        self.nd = len(spec.definitions)
+        self.spec = spec
+        self._mod = None
+        self._sens = None
+
+    def module(self):
+        if self._mod is None:
+            try:
+                import numba  # noqa: F401
+            except ImportError:
+                raise TsidError("the compiled backend needs numba: pip install 'tsid-cli[fast]' "
+                                "(or set options.backend / TSID_BACKEND to 'numpy')") from None
+            self._mod = _load(self.source)
+        return self._mod
+
+    def sensitivities(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
+                      S0: np.ndarray, cols: np.ndarray, n: np.ndarray):
+        """Outputs and their exact derivatives for one parameter vector theta [P] on S segments:
+        x0 [S, nx], S0 [S, nx, nf] d x0 / d theta[cols], cols [nf] parameter indices ->
+        y [S, N, ny], dy [S, N, ny, nf] (NaN from divergence and past each segment's end),
+        first [S] sample of divergence (N: none). The derivative is that of the discrete
+        Runge-Kutta map (forward mode through every stage), not of the continuous solution."""
+        if self._sens is None:
+            self.module()
+            self._sens = _load(sensitivity_source(self.spec))
+        col = np.full(len(theta), -1, dtype=np.int64)
+        col[np.asarray(cols, dtype=np.int64)] = np.arange(len(cols))
+        return self._sens.run_sens(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
+                                   np.ascontiguousarray(t0, dtype=float), float(dt),
+                                   np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(S0, dtype=float),
+                                   col, np.ascontiguousarray(n, dtype=np.int64))
+
+    def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
+            n: np.ndarray, detail: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
+        also past its segment's n samples), first [M] sample of divergence (N: none)."""
+        mod = self.module()
+        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
+                       np.ascontiguousarray(t0, dtype=float), float(dt),
+                       np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
+                       bool(detail and self.nd > 0))
+
+
+# -- exact sensitivities: forward mode through the same Runge-Kutta step --------------------------
+
+def _n(x: float) -> Node:
+    return Node("num", (), float(x))
+
+
+def _zero(a: Node) -> bool:
+    return a.op == "num" and a.value == 0.0
+
+
+def _one(a: Node) -> bool:
+    return a.op == "num" and a.value == 1.0
+
+
+def _add(a: Node, b: Node) -> Node:
+    if _zero(a):
+        return b
+    if _zero(b):
+        return a
+    return Node("add", (a, b))
+
+
+def _sub(a: Node, b: Node) -> Node:
+    if _zero(b):
+        return a
+    if _zero(a):
+        return Node("neg", (b,))
+    return Node("sub", (a, b))
+
+
+def _mul(a: Node, b: Node) -> Node:
+    if _zero(a) or _zero(b):
+        return _n(0.0)
+    if _one(a):
+        return b
+    if _one(b):
+        return a
+    return Node("mul", (a, b))
+
+
+def _div(a: Node, b: Node) -> Node:
+    return _n(0.0) if _zero(a) else Node("div", (a, b))
+
+
+def _f(op: str, *args: Node) -> Node:
+    return Node(op, tuple(args))
+
+
+def diff(node: Node, v: str) -> Node:
+    """d node / d v (v a name; other names held constant), an expression tree; comparisons,
+    sign and where's condition have derivative 0, min/max/clip/abs the branch taken's."""
+    op, a = node.op, node.args
+    if op == "num":
+        return _n(0.0)
+    if op == "name":
+        return _n(1.0 if node.value == v else 0.0)
+    if op in ("lt", "le", "gt", "ge", "eq", "ne", "and", "or", "not", "sign"):
+        return _n(0.0)
+    d = [diff(x, v) for x in a]
+    if all(_zero(x) for x in d):
+        return _n(0.0)
+    if op == "neg":
+        return _f("neg", d[0]) if not _zero(d[0]) else d[0]
+    if op == "add":
+        return _add(d[0], d[1])
+    if op == "sub":
+        return _sub(d[0], d[1])
+    if op == "mul":
+        return _add(_mul(d[0], a[1]), _mul(a[0], d[1]))
+    if op == "div":
+        return _sub(_div(d[0], a[1]), _mul(_div(a[0], _mul(a[1], a[1])), d[1]))
+    if op == "pow":
+        base, ex = a
+        if ex.op == "num":
+            return _mul(_mul(_n(ex.value), _f("pow", base, _n(ex.value - 1.0))), d[0])
+        return _mul(node, _add(_mul(d[1], _f("log", base)), _mul(ex, _div(d[0], base))))
+    x = a[0]
+    if op == "sqrt":
+        return _div(_mul(_n(0.5), d[0]), _f("sqrt", x))
+    if op == "exp":
+        return _mul(node, d[0])
+    if op == "log":
+        return _div(d[0], x)
+    if op == "sin":
+        return _mul(_f("cos", x), d[0])
+    if op == "cos":
+        return _mul(_f("neg", _f("sin", x)), d[0])
+    if op == "tan":
+        return _mul(_add(_n(1.0), _mul(node, node)), d[0])
+    if op == "asin":
+        return _div(d[0], _f("sqrt", _sub(_n(1.0), _mul(x, x))))
+    if op == "acos":
+        return _f("neg", _div(d[0], _f("sqrt", _sub(_n(1.0), _mul(x, x)))))
+    if op == "atan":
+        return _div(d[0], _add(_n(1.0), _mul(x, x)))
+    if op == "tanh":
+        return _mul(_sub(_n(1.0), _mul(node, node)), d[0])
+    if op == "abs":
+        return _mul(_f("sign", x), d[0])
+    if op == "atan2":
+        y, xx = a
+        return _div(_sub(_mul(xx, d[0]), _mul(y, d[1])), _add(_mul(xx, xx), _mul(y, y)))
+    if op == "hypot":
+        return _div(_add(_mul(a[0], d[0]), _mul(a[1], d[1])), node)
+    if op == "min":
+        return _f("where", _f("le", a[0], a[1]), d[0], d[1])
+    if op == "max":
+        return _f("where", _f("ge", a[0], a[1]), d[0], d[1])
+    if op == "clip":
+        return diff(_f("min", _f("max", a[0], a[1]), a[2]), v)
+    if op == "where":
+        return _f("where", a[0], d[1], d[2])
+    if op == "table":
+        if len(a) == 1:
+            return _mul(Node("dtable1", a, node.value), d[0])
+        return _add(_mul(Node("dtable2x", a, node.value), d[0]), _mul(Node("dtable2y", a, node.value), d[1]))
+    raise TsidError(f"internal: no derivative of '{op}'")
+
+
+def _tangent(target: str, e: Node, em: _Emitter, tangents: dict[str, str], params: dict[str, int],
+             indent: str) -> list[str]:
+    """Lines setting target[..., c] (c over the nf tangent columns; target and the tangents are
+    the text of an index before its last, e.g. 'Sx[2') to the derivative of e along them."""
+    from ..common.expr import names
+
+    out = [f"{indent}for c in range(nf):", f"{indent}    {target}, c] = 0.0"]
+    for v in sorted(names(e)):
+        if v not in tangents and v not in params:
+            continue
+        pe = fold(diff(e, v))
+        if _zero(pe):
+            continue
+        out.append(f"{indent}pe = {em(pe)}")
+        if v in params:
+            out += [f"{indent}c = col[{params[v]}]", f"{indent}if c >= 0:", f"{indent}    {target}, c] += pe"]
+        else:
+            out += [f"{indent}for c in range(nf):", f"{indent}    {target}, c] += pe * {tangents[v]}, c]"]
+    return out
+
+
+def sensitivity_source(spec: Spec) -> str | None:
+    """Numba source of the kernel with exact output sensitivities (None when unsupported)."""
+    base = kernel_source(spec)
+    if base is None:
+        return None
+    from .statespace import equation_signals
+
+    exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
+    exo = list(spec.inputs) + equation_signals(spec, exprs) + list(spec.references)
+    states = list(spec.states)
+    params = {p.name: i for i, p in enumerate(spec.parameters)}
+    consts = dict(spec.constants)
+
+    def prep(e: Node) -> Node:
+        return fold(substitute(e, lambda n: Node("num", (), float(consts[n.value]))
+                               if n.op == "name" and n.value in consts else None))
+
+    ids: dict[str, str] = {"t": "t"}
+    ids |= {n: f"x[{i}]" for i, n in enumerate(states)}
+    ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
+    ids |= {n: f"p[{i}]" for i, n in enumerate(params)}
+    ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
+    tangents = {n: f"Sx[{i}" for i, n in enumerate(states)}
+    tangents |= {n: f"TD[{i}" for i, n in enumerate(spec.definitions)}
+    em = _Emitter(ids, {}, spec, prefix="_U")
+    dnodes = [prep(e) for e in spec.definitions.values()]
+    body = []
+    for i, e in enumerate(dnodes):
+        body.append(f"    d{i} = {em(e)}")
+        body += _tangent(f"TD[{i}", e, em, tangents, params, "    ")
+    rhs = ['@njit(cache=True, error_model="numpy")', "def rhs_t(x, Sx, w, p, t, col, nf, dx, Sdx, TD):", *body]
+    for i, e in enumerate(spec.states.values()):
+        e = prep(e)
+        rhs.append(f"    dx[{i}] = {em(e)}")
+        rhs += _tangent(f"Sdx[{i}", e, em, tangents, params, "    ")
+    rhs += ["    return", "", ""]
+    out = ['@njit(cache=True, error_model="numpy")', "def out_t(x, Sx, w, p, t, col, nf, y, Sy, TD):", *body]
+    for i, e in enumerate(spec.outputs.values()):
+        e = prep(e)
+        out.append(f"    y[{i}] = {em(e)}")
+        out += _tangent(f"Sy[{i}", e, em, tangents, params, "    ")
+    out += ["    return", "", ""]
+    tables = ""
+    for name, i in em.tables.items():
+        tab = spec.tables[name]
+        tables += f"_UX{i} = {_array_literal(tab.x)}\n_UY{i} = {_array_literal(tab.y)}\n"
+        if tab.z is not None:
+            tables += f"_UZ{i} = {_array_literal(tab.z)}\n"
+    nx, ny, nd = len(states), len(spec.outputs), len(spec.definitions)
+    return (base + "\n" + tables + "\n" + "\n".join(rhs + out)
+            + "\n".join(_sens_driver(spec.options["method"], spec.options["input_hold"], nx, ny, nd)) + "\n")
+
+
+def _sens_driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
+    """RK stages of states and tangents: the exact derivative of the discrete step."""
+    cs = TABLEAU_C[method]
+
+    def win(c: float) -> str:
+        if hold == "zoh":
+            return "w0"
+        if hold == "average" or c == 0.5:
+            return "wm"
+        return "w0" if c == 0.0 else "w1"
+
+    def stage(i: int, c: float, xs: str, Ss: str) -> str:
+        return f"            rhs_t({xs}, {Ss}, {win(c)}, p, T0 + (k + {c!r}) * h, col, nf, k{i}, K{i}, TD)"
+
+    def advance(coef: str, kk: str, KK: str) -> list[str]:
+        return [f"            for j in range({nx}):",
+                f"                xs[j] = x[j] + {coef} * {kk}[j]",
+                "                for c in range(nf):",
+                f"                    Ss[j, c] = Sx[j, c] + {coef} * {KK}[j, c]"]
+
+    body = [
+        "",
+        '@njit(cache=True, error_model="numpy")',
+        "def run_sens(theta, E, t0, dt, x0, S0, col, n):",
+        "    S, N, nw = E.shape",
+        "    nf = S0.shape[2]",
+        f"    Y = np.empty((S, N, {ny}))",
+        f"    SY = np.zeros((S, N, {ny}, nf))",
+        "    first = np.full(S, N)",
+        f"    x = np.empty({nx})",
+        f"    xs = np.empty({nx})",
+        f"    Sx = np.empty(({nx}, nf))",
+        f"    Ss = np.empty(({nx}, nf))",
+        *(f"    k{i + 1} = np.empty({nx})" for i in range(len(cs))),
+        *(f"    K{i + 1} = np.empty(({nx}, nf))" for i in range(len(cs))),
+        f"    TD = np.empty(({nd}, nf))",
+        f"    y = np.empty({ny})",
+        f"    Sy = np.empty(({ny}, nf))",
+        "    wm = np.empty(nw)",
+        "    h = dt",
+        "    h2 = 0.5 * dt",
+        "    h6 = dt / 6.0",
+        "    p = theta",
+        "    for s in range(S):",
+        "        T0 = t0[s]",
+        "        Es = E[s]",
+        "        ns = n[s]",
+        f"        for j in range({nx}):",
+        "            x[j] = x0[s, j]",
+        "            for c in range(nf):",
+        "                Sx[j, c] = S0[s, j, c]",
+        "        for k in range(N):",
+        "            w0 = Es[k]",
+        "            bad = False",
+        f"            for j in range({nx}):",
+        f"                if not (abs(x[j]) <= {DIVERGED!r}):",
+        "                    bad = True",
+        "            if bad and k < ns:",
+        "                first[s] = k",
+        "                Y[s, k:] = np.nan",
+        "                SY[s, k:] = np.nan",
+        "                break",
+        "            if k < ns:",
+        "                out_t(x, Sx, w0, p, T0 + (k + 0.0) * h, col, nf, y, Sy, TD)",
+        f"                for j in range({ny}):",
+        "                    Y[s, k, j] = y[j]",
+        "                    for c in range(nf):",
+        "                        SY[s, k, j, c] = Sy[j, c]",
+        "            else:",
+        "                Y[s, k] = np.nan",
+        "                SY[s, k] = np.nan",
+        "            if k == N - 1:",
+        "                break",
+        "            w1 = Es[k + 1]",
+        "            for j in range(nw):",
+        "                wm[j] = 0.5 * (w0[j] + w1[j])",
+    ]
+    if method == "rk4":
+        body += [stage(1, 0.0, "x", "Sx"), *advance("h2", "k1", "K1"), stage(2, 0.5, "xs", "Ss"),
+                 *advance("h2", "k2", "K2"), stage(3, 0.5, "xs", "Ss"), *advance("h", "k3", "K3"),
+                 stage(4, 1.0, "xs", "Ss"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h6 * ((K1[j, c] + (K2[j, c] + K3[j, c]) * 2.0) + K4[j, c])"]
+    elif method == "rk2":
+        body += [stage(1, 0.0, "x", "Sx"), *advance("h2", "k1", "K1"), stage(2, 0.5, "xs", "Ss"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h * k2[j]",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h * K2[j, c]"]
+    else:
+        body += [stage(1, 0.0, "x", "Sx"),
+                 f"            for j in range({nx}):",
+                 "                x[j] = x[j] + h * k1[j]",
+                 "                for c in range(nf):",
+                 "                    Sx[j, c] = Sx[j, c] + h * K1[j, c]"]
+    body += ["    return Y, SY, first", ""]
+    return body
