@@ -200,6 +200,7 @@ def test_term_shifts_predict_the_flat_fit(ingested):
     assert res.term_shifts["transport rate"]["bias_q"] == pytest.approx(-v_over_r, rel=0.05)
 
 
+@pytest.mark.slow
 def test_gravity_and_rotation_options_make_the_biases_vanish(ingested):
     """gravity = "wgs84" and earth_rotation = true: the kinematics are those of the flight, every
     estimated bias is zero within 3 of its sigmas and nothing is warned; gravity alone removes

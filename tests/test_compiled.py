@@ -240,8 +240,8 @@ INITIAL_PARAM = (EVERY_OP.format(method="rk4", hold="linear").replace("x1 = 0.1\
                  .replace("p5 = 2.0\n", "p5 = 2.0\nx10 = 0.1\n"))
 
 
-@pytest.mark.parametrize("path", [ROOT / "pipelines" / "hfb320" / "model.toml", None],
-                         ids=["hfb320", "every-op"])
+@pytest.mark.parametrize("path", [ROOT / "pipelines" / "hfb320" / "model.toml",
+                                  pytest.param(None, marks=pytest.mark.slow)], ids=["hfb320", "every-op"])
 def test_exact_sensitivities_are_the_limit_of_differences(path):
     """Forward mode through the RK4 step against central differences of simulate: they agree to
     the differences' error, which shrinks as h^2 (on the HFB-320 file and on the every-operator

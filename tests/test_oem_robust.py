@@ -36,7 +36,7 @@ def setup_case(name, work):
     return model, data, options, flights, ref
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "hfb320" else n for n in CASES])
 def test_random_starts_reach_the_same_optimum(name, tmp_path):
     model, data, options, flights, ref = setup_case(name, tmp_path)
     p = len(model.param_names)
