@@ -294,7 +294,7 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
             fz = np.nan_to_num(prev.data.z[s, m])[:, shown]
             y0 = prev.y[s, m][:, shown]
             y1 = y_after[s, m][:, shown]
-            name = f"step{st.index}_{a.candidate}_{_safe(diag.fit.names[s])}.png"
+            name = f"step{st.index}_{a.candidate}_{file_safe(diag.fit.names[s])}.png"
             path = path_of(name)
             sigs = [c for c in cand.signals if c not in outs] + [c for c in config if c not in cand.signals]
             compare_plot(path, f"step {st.index}: {a.candidate}, segment {diag.fit.names[s]} (fit)", t,
@@ -311,7 +311,7 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
         for s in range(min(len(diag.hold.names), FIGURES_PER_SET)):
             m = hb.data.mask[s]
             n = int(m.sum())
-            name = f"holdout_{_safe(diag.hold.names[s])}.png"
+            name = f"holdout_{file_safe(diag.hold.names[s])}.png"
             path = path_of(name)
             compare_plot(path, f"holdout segment {diag.hold.names[s]}: model as given and with the added effects",
                          hb.data.t[s, m], [outs[k] for k in shown], np.nan_to_num(hb.data.z[s, m])[:, shown],
@@ -322,7 +322,7 @@ def figures(diag: Diagnosis, path_of, library: dict) -> list[tuple[str, Path, st
             out.append((name, path, f"Holdout segment {diag.hold.names[s]} (never fitted): flight, the model as "
                         "given and with the added effects at their fit-segment estimates"))
     for s in range(min(len(diag.fit.names), FIGURES_PER_SET)):
-        name = f"equations_{_safe(diag.fit.names[s])}.png"
+        name = f"equations_{file_safe(diag.fit.names[s])}.png"
         path = path_of(name)
         _equation_plot(path, diag, s)
         out.append((name, path, f"Equation residuals of the model as given (measured minus model along the "
@@ -358,7 +358,7 @@ def _equation_plot(path: Path, diag: Diagnosis, s: int) -> None:
     plt.close(fig)
 
 
-def _safe(name: str) -> str:
+def file_safe(name: str) -> str:
     import re
 
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)

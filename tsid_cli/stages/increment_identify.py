@@ -32,14 +32,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import TsidError
-from ..estimation.stats import COLORED
 from ..schema import REQUIRED, Key
 from ..workspace import StageContext, StageRequest, Workspace, abspath, recorded
 from . import Artefact, Need, Part, Stage
+from . import diagnose as DG
 
 NAME = "increment-identify"
 FIGURES_PER_GROUP = 3
-NAMES = Key("list", items=Key("string"), says="a list of names")
 
 INCREMENTS = Artefact("increments", "the configuration increments on the fixed basic model, and the database "
                       "with them", {
@@ -78,15 +77,10 @@ STAGE = Stage(
         "base": Key("file", doc="the basic model file (default: the database of multipoint-identify)",
                     what="model file"),
         "where": Key("string", doc="a filter over the segment table combined with every group's own"),
-        "x0_states": NAMES,
-        "biases": NAMES,
-        "colored": Key("choice", "bartlett", "colored-residual definition", choices=COLORED),
-        "alpha": Key("number", 1e-3, "significance level of an effect (corrected LR and Wald tests)", gt=0, lt=1),
+        **{k: DG.STAGE.config[k] for k in ("x0_states", "biases", "colored", "alpha")},
         "tol": Key("number", 1e-4, "relative cost change of convergence", gt=0),
         "max_iter": Key("int", 30, "Gauss-Newton iterations at most", ge=1),
-        "figures": Key("bool", True, "draw the figures"),
-        "dt": Key("number", None, "sample spacing to assume", unit="s", gt=0),
-        "source": Key("string", doc="the stage whose flights are read"),
+        **{k: DG.STAGE.config[k] for k in ("figures", "dt", "source")},
     },
 )
 
@@ -192,7 +186,7 @@ def run(ctx: StageContext) -> None:
 def _write(ctx: StageContext, results: list, summary: dict, database, bases: dict, with_group, p: dict) -> None:
     import pandas as pd
 
-    from .point_identify import _parquet
+    from .point_identify import _json_default, _parquet
 
     inc, fits, ev = [], [], []
     db = database
@@ -208,11 +202,11 @@ def _write(ctx: StageContext, results: list, summary: dict, database, bases: dic
         own = with_group(bases[g.name], res)
         ident = {"stage": NAME, "fit": g.name, "std": "std_total", "colored": p["colored"],
                  "base": "point-identify:" + g.base_fit if g.base_fit else "base",
-                 "segments": list(res.neglecting.names), "range": _range(res.neglecting.segments)}
+                 "segments": list(res.neglecting.names), "range": DG.condition_range(res.neglecting)}
         ctx.out(f"models/{g.name}.toml").write_text(own.with_values(identified=ident).spec.source, encoding="utf-8")
         if not g.base_fit:
             db = with_group(db, res)
-    ranges = [_range(r.neglecting.segments) for r in results if not r.group.base_fit]
+    ranges = [DG.condition_range(r.neglecting) for r in results if not r.group.base_fit]
     db_ident = {"stage": NAME, "fit": "database", "std": "std_total", "colored": p["colored"],
                 "groups": [r.group.name for r in results if not r.group.base_fit],
                 "increments_range": {g: r for g, r in zip((r.group.name for r in results if not r.group.base_fit),
@@ -227,7 +221,8 @@ def _write(ctx: StageContext, results: list, summary: dict, database, bases: dic
     if p["figures"]:
         for res in results:
             _figures(ctx, res)
-    ctx.out("summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n", encoding="utf-8")
+    ctx.out("summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n",
+                                       encoding="utf-8")
     ctx.record("groups", {g["group"]: g["effects"] for g in summary["groups"]})
 
 
@@ -248,21 +243,11 @@ def _fit_rows(group: str, label: str, run) -> list[dict]:
     return rows
 
 
-def _range(segments: list[dict]) -> dict:
-    out = {}
-    for name in ("alpha", "mach", "flap", "h", "v_tas"):
-        vals = [np.asarray(s[name], float) for s in segments if name in s]
-        if vals:
-            v = np.concatenate(vals)
-            out[name] = [float(np.min(v)), float(np.max(v))]
-    return out
-
-
 def _figures(ctx: StageContext, res) -> None:
     """Per group, up to FIGURES_PER_GROUP segments: flight, the model neglecting and accounting
     for the effects (fit metrics of both in the title), the configuration signals below."""
     from ..diagnose.fit import floor_of, gap
-    from ..diagnose.report import compare_plot
+    from ..diagnose.report import compare_plot, file_safe
 
     before, after = res.neglecting, res.accounting
     g0, g1 = gap(before, floor_of(before.data)), gap(after, floor_of(before.data))
@@ -276,23 +261,11 @@ def _figures(ctx: StageContext, res) -> None:
         theil1 = ", ".join(f"{o} {g1.theil_segment[s, cols[k]]:.3f}" for k, o in enumerate(outs))
         inputs = [(c, np.asarray(before.segments[s][c], float)[: int(m.sum())]) for c in signals
                   if c in before.segments[s]]
-        compare_plot(ctx.out(f"figures/{res.group.name}_{_safe(seg)}.png"),
+        compare_plot(ctx.out(f"figures/{res.group.name}_{file_safe(seg)}.png"),
                      f"{res.group.name}, segment {seg}: Theil neglecting {theil0}; accounting for {theil1}",
                      t, outs, np.nan_to_num(before.data.z[s, m]),
                      [("neglecting", before.y[s, m], "tab:red", "--"),
                       ("accounting for", after.y[s, m][:, cols], "tab:green", "-")], inputs)
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-
-
-def _json(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def summary(work: Workspace) -> dict[str, Any]:
