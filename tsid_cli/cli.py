@@ -630,13 +630,14 @@ def increment_summary(ws) -> dict:
 
 
 def show_increment_identify(ws) -> None:
-    """Per group and effect the increments with std_total, the evidence, where the database is."""
+    """Per group and effect the estimated increments with std_total, the evidence, where the
+    database is."""
     doc = increment_summary(ws)
     table = Table(title="increments (each group on its segments, basic model fixed)", box=box.SIMPLE_HEAD)
     for col, just in [("group", "left"), ("effect", "left"), ("parameter", "left"), ("estimate", "right"),
                       ("sigma", "right"), ("unit", "left")]:
         table.add_column(col, justify=just, no_wrap=True)
-    for r in doc["increments"]:
+    for r in (r for r in doc["increments"] if r["free"]):        # the held ones are in increments.parquet
         sigma = r["std_total"]
         shown = "" if sigma is None or sigma != sigma else f"{sigma:.2g}"
         table.add_row(r["group"], r["effect"], r["parameter"], f"{r['value']:.5g}", shown, r["unit"] or "-")
