@@ -439,7 +439,7 @@ class Model:
         units): std and the [identified.correlation] the identifying stage wrote (parameters it
         does not name uncorrelated)."""
         by = {p.name: p for p in self.spec.parameters}
-        names = [n for n in (names or list(by)) if math.isfinite(by[n].std)]
+        names = [n for n in (names or list(by)) if n in by and math.isfinite(by[n].std)]
         sd = np.array([by[n].std for n in names])
         corr = np.eye(len(names))
         tab = self.spec.identified.get("correlation")
