@@ -221,12 +221,7 @@ class _Problem:
             with np.errstate(invalid="ignore"):
                 blk = np.moveaxis(diff / d[c, None, None], 0, -1)
             blk = np.where(self.m3[s][..., None], blk, 0.0)  # y is NaN past a shorter segment's end
-            if bias_cols[s]:
-                extra = np.zeros(blk.shape[:-1] + (len(bias_cols[s]),))
-                for i, (_, k) in enumerate(bias_cols[s]):
-                    extra[:, k, i] = 1.0
-                blk = np.concatenate([blk, extra], axis=-1)
-                c = np.concatenate([c, [col for col, _ in bias_cols[s]]])
+            blk, c = _with_biases(blk, c, bias_cols[s])
             cols.append(np.asarray(c, int))
             blocks.append(blk)
         return Blocks(cols, blocks, len(self.idx)), y0
@@ -256,12 +251,7 @@ class _Problem:
             Js = np.where(self.m3[s][..., None], J[s], 0.0)
             c = np.flatnonzero(np.any(Js != 0.0, axis=(0, 1)))
             blk = Js[..., c]
-            if bias_cols[s]:
-                extra = np.zeros(blk.shape[:-1] + (len(bias_cols[s]),))
-                for i, (_, k) in enumerate(bias_cols[s]):
-                    extra[:, k, i] = 1.0
-                blk = np.concatenate([blk, extra], axis=-1)
-                c = np.concatenate([c, [col for col, _ in bias_cols[s]]])
+            blk, c = _with_biases(blk, c, bias_cols[s])
             cols.append(np.asarray(c, int))
             blocks.append(blk)
         return Blocks(cols, blocks, len(self.idx)), y
@@ -307,6 +297,17 @@ class _Problem:
         full = np.zeros_like(theta)
         full[self.idx] = delta
         return full
+
+
+def _with_biases(blk: np.ndarray, cols, biases: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """A segment's sensitivity block [N, ny, k] and columns with its output biases' analytic
+    columns appended (d y_k / d bias = 1 on output k); biases: (column, output) pairs."""
+    if not biases:
+        return blk, np.asarray(cols)
+    extra = np.zeros(blk.shape[:-1] + (len(biases),))
+    for i, (_, k) in enumerate(biases):
+        extra[:, k, i] = 1.0
+    return np.concatenate([blk, extra], axis=-1), np.concatenate([cols, [col for col, _ in biases]])
 
 
 def _replace_members(y, members: np.ndarray, y2):

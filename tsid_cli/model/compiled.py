@@ -232,10 +232,9 @@ def _array_literal(a: np.ndarray) -> str:
     return "np.array([" + ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in a) + "])"
 
 
-def kernel_source(spec: Spec) -> str | None:
-    """Numba source of the model's kernel (module text), or None when `unsupported(spec)`."""
-    if unsupported(spec) is not None:
-        return None
+def _names(spec: Spec):
+    """The kernel's names: exogenous, states and parameters in their vector order, the constant
+    folding of an expression, and each name's identifier in the generated source."""
     from .statespace import equation_signals
 
     exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
@@ -253,6 +252,14 @@ def kernel_source(spec: Spec) -> str | None:
     ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
     ids |= {n: f"p[{i}]" for i, n in enumerate(params)}
     ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
+    return exo, states, params, prep, ids
+
+
+def kernel_source(spec: Spec) -> str | None:
+    """Numba source of the model's kernel (module text), or None when `unsupported(spec)`."""
+    if unsupported(spec) is not None:
+        return None
+    exo, states, params, prep, ids = _names(spec)
     tables: dict[str, int] = {}
     em = _Emitter(ids, tables, spec)
     defs = [f"    d{i} = {em(prep(e))}" for i, e in enumerate(spec.definitions.values())]
@@ -600,23 +607,8 @@ def sensitivity_source(spec: Spec) -> str | None:
     base = kernel_source(spec)
     if base is None:
         return None
-    from .statespace import equation_signals
-
-    exprs = list(spec.states.values()) + list(spec.definitions.values()) + list(spec.outputs.values())
-    exo = list(spec.inputs) + equation_signals(spec, exprs) + list(spec.references)
-    states = list(spec.states)
-    params = {p.name: i for i, p in enumerate(spec.parameters)}
-    consts = dict(spec.constants)
-
-    def prep(e: Node) -> Node:
-        return fold(substitute(e, lambda n: Node("num", (), float(consts[n.value]))
-                               if n.op == "name" and n.value in consts else None))
-
-    ids: dict[str, str] = {"t": "t"}
-    ids |= {n: f"x[{i}]" for i, n in enumerate(states)}
-    ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
-    ids |= {n: f"p[{i}]" for i, n in enumerate(params)}
-    ids |= {n: f"d{i}" for i, n in enumerate(spec.definitions)}
+    exo, states, names, prep, ids = _names(spec)
+    params = {n: i for i, n in enumerate(names)}
     tangents = {n: f"Sx[{i}" for i, n in enumerate(states)}
     tangents |= {n: f"TD[{i}" for i, n in enumerate(spec.definitions)}
     em = _Emitter(ids, {}, spec, prefix="_U")
