@@ -284,16 +284,19 @@ def kernel_source(spec: Spec) -> str | None:
     return "\n".join(lines) + "\n"
 
 
+def _window(hold: str, c: float) -> str:
+    """The input vector a Runge-Kutta stage at fraction c of the step reads under the hold:
+    w0 (start), wm (midpoint or step average), w1 (end)."""
+    if hold == "zoh":
+        return "w0"
+    if hold == "average" or c == 0.5:
+        return "wm"
+    return "w0" if c == 0.0 else "w1"
+
+
 def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
     """The integration loop: every member, the method's stages with the hold's stage inputs."""
     cs = TABLEAU_C[method]
-
-    def win(c: float) -> str:
-        if hold == "zoh":
-            return "w0"
-        if hold == "average" or c == 0.5:
-            return "wm"
-        return "w0" if c == 0.0 else "w1"
 
     body = [
         '@njit(cache=True, error_model="numpy")',
@@ -355,31 +358,31 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
     ]
     if method == "rk4":
         body += [
-            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
             f"            for j in range({nx}):",
             "                xs[j] = x[j] + h2 * k1[j]",
-            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k2)",
+            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k2)",
             f"            for j in range({nx}):",
             "                xs[j] = x[j] + h2 * k2[j]",
-            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k3)",
+            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k3)",
             f"            for j in range({nx}):",
             "                xs[j] = x[j] + h * k3[j]",
-            f"            rhs(xs, {win(1.0)}, p, T0 + (k + 1.0) * h, k4)",
+            f"            rhs(xs, {_window(hold, 1.0)}, p, T0 + (k + 1.0) * h, k4)",
             f"            for j in range({nx}):",
             "                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])",
         ]
     elif method == "rk2":
         body += [
-            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
             f"            for j in range({nx}):",
             "                xs[j] = x[j] + h2 * k1[j]",
-            f"            rhs(xs, {win(0.5)}, p, T0 + (k + 0.5) * h, k2)",
+            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k2)",
             f"            for j in range({nx}):",
             "                x[j] = x[j] + h * k2[j]",
         ]
     else:
         body += [
-            f"            rhs(x, {win(0.0)}, p, T0 + (k + 0.0) * h, k1)",
+            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
             f"            for j in range({nx}):",
             "                x[j] = x[j] + h * k1[j]",
         ]
@@ -644,15 +647,8 @@ def _sens_driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]
     """RK stages of states and tangents: the exact derivative of the discrete step."""
     cs = TABLEAU_C[method]
 
-    def win(c: float) -> str:
-        if hold == "zoh":
-            return "w0"
-        if hold == "average" or c == 0.5:
-            return "wm"
-        return "w0" if c == 0.0 else "w1"
-
     def stage(i: int, c: float, xs: str, Ss: str) -> str:
-        return f"            rhs_t({xs}, {Ss}, {win(c)}, p, T0 + (k + {c!r}) * h, col, nf, k{i}, K{i}, TD)"
+        return f"            rhs_t({xs}, {Ss}, {_window(hold, c)}, p, T0 + (k + {c!r}) * h, col, nf, k{i}, K{i}, TD)"
 
     def advance(coef: str, kk: str, KK: str) -> list[str]:
         return [f"            for j in range({nx}):",

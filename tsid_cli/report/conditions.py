@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .figures import DEG
+from .figures import DEG, save
 
 
 def derivative_figure(path: Path, name: str, alpha: np.ndarray, mach: np.ndarray, value: np.ndarray,
@@ -40,9 +40,4 @@ def derivative_figure(path: Path, name: str, alpha: np.ndarray, mach: np.ndarray
         ax.tick_params(labelsize=7)
     axes[0].set_ylabel(name, fontsize=8)
     axes[0].legend(fontsize=7, frameon=False)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, format="png")
-    plt.close(fig)
+    save(fig, path, title)

@@ -66,6 +66,13 @@ def time_histories(
     if outputs:
         axes[0].legend(loc="upper right", fontsize=7, frameon=False, ncol=2)
     axes[-1].set_xlabel("time [s]", fontsize=8)
+    save(fig, path, title)
+
+
+def save(fig, path: Path, title: str = "") -> None:
+    """Title the figure, lay it out, write it as PNG (110 dpi, its folder made) and close it."""
+    import matplotlib.pyplot as plt
+
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
