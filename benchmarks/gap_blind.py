@@ -190,7 +190,7 @@ def selection(work: Path, flights: list[str], kinds: list[str] | None):
     from tsid_cli.diagnose.build import Data
     from tsid_cli.diagnose.search import Selection
     from tsid_cli.stages import Found
-    from tsid_cli.stages.diagnose import split
+    from tsid_cli.stages.diagnose import configurations, split
     from tsid_cli.stages.point_identify import load_segments, segment_table
 
     cal = work / "calibrate"
@@ -199,8 +199,8 @@ def selection(work: Path, flights: list[str], kinds: list[str] | None):
                           Found("trim", {"table": [work / "trim" / "segments.parquet"]}), [])
     keep = table["flight"].isin(flights) & (table["kind"].isin(kinds) if kinds else True)
     table = table[keep].reset_index(drop=True)
-    flags = split(table, None)
     segs = load_segments(table)
+    flags = split(table, None, configurations(segs, float(np.median(np.diff(segs[0]["t"])))))
     recs = {}
     for f, p in dict(zip(table["flight"], table["parquet"], strict=True)).items():
         df = pd.read_parquet(p)

@@ -210,6 +210,45 @@ def test_a_withheld_increment_shows_in_its_coefficient_and_the_candidate_recover
     assert sc.df == 1 and np.isfinite(sc.value[0])
 
 
+def test_inflation_against_the_ungated_regressor():
+    rng = np.random.default_rng(3)
+    mask = np.ones((2, 200), bool)
+    beta = rng.normal(0, 0.02, (2, 200, 1))
+    res = rng.normal(0, 1, (2, 200, 1))
+    gear = np.array([1.0, 0.0])[:, None, None]
+    assert SC.inflation(res, gear * beta, beta, mask) == pytest.approx(2.0, rel=0.1)    # half the excitation is gear up
+    assert SC.inflation(res, gear * beta, beta * gear, mask) == np.inf
+    assert SC.inflation(res, gear * np.ones_like(beta), np.ones_like(beta), mask) == pytest.approx(1.0)
+    assert SC.inflation(res, gear * beta, 0 * beta, mask) == 1.0
+
+
+@pytest.mark.parametrize("beta_when_up, held", [(False, ["g_d"]), (True, [])])
+def test_an_increment_flown_at_one_setting_where_its_term_is_excited_is_held(flown, beta_when_up, held):
+    from types import SimpleNamespace
+
+    from tsid_cli.diagnose.search import confounded
+
+    model, segs, x = flown
+    t = segs[0]["t"]
+    down = {**segs[0], "beta": 0.01 + 0.03 * np.sin(1.3 * t)}
+    up = {**segs[0], "gear": np.zeros_like(t), "beta": 0.01 + (0.03 * np.sin(0.9 * t) if beta_when_up else 0 * t)}
+    two = [down, up]
+    cand = parse_library('[candidates.g]\nsignals = ["gear"]\nparameters = { d = 0.0, c = 0.0 }\n'
+                         'terms = { Cn = { g = "d * gear * beta" }, CD = { h = "c * gear" } }\n', "t.toml")["g"]
+    b = build(cand, model, Data(two, ["dn", "up"], {"dn": down, "up": up}, 0.02))
+    data = b.model.prepare(two)
+    states = EQ.trajectory(b.model, data, two, np.stack([x, x]))
+    eq = EQ.equations(b.model, b.model.theta0, data, two, states)
+    cols = [b.model.param_names.index(n) for n in b.free]
+
+    def regress_on(p, s):
+        return EQ.regressors(b.model, b.model.theta0, cols, np.full(len(cols), 1e-4), p, s, states, eq.scale)
+
+    current = SimpleNamespace(names=["dn.01", "up.01"], data=SimpleNamespace(dt=0.02))
+    bad = confounded(b, two, current, eq.residual, regress_on(data, two), data.mask, regress_on)
+    assert sorted(bad) == held and all(v > 10 for v in bad.values())
+
+
 # -- candidate values -------------------------------------------------------------------------------
 def test_event_times_and_drops_from_the_data():
     t = np.arange(0, 10, 0.1)
@@ -328,3 +367,29 @@ def test_default_holdout_is_every_other_segment_of_each_kind():
         assert sorted(set(flags[table["flight"] == flight])) == [False, True]
     assert not split(table, "none").any()
     assert split(table, "flight == 'up'").tolist() == [False, False, False, True, True, True]
+
+
+def test_default_holdout_keeps_both_configurations_of_a_kind_together():
+    import pandas as pd
+
+    from tsid_cli.stages.diagnose import configurations, split
+
+    t = np.arange(0, 10, 0.02)
+    kinds = ["elevator_3211", "bank_to_bank", "bank_to_bank", "rudder_doublet"]
+    table = pd.DataFrame({"flight": ["dn"] * 4 + ["up"] * 4, "t0": [0.0, 10, 20, 30] * 2, "kind": kinds * 2,
+                          "segment": list("abcdefgh")})
+    rng = np.random.default_rng(1)
+    segs = [{"t": t, "gear": np.full_like(t, g) + rng.normal(0, 1e-3, len(t))} for g in [1.0] * 4 + [0.0] * 4]
+    settings = configurations(segs, 0.02)
+    assert settings[0] == (("gear", 1.0),) and settings[4] == (("gear", 0.0),)
+    flags = split(table, None, settings)
+    fit = table[~flags]
+    # the kind flown twice per setting is split within each setting; a kind flown once per
+    # setting goes whole to one set, so no fitted kind is seen at one gear setting only
+    for kind, rows in fit.groupby("kind"):
+        assert set(rows["flight"]) == {"dn", "up"}, kind
+    assert sorted(flags[table["kind"] == "bank_to_bank"]) == [False, False, True, True]
+    assert set(table[flags]["kind"]) == {"bank_to_bank", "rudder_doublet"}
+    # a switch that moves within a segment is one setting ("varies"), whatever its level
+    moving = {"t": t, "dsb": np.where((t > 3) & (t < 6), 0.4, 0.0)}
+    assert configurations([moving, {**moving, "dsb": 2.5 * moving["dsb"]}], 0.02) == [(("dsb", "varies"),)] * 2

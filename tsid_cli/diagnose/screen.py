@@ -11,10 +11,17 @@ the residuals' auto- and cross-correlation per segment (estimation.stats.colored
 statistics of estimation/lesq.py). Wald W = theta^T C^-1 theta is chi-square with p degrees of
 freedom when the candidate has no effect; `p_value` is its tail. Columns that are zero
 everywhere (a transit time whose gain is zero at the start) are left out.
+
+`inflation(residual, x, xu, mask) -> float`: the variance inflation of a regressor x [S, N, k]
+against its ungated counterpart xu (the same term with the candidate's configuration signal at
+one setting everywhere: `gear * beta` against `beta`) and the intercepts, with the series scaled
+as `regress` scales them. Large when the configuration is at one setting wherever the term is
+excited: the data cannot tell the increment from an error of the model's own term.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,3 +96,26 @@ def regress(residual: np.ndarray, X: np.ndarray, mask: np.ndarray, colored: str 
     e0 = np.where(m3, r - W[..., c:] @ np.linalg.lstsq(A[:, c:], b, rcond=None)[0], 0.0)
     explained = float(1.0 - (e**2).sum() / max((e0**2).sum(), 1e-300))
     return Screen(value, sp, sc, wald, rank, float(chi2.sf(wald, max(rank, 1))), t_plain, explained)
+
+
+def inflation(residual: np.ndarray, x: np.ndarray, xu: np.ndarray, mask: np.ndarray) -> float:
+    """Variance inflation factor 1 / (1 - R^2) of x on [xu, one intercept per series] (module
+    doc); 1 where xu is zero or x has no spread, inf where x is a multiple of xu."""
+    S, N, k = x.shape
+    m3 = mask[..., None]
+    n = max(int(mask.sum()), 1)
+    mean = np.where(m3, residual, 0.0).sum(axis=(0, 1)) / n
+    scale = np.sqrt((np.where(m3, residual - mean, 0.0) ** 2).sum(axis=(0, 1)) / n)
+    scale = np.where(scale > 0, scale, 1.0)
+    rows = mask.reshape(-1)
+    xs = (x / scale).reshape(S * N, k)[rows]
+    us = (xu / scale).reshape(S * N, k)[rows]
+    centred = xs - xs.mean(axis=0)
+    total = float((centred**2).sum())
+    if total <= 0.0 or not np.any(us != 0.0):
+        return 1.0
+    A = np.concatenate([us.reshape(-1, 1), np.kron(np.ones((len(us), 1)), np.eye(k))], axis=1)
+    b = xs.reshape(-1)
+    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
+    left = float(((b - A @ coef) ** 2).sum())
+    return math.inf if left <= 1e-24 * total else total / left

@@ -10,7 +10,9 @@ shrinks once it is added, on the fit segments and on holdout segments the estima
    to be testable (each of its signals varies in the fit data: the spread of its 0.5 s moving
    median exceeds VARY_NOISE times its white-noise std) and screened (`screen.regress`) on the
    equation residuals, or, when it acts on the output equations only, on the fit's output
-   residuals. Survivors (p < alpha_screen; the `max_refits` smallest p) are re-estimated by
+   residuals. A parameter whose regressor the fit data cannot tell from the model's own term
+   (`confounded`: the configuration at one setting wherever the term is excited) is held at its
+   start value and noted. Survivors (p < alpha_screen; the `max_refits` smallest p) are re-estimated by
    output error, their parameters and those of effects already added free, the rest fixed, the
    nuisance parameters free; `fit.evidence` decides (p < alpha, an effect of at least
    `min_effect` noise floors) and ranks (corrected AIC). A candidate whose refit leaves a larger
@@ -40,6 +42,7 @@ from . import screen as SC
 VARY_NOISE = 10.0
 VARY_MEDIAN_S = 0.5
 STEP_REL = 1e-4
+VIF_MAX = 10.0
 
 
 @dataclass
@@ -137,9 +140,11 @@ def _theta_for(b: B.Built, current: F.Run) -> np.ndarray:
 
 
 def screen_candidate(b: B.Built, current: F.Run, eq: EQ.Equations, settings: F.Settings,
-                     kept: list[str]) -> tuple[str, SC.Screen]:
+                     kept: list[str]) -> tuple[str, SC.Screen, dict[str, float]]:
     """Screen one built candidate on the current run, the parameters `kept` of effects already
-    added fitted alongside: ('equations' | 'outputs', Screen)."""
+    added fitted alongside: ('equations' | 'outputs', Screen, {parameter: variance inflation} of
+    the parameters left out as confounded with the model's own terms, see `confounded`). The
+    Screen's columns are b.free without those."""
     segs = b.segments(current.segments) if b.signals else current.segments
     prep = b.model.prepare(segs, names=current.names, dt=current.data.dt)
     theta = _theta_for(b, current)
@@ -150,9 +155,63 @@ def screen_candidate(b: B.Built, current: F.Run, eq: EQ.Equations, settings: F.S
     states = EQ.trajectory(b.model, prep, segs, current.x)
     X = EQ.regressors(b.model, theta, cols, steps, prep, segs, states, eq.scale)
     if np.any(X[..., :c] != 0.0):
-        return "equations", SC.regress(eq.residual, X[..., :c], prep.mask, settings.colored, X[..., c:])
-    Y = EQ.output_regressors(b.model, theta, cols, steps, prep, current.x)
-    return "outputs", SC.regress(current.residual, Y[..., :c], prep.mask, settings.colored, Y[..., c:])
+        method, residual = "equations", eq.residual
+
+        def regress_on(p, s):
+            return EQ.regressors(b.model, theta, cols[:c], steps[:c], p, s, states, eq.scale)
+    else:
+        method, residual = "outputs", current.residual
+        X = EQ.output_regressors(b.model, theta, cols, steps, prep, current.x)
+
+        def regress_on(p, s):
+            return EQ.output_regressors(b.model, theta, cols[:c], steps[:c], p, current.x)
+    bad = confounded(b, segs, current, residual, X[..., :c], prep.mask, regress_on)
+    tested = [j for j, n in enumerate(b.free) if n not in bad]
+    sc = SC.regress(residual, X[..., tested], prep.mask, settings.colored, X[..., c:])
+    return method, sc, bad
+
+
+def ungated(b: B.Built, segments: list[dict]) -> list[dict] | None:
+    """The segments with the candidate's signals that the model reads as data (configuration
+    channels: gear, dsb, ramp, ...) set to one everywhere; None when it has none."""
+    gates = [s for s in b.candidate.signals if s in b.model.signals and all(s in seg for seg in segments)]
+    if not gates:
+        return None
+    return [{**seg, **{s: np.ones(len(np.asarray(seg[s]))) for s in gates}} for seg in segments]
+
+
+def confounded(b: B.Built, segs: list[dict], current: F.Run, residual: np.ndarray, X: np.ndarray,
+               mask: np.ndarray, regress_on) -> dict[str, float]:
+    """The candidate's free parameters whose regressor the fit data cannot tell from that of the
+    model's own term: variance inflation against the ungated regressor (screen.inflation) above
+    VIF_MAX, i.e. the configuration is at one setting wherever the term is excited (a gear
+    increment of Cn_beta when sideslip is flown only with the gear down). {name: inflation}."""
+    segs_u = ungated(b, segs)
+    if segs_u is None:
+        return {}
+    prep_u = b.model.prepare(segs_u, names=current.names, dt=current.data.dt)
+    Xu = regress_on(prep_u, segs_u)
+    out = {}
+    for j, n in enumerate(b.free):
+        x, xu = X[..., j], Xu[..., j]
+        if not np.any(x != 0.0) or np.allclose(x, xu, rtol=0.0, atol=0.0):
+            continue
+        vif = SC.inflation(residual, x, xu, mask)
+        if vif > VIF_MAX:
+            out[n] = vif
+    return out
+
+
+def held(b: B.Built, bad: dict[str, float], notes: list[str]) -> B.Built:
+    """The candidate with the confounded parameters `bad` held at their start values (noted)."""
+    from dataclasses import replace
+
+    signals = ", ".join(s for s in b.candidate.signals if s in b.model.signals)
+    notes.append(", ".join(f"{b.local[n]} (variance inflation {v:.3g})" for n, v in bad.items())
+                 + f" held at the start value: in the fit data {signals} is at one setting wherever "
+                 f"{'this term is' if len(bad) == 1 else 'these terms are'} excited, so it cannot be "
+                 f"told from the model's own term")
+    return replace(b, free=[n for n in b.free if n not in bad], gains=[n for n in b.gains if n not in bad])
 
 
 def refit(b: B.Built, current: F.Run, accepted_free: list[str], start: dict[str, float],
@@ -232,10 +291,15 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
                 t.status, t.reason = "not testable", "; ".join(why)
                 continue
             try:
-                t.method, sc = screen_candidate(b, current, eq, settings, accepted_free)
+                t.method, sc, bad = screen_candidate(b, current, eq, settings, accepted_free)
             except (TsidError, ValueError, np.linalg.LinAlgError) as err:
                 t.status, t.reason = "not testable", f"screening failed: {err}"
                 continue
+            if bad:
+                b = held(b, bad, t.notes)
+                if not b.gains:
+                    t.status, t.reason = "not testable", t.notes[-1]
+                    continue
             t.screen = {"wald": sc.wald, "df": sc.df, "p": sc.p_value, "t_plain": sc.t_plain,
                         "explained": sc.explained,
                         "values": {b.local[n]: (None if not np.isfinite(v) else float(v))

@@ -101,10 +101,34 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
                         makes=STAGE.patterns())
 
 
-def split(table, holdout: str | None) -> np.ndarray:
+SWITCHES = ("dsb", "gear", "ramp", "load_release")   # fractions 0..1 or discretes (docs/conventions.md)
+
+
+def configurations(segments: list[dict], dt: float) -> list[tuple]:
+    """Per segment, the setting of each switch-like configuration channel it has: "varies" when
+    it moves within the segment (search.varies), else its mean to a tenth. Flap is a flight
+    condition here, like speed: the split alternates over it as over flights."""
+    from ..diagnose.search import varies
+
+    out = []
+    for seg in segments:
+        sig = []
+        for c in SWITCHES:
+            if c in seg:
+                moving = varies([seg], c, dt)[0]
+                sig.append((c, "varies" if moving else round(float(np.mean(seg[c])), 1)))
+        out.append(tuple(sig))
+    return out
+
+
+def split(table, holdout: str | None, settings: list[tuple] | None = None) -> np.ndarray:
     """Holdout flags of the selected segments: the filter's rows, "none", or by default every
-    other segment of each kind (sorted by flight and start), the first of a kind to the fit set
-    for even-numbered kinds, the second for odd ones (so each set holds some of each flight)."""
+    other segment of each kind and configuration (`settings`, from `configurations`), sorted by
+    flight and start, the first of a kind to the fit set for even-numbered kinds, the second for
+    odd ones (so each set holds some of each flight). A kind flown once per configuration, at
+    more than one configuration, goes whole to one set (the first such kind to the fit set, the
+    next to the holdout, ...): split, its fit part would hold each configuration of a different
+    kind, and an increment could not be told from the difference between kinds."""
     from .point_identify import select
 
     n = len(table)
@@ -114,12 +138,22 @@ def split(table, holdout: str | None) -> np.ndarray:
         chosen = set(select(table.assign(row=range(n)), holdout)["row"])
         return np.array([i in chosen for i in range(n)])
     flags = np.zeros(n, bool)
-    kinds = table["kind"] if "kind" in table.columns else ["segment"] * n
+    kinds = list(table["kind"]) if "kind" in table.columns else ["segment"] * n
+    settings = settings or [()] * n
+    whole = 0
     for j, kind in enumerate(sorted(set(kinds))):
         idx = [i for i in range(n) if kinds[i] == kind]
-        idx.sort(key=lambda i: (table["flight"][i], table["t0"][i]))
-        for m, i in enumerate(idx):
-            flags[i] = (m + j) % 2 == 1
+        strata: dict[tuple, list[int]] = {}
+        for i in sorted(idx, key=lambda i: (table["flight"][i], table["t0"][i])):
+            strata.setdefault(settings[i], []).append(i)
+        if len(strata) > 1 and min(len(v) for v in strata.values()) == 1:
+            for i in idx:
+                flags[i] = whole % 2 == 1
+            whole += 1
+            continue
+        for group in strata.values():
+            for m, i in enumerate(group):
+                flags[i] = (m + j) % 2 == 1
     return flags
 
 
@@ -151,15 +185,16 @@ def run(ctx: StageContext) -> None:
     table = select(table, p.get("where"))
     if table.empty:
         raise TsidError(f"--where \"{p.get('where')}\" selects no segment")
-    flags = split(table, p.get("holdout"))
+    segments = load_segments(table)
+    dt_data = float(np.median(np.diff(segments[0]["t"])))
+    flags = split(table, p.get("holdout"), configurations(segments, dt_data))
     if flags.all():
         raise TsidError(f"--holdout \"{p.get('holdout')}\" leaves no segment to fit")
-    segments = load_segments(table)
     flights = {}
     for f, path in dict(zip(table["flight"], table["parquet"], strict=True)).items():
         df = pd.read_parquet(path)
         flights[f] = {c: df[c].to_numpy(dtype=float) for c in df.columns}
-    dt = p.get("dt") or float(np.median(np.diff(segments[0]["t"])))
+    dt = p.get("dt") or dt_data
     rows = table.drop(columns=["parquet"]).to_dict("records")
 
     def selection(keep):
