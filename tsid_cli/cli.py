@@ -664,7 +664,7 @@ def diagnose(
         "--where", help="Segments to diagnose, a filter over the segment table (default: all).")] = None,
     holdout: Annotated[str | None, typer.Option(
         "--holdout", help="Selected segments withheld from every estimate, a filter (default: every other "
-                          "segment of each kind; \"none\": no holdout).")] = None,
+                          "segment of each kind and configuration; \"none\": no holdout).")] = None,
     candidates: Annotated[Path | None, typer.Option(
         "--candidates", help="Candidate file (TOML) added to the shipped library, docs/diagnose.md.")] = None,
     only: Annotated[list[str] | None, typer.Option(

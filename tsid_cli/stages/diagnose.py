@@ -6,8 +6,8 @@ the pipeline has trim, `segments`. Config (pipeline.toml `[diagnose]` or the CLI
 STAGE.config): `model` (a model file: a database, a point model, the truth with an effect
 withheld), `where` (filter over the segment table; default every segment), `holdout` (filter:
 the selected segments it matches are withheld from every estimate; default every other segment
-of each kind, "none" for no holdout), `candidates` (a candidate file added to the shipped
-library), `only` (candidate names to test), the statistical settings (`alpha`, `alpha_screen`,
+of each kind and configuration (`split`), "none" for no holdout), `candidates` (a candidate
+file added to the shipped library), `only` (candidate names to test), the statistical settings (`alpha`, `alpha_screen`,
 `min_effect`, `max_refits`, `max_steps`), the nuisance parameters (`x0_states`, `biases`),
 `colored`, `workers`, `figures`, `dt` (s). Method and thresholds: tsid_cli/diagnose/search.py
 and docs/diagnose.md.
@@ -60,7 +60,7 @@ STAGE = Stage(
         "model": Key("file", REQUIRED, "the model file (TOML), docs/models.md", what="model file"),
         "where": Key("string", doc="which segments, a filter over the segment table (default: all)"),
         "holdout": Key("string", doc="the selected segments withheld from every estimate, a filter (default: every "
-                       "other segment of each kind; \"none\": no holdout)"),
+                       "other segment of each kind and configuration; \"none\": no holdout)"),
         "candidates": Key("file", doc="a candidate file added to the shipped library", what="candidate file"),
         "only": Key("list", items=Key("string"), says="a list of candidate names", doc="test only these candidates"),
         "alpha": Key("number", 1e-3, "significance level of an effect (corrected LR and Wald tests)", gt=0, lt=1),
