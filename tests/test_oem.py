@@ -379,3 +379,22 @@ def test_segments_of_different_lengths_padded_with_nan():
     assert res.converged and np.all(np.isfinite(res.std))
     dev = (res.value - LinearSystem.truth) / res.std
     assert np.all(np.abs(dev) < 4.5), dict(zip(res.names, dev.round(2), strict=True))
+
+
+def test_replacing_perturbed_members_mixes_dense_and_distinct_histories():
+    # a perturbation retried with the opposite sign may come back dense while the first batch
+    # came back as distinct histories (or the reverse): the result is the same either way
+    from tsid_cli.estimation.oem import Rows, _replace_members
+
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(3, 5, 2))
+    y = Rows(rows, np.array([[0, 0], [1, 0], [2, 0]]))
+    y2_dense = rng.normal(size=(1, 2, 5, 2))
+    want = y.dense().copy()
+    want[[2]] = y2_dense
+    got = _replace_members(y, np.array([2]), y2_dense)
+    assert np.array_equal(got, want)
+    got = _replace_members(want.copy(), np.array([1]), Rows(rows[:1], np.array([[0, 0]])))
+    assert np.array_equal(got[1], rows[[0, 0]]) and np.array_equal(got[2], want[2])
+    both = _replace_members(y, np.array([1]), Rows(rows[2:], np.array([[0, 0]])))
+    assert isinstance(both, Rows) and np.array_equal(both.dense(1), rows[[2, 2]])

@@ -311,14 +311,14 @@ def _with_biases(blk: np.ndarray, cols, biases: list[tuple[int, int]]) -> tuple[
 
 
 def _replace_members(y, members: np.ndarray, y2):
-    """y with the outputs of `members` replaced by those of the batch y2 (both dense or both Rows:
-    they come from one simulate)."""
-    if isinstance(y, Rows):
+    """y with the outputs of `members` replaced by those of the batch y2 (each dense or Rows:
+    a simulate returns Rows only when members share histories, so the two may differ)."""
+    if isinstance(y, Rows) and isinstance(y2, Rows):
         index = y.index.copy()
         index[members] = y2.index + len(y.rows)
         return Rows(np.concatenate([y.rows, y2.rows]), index)
-    y = y.copy()
-    y[members] = y2
+    y = y.dense() if isinstance(y, Rows) else y.copy()
+    y[members] = y2.dense() if isinstance(y2, Rows) else y2
     return y
 
 
