@@ -198,6 +198,7 @@ def candidate_rows(diag: Diagnosis) -> list[dict]:
                 "screen_t_plain": sc.get("t_plain"), "lr": ev.get("lr"), "kappa": ev.get("kappa"),
                 "lr_corrected": ev.get("lr_corrected"), "wald": ev.get("wald"), "p_lr": ev.get("p_lr"),
                 "p_wald": ev.get("p_wald"), "aic": ev.get("aic"), "aic_corrected": ev.get("aic_corrected"),
+                "aic_ranked": ev.get("aic_ranked"),
                 "effect": ev.get("effect"), "effect_output": ev.get("effect_output"), "share": r["share"],
                 "estimates": "; ".join(f"{e['parameter']} = {e['value']:.6g}"
                                        + (f" +- {e['std_corrected']:.2g}" if e.get("std_corrected") else "")

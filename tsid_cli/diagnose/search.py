@@ -15,7 +15,8 @@ shrinks once it is added, on the fit segments and on holdout segments the estima
    start value and noted. Survivors (p < alpha_screen; the `max_refits` smallest p) are re-estimated by
    output error, their parameters and those of effects already added free, the rest fixed, the
    nuisance parameters free; `fit.evidence` decides (p < alpha, an effect of at least
-   `min_effect` noise floors) and ranks (corrected AIC). A candidate whose refit leaves a larger
+   `min_effect` noise floors); `ranked` orders the significant ones (AIC on one scale of
+   independent samples for all). A candidate whose refit leaves a larger
    excess over the noise floor, or puts a tested parameter on a bound, is not accepted.
 3. The winner is added and the search repeats on the new model until nothing is significant or
    `max_steps` effects are in.
@@ -330,7 +331,7 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
         if jobs:
             say(f"step {k}: re-estimating {', '.join(t.candidate for t, _, _ in chosen)}")
         runs = _map(jobs, settings.workers)
-        best: tuple[Tested, B.Built, F.Run] | None = None
+        significant: list[tuple[Tested, B.Built, F.Run]] = []
         for (t, b, _), r in zip(chosen, runs, strict=True):
             if isinstance(r, Exception):
                 t.status, t.reason = "refit failed", str(r)
@@ -352,8 +353,7 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
                 t.evidence["reason"] = f"{', '.join(on_bound)} on a bound"
             if t.evidence["significant"]:
                 t.status = "significant"
-                if best is None or t.evidence["aic_corrected"] < best[0].evidence["aic_corrected"]:
-                    best = (t, b, r)
+                significant.append((t, b, r))
             else:
                 t.status = "not significant"
                 e = t.evidence
@@ -364,6 +364,7 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
                                 f"< {settings.min_effect:g}")
                 else:
                     t.reason = f"LR p {e['p_lr']:.2g}, Wald p {e['p_wald']:.2g}: not both < {settings.alpha:g}"
+        best = ranked(significant)
         step = Step(k, current, gap_now, tested)
         steps.append(step)
         if best is None:
@@ -394,6 +395,20 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
         except TsidError as err:
             diag.notes.append(f"holdout not evaluated: {err}")
     return diag
+
+
+def ranked(significant: list[tuple]) -> tuple | None:
+    """The significant candidate to add: the lowest AIC on a common scale of independent samples,
+    -kappa_0 LR + 2 len(g) with kappa_0 the median of their kappas (`aic_ranked` in the evidence).
+    Each candidate's own kappa says how far its own test may trust the samples; comparing two
+    candidates on the same residuals needs one kappa for both, or a candidate whose regressors
+    happen to be slower (a lag) loses to one that fits the data worse."""
+    if not significant:
+        return None
+    kappa = float(np.median([t.evidence["kappa"] for t, _, _ in significant]))
+    for t, _, _ in significant:
+        t.evidence["aic_ranked"] = -kappa * t.evidence["lr"] + 2 * t.evidence["df"]
+    return min(significant, key=lambda x: x[0].evidence["aic_ranked"])
 
 
 def _contribution(a: Tested, final: F.Run, scale: dict, eq1: EQ.Equations) -> np.ndarray:
