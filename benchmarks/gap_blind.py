@@ -303,8 +303,8 @@ def run_case(case: dict, out: Path, twin: bool, say=print, plan: dict | None = N
         res["iou"] = float(((tflag & dflag) & m).sum() / union) if union else float("nan")
     res["estimates"] = {a.candidate: {e["parameter"]: e["value"] for e in a.estimates} for a in diag.accepted}
     res["steps"] = [{"step": st.index, "accepted": st.accepted.candidate if st.accepted else None,
-                     "refit": {t.candidate: {"status": t.status, "reason": t.reason} for t in st.tested
-                               if t.evidence is not None}} for st in diag.steps]
+                     "refit": {t.candidate: {"status": t.status, "reason": t.reason, "share": t.share}
+                               for t in st.tested if t.evidence is not None}} for st in diag.steps]
     res["seconds"] = time.perf_counter() - t_start
     res["seconds_diagnose"] = seconds_diag
     return res

@@ -44,6 +44,7 @@ class Settings:
     tol: float = 1e-4
     max_iter: int = 30
     min_effect: float = 2.0        # an effect moves some output by at least this many noise floors (RMS)
+    min_share: float = 0.05        # and closes at least this share of the excess over the noise floor
     band_sigma: float = 4.0        # window band: median +- this many robust sigmas
     smooth_s: float = 0.5          # s, moving mean before the band test
     min_window_s: float = 0.5      # s, shortest window

@@ -15,9 +15,10 @@ shrinks once it is added, on the fit segments and on holdout segments the estima
    start value and noted. Survivors (p < alpha_screen; the `max_refits` smallest p) are re-estimated by
    output error, their parameters and those of effects already added free, the rest fixed, the
    nuisance parameters free; `fit.evidence` decides (p < alpha, an effect of at least
-   `min_effect` noise floors); `ranked` orders the significant ones (AIC on one scale of
-   independent samples for all). A candidate whose refit leaves a larger
-   excess over the noise floor, or puts a tested parameter on a bound, is not accepted.
+   `min_effect` noise floors, closing at least `min_share` of the excess); `ranked` orders the
+   significant ones (AIC on one scale of independent samples for all). A candidate whose refit
+   leaves a larger excess over the noise floor, or puts a tested parameter on a bound, is not
+   accepted.
 3. The winner is added and the search repeats on the new model until nothing is significant or
    `max_steps` effects are in.
 4. The final model, with the added parameters fixed at their fit-segment estimates, and the
@@ -348,6 +349,10 @@ def diagnose(model, fit: Selection, hold: Selection, library: dict, settings: F.
             if t.evidence["significant"] and not tot > 0:
                 t.evidence["significant"] = False
                 t.evidence["reason"] = f"the excess over the noise floor grows ({tot:.0%} closed)"
+            elif t.evidence["significant"] and tot < settings.min_share:
+                t.evidence["significant"] = False
+                t.evidence["reason"] = (f"closes {tot:.1%} of the excess over the noise floor "
+                                        f"< {settings.min_share:.0%}")
             elif t.evidence["significant"] and on_bound:
                 t.evidence["significant"] = False
                 t.evidence["reason"] = f"{', '.join(on_bound)} on a bound"

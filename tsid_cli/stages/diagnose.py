@@ -8,7 +8,7 @@ withheld), `where` (filter over the segment table; default every segment), `hold
 the selected segments it matches are withheld from every estimate; default every other segment
 of each kind and configuration (`split`), "none" for no holdout), `candidates` (a candidate
 file added to the shipped library), `only` (candidate names to test), the statistical settings (`alpha`, `alpha_screen`,
-`min_effect`, `max_refits`, `max_steps`), the nuisance parameters (`x0_states`, `biases`),
+`min_effect`, `min_share`, `max_refits`, `max_steps`), the nuisance parameters (`x0_states`, `biases`),
 `colored`, `workers`, `figures`, `dt` (s). Method and thresholds: tsid_cli/diagnose/search.py
 and docs/diagnose.md.
 Makes `diagnosis` in WORK/diagnose/: `report.json` (schema "tsid-diagnose/1", docs/diagnose.md),
@@ -67,6 +67,8 @@ STAGE = Stage(
         "alpha_screen": Key("number", 0.01, "significance level of the screening regression", gt=0, lt=1),
         "min_effect": Key("number", 2.0, "an effect moves some output by at least this many noise floors (RMS)",
                           ge=0),
+        "min_share": Key("number", 0.05, "an effect closes at least this share of the excess over the noise "
+                         "floor left at its step", ge=0, lt=1),
         "max_refits": Key("int", 3, "screening survivors re-estimated per step", ge=1),
         "max_steps": Key("int", 3, "effects added at most", ge=1),
         "x0_states": NAMES,
@@ -203,6 +205,7 @@ def run(ctx: StageContext) -> None:
                          [rows[i]["segment"] for i in idx], [rows[i] for i in idx])
 
     settings = Settings(alpha=p["alpha"], alpha_screen=p["alpha_screen"], min_effect=p["min_effect"],
+                        min_share=p["min_share"],
                         max_refits=p["max_refits"], max_steps=p["max_steps"], x0_states=p.get("x0_states"),
                         biases=p.get("biases"), colored=p["colored"], workers=p["workers"])
     diag = diagnose(model, selection(~flags), selection(flags), library, settings, progress=ctx.progress.task)
