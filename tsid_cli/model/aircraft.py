@@ -19,6 +19,7 @@ import numpy as np
 from ..common import physics as atm
 from ..common.expr import Node
 from ..common.physics import G
+from .compiled import Kernel, wanted
 from .spec import (
     AC_AIR,
     AC_DERIV,
@@ -199,6 +200,9 @@ def build_aircraft(spec: Spec) -> tuple[System, list[str], AircraftInfo]:
     }
     system = System(b, deriv, outs, dslots, yslots, extras, spec.options["method"],
                     spec.options["input_hold"], stacked=sl["_X"])
+    system.codegen = {"known": known}              # what compiled.py's generator needs
+    if wanted(spec):
+        system.kernel = Kernel(spec, system)
     return system, exo, AircraftInfo(spec, states, extra_states, system)
 
 
@@ -354,22 +358,30 @@ def _mass_step(sl, ac, known):
     return step
 
 
-def _thrust_step(sl, ac, known):
-    """Total thrust force (N) and moment about the c.g. (N m), body axes."""
-    ts = [sl[f"_T{i}"] for i in range(len(ac.engines))]
+def thrust_geometry(ac, known):
+    """The engines' thrust directions dirs [n, 3], whether all are the same, whether the c.g. is
+    fixed in the file (then moments per newton kvec [n, 3] are about it, else about the datum),
+    and the c.g. the arms were taken from (m; 0 when not fixed)."""
     dirs = np.array([(np.cos(e.incline) * np.cos(e.toe), np.cos(e.incline) * np.sin(e.toe),
                       -np.sin(e.incline)) for e in ac.engines]).reshape(-1, 3)
     pos = np.array([e.position for e in ac.engines]).reshape(-1, 3)
-    same = bool(len(ts)) and np.all(dirs == dirs[0])
+    same = bool(len(ac.engines)) and bool(np.all(dirs == dirs[0]))
     cg_known = [known.get(k) for k in ("x_cg", "y_cg", "z_cg")]
     fixed_cg = all(c is not None for c in cg_known)
     # moment arms about the c.g. when it is fixed in the file, else about the datum
     arm = pos - (np.array(cg_known, dtype=float) if fixed_cg else 0.0)
     kvec = np.cross(arm, dirs)                        # moment per newton of each engine
+    return dirs, same, fixed_cg, kvec, [c if fixed_cg else 0.0 for c in cg_known]
+
+
+def _thrust_step(sl, ac, known):
+    """Total thrust force (N) and moment about the c.g. (N m), body axes."""
+    ts = [sl[f"_T{i}"] for i in range(len(ac.engines))]
+    dirs, same, fixed_cg, kvec, cg_base = thrust_geometry(ac, known)
     fcoef = [[_k(d[j]) for d in dirs] if np.any(dirs[:, j] != 0) else None for j in range(3)]
     mcoef = [[(i, _k(kvec[i, j])) for i in range(len(ts)) if kvec[i, j] != 0] for j in range(3)]
     icg = (sl["x_cg"], sl["y_cg"], sl["z_cg"])
-    base = [_k(c if fixed_cg else 0.0) for c in cg_known]
+    base = [_k(c) for c in cg_base]
     ixyz = [sl[n] for n in THRUST]
     itot = sl["thrust_total"]
     ictx = sl["_ctx"]

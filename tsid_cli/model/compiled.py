@@ -37,7 +37,7 @@ from .spec import BACKENDS, Spec
 
 DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
 
-VERSION = "2"        # bump when the generated code changes meaning: new cache keys
+VERSION = "3"        # bump when the generated code changes meaning: new cache keys
 
 # expression function -> numba-supported scalar function (the same numpy functions the numpy
 # runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf)
@@ -155,11 +155,16 @@ def cache_dir() -> Path:
 
 def unsupported(spec: Spec) -> str | None:
     """Why the compiled backend cannot run this model (None: it can)."""
-    if spec.kind != "state-space":
-        return f"kind '{spec.kind}' (the compiled backend covers the state-space kind)"
-    exprs = [*spec.definitions.values(), *spec.states.values(), *spec.outputs.values()]
-    if any(n.op == "delay" for e in exprs for n in walk(e)):
-        return "delay() (the compiled backend has no delay buffers)"
+    exprs = [*spec.definitions.values(), *spec.states.values(),
+             *(e for e in spec.outputs.values() if isinstance(e, Node))]
+    if spec.aircraft is not None:
+        ac = spec.aircraft
+        exprs += [*ac.mass.values(), *(e.thrust for e in ac.engines), *ac.wind.values(),
+                  *(n for terms in ac.aero.values() for n in terms.values())]
+    for e in exprs:
+        for n in walk(e):
+            if n.op == "delay" and any(m.op == "delay" for a in n.args for m in walk(a)):
+                return "a delay() inside another delay()'s argument"
     return None
 
 
@@ -255,32 +260,148 @@ def _names(spec: Spec):
     return exo, states, params, prep, ids
 
 
-def kernel_source(spec: Spec) -> str | None:
-    """Numba source of the model's kernel (module text), or None when `unsupported(spec)`."""
+HEADER = '''import numpy as np
+from numba import njit
+
+# tsid kernel v{version}: {what}, {method}, {hold} hold, {nx} states, {ny} outputs
+''' + HELPERS.replace("{", "{{").replace("}", "}}")
+
+
+def _has_delay(spec: Spec) -> bool:
+    exprs = [*spec.definitions.values(), *spec.states.values(), *spec.outputs.values()]
+    return any(n.op == "delay" for e in exprs if isinstance(e, Node) for n in walk(e))
+
+
+class Gen:
+    """The body of a kernel's stage function, line by line: every name of the model an identifier
+    (states x[j], exogenous w[j] with the data-only delays last, parameters p[j], locals v<i>),
+    expressions emitted from the prepared trees (constants substituted, each delay(...) replaced
+    by its buffer's name as the runtime's Builder keyed it, folded). `stage` lines run at every
+    Runge-Kutta stage, `outs` lines only where outputs are taken."""
+
+    def __init__(self, spec: Spec, system):
+        self.spec = spec
+        self.b = system.b
+        self.ids: dict[str, str] = {"t": "t"}
+        self.ids |= {n: f"x[{i}]" for i, n in enumerate(self.b.states)}
+        self.data_delays = [i for i, d in enumerate(self.b.delays) if d.data]
+        self.state_delays = [i for i, d in enumerate(self.b.delays) if not d.data]
+        exo = list(self.b.exo) + [f"_d{i}" for i in self.data_delays]
+        self.ids |= {n: f"w[{i}]" for i, n in enumerate(exo)}
+        self.nw = len(self.b.exo)
+        self.ids |= {n: f"p[{i}]" for i, n in enumerate(self.b.params)}
+        self.tables: dict[str, int] = {}
+        self.em = _Emitter(self.ids, self.tables, spec)
+        self.stage: list[str] = []
+        self.outs: list[str] = []
+        self.n_local = 0
+        self._keys = {d.key: i for i, d in enumerate(self.b.delays)}
+
+    def var(self, name: str) -> str:
+        """The identifier of a local (a new one the first time)."""
+        if name not in self.ids:
+            self.ids[name] = f"v{self.n_local}"
+            self.n_local += 1
+        return self.ids[name]
+
+    def let(self, name: str, text: str, out: bool = False) -> str:
+        (self.outs if out else self.stage).append(f"    {self.var(name)} = {text}")
+        return self.ids[name]
+
+    def prep(self, node: Node) -> Node:
+        b = self.b
+
+        def delay(n: Node) -> Node | None:
+            if n.op != "delay":
+                return None
+            key = f"{fold(b.inline(n.args[0]))!r}|{fold(n.args[1])!r}"
+            return Node("name", (), f"_d{self._keys[key]}")
+
+        return fold(substitute(substitute(node, b.const_sub), delay))
+
+    def expr(self, node: Node) -> str:
+        return self.em(self.prep(node))
+
+    def delays(self) -> None:
+        """The state-dependent delays at this point of the stage: the argument's value is
+        recorded at each sample (stage c = 0, `rec`) in the member's history H [N, nsd] and read
+        back linearly interpolated tau (tn [nsd], in samples) earlier; within the current step
+        (tau shorter than the stage's offset) between the sample and the stage's own value: the
+        runtime's rule (compiler._state_delay_step)."""
+        for j, i in enumerate(self.state_delays):
+            val = self.let(f"_val{i}", self.em(fold(self.b.delays[i].arg)))
+            d = self.var(f"_d{i}")
+            self.stage += [
+                "    if rec:",
+                f"        H[k, {j}] = {val}",
+                f"    f = max(k + c - tn[{j}], 0.0)",
+                "    fk = min(f, k + 0.0)",
+                "    i0 = int(fk)",
+                "    fr = fk - i0",
+                "    i1 = min(i0 + 1, k)",
+                f"    h0 = H[i0, {j}]",
+                f"    {d} = h0 + fr * (H[i1, {j}] - h0)",
+                "    if c > 0.0 and f > k:",
+                f"        hk = H[k, {j}]",
+                f"        {d} = hk + (f - k) * (1.0 / c) * ({val} - hk)",
+            ]
+
+    def table_lines(self) -> list[str]:
+        lines = []
+        for name, i in self.tables.items():
+            tab = self.spec.tables[name]
+            lines.append(f"_TX{i} = {_array_literal(tab.x)}")
+            lines.append(f"_TY{i} = {_array_literal(tab.y)}")
+            if tab.z is not None:
+                lines.append(f"_TZ{i} = {_array_literal(tab.z)}")
+        return lines
+
+
+def _statespace_body(g: Gen, spec: Spec) -> tuple[list[str], list[str]]:
+    """State-space kind: delays, definitions, derivatives; outputs. -> (dx, y) identifiers."""
+    g.delays()
+    for k, e in spec.definitions.items():
+        g.let(k, g.expr(e))
+    dx = [g.let(f"_dx_{k}", g.expr(e)) for k, e in spec.states.items()]
+    ys = [g.let(f"_y_{k}", g.expr(e), out=True) for k, e in spec.outputs.items()]
+    return dx, ys
+
+
+def kernel_source(spec: Spec, system=None) -> str | None:
+    """Numba source of the model's kernel (module text), or None when `unsupported(spec)`.
+    `system` is the model's compiled System (model/system.py; built from the spec when None)."""
     if unsupported(spec) is not None:
         return None
-    exo, states, params, prep, ids = _names(spec)
-    tables: dict[str, int] = {}
-    em = _Emitter(ids, tables, spec)
-    defs = [f"    d{i} = {em(prep(e))}" for i, e in enumerate(spec.definitions.values())]
-    dx = [f"    dx[{i}] = {em(prep(e))}" for i, e in enumerate(spec.states.values())]
-    ys = [f"    y[{i}] = {em(prep(e))}" for i, e in enumerate(spec.outputs.values())]
-    dv = [f"    dv[{i}] = d{i}" for i in range(len(spec.definitions))]
-    nx, ny, nd = len(states), len(spec.outputs), len(spec.definitions)
+    if system is None:
+        from .core import Model
+
+        system = Model(spec).system
+    g = Gen(spec, system)
+    if spec.kind == "state-space":
+        dx, ys = _statespace_body(g, spec)
+    else:
+        from .compiled_aircraft import aircraft_body
+
+        dx, ys = aircraft_body(g, spec, system)
+    detail = [g.ids.get(n, "np.nan") for group in ("definitions", "coefficients")
+              for n in system.extras.get(group, {})]
     method, hold = spec.options["method"], spec.options["input_hold"]
-    lines = ["import numpy as np", "from numba import njit", "", f"# tsid kernel v{VERSION}: "
-             f"{method}, {hold} hold, {nx} states, {ny} outputs", HELPERS]
-    for name, i in tables.items():
-        tab = spec.tables[name]
-        lines.append(f"_TX{i} = {_array_literal(tab.x)}")
-        lines.append(f"_TY{i} = {_array_literal(tab.y)}")
-        if tab.z is not None:
-            lines.append(f"_TZ{i} = {_array_literal(tab.z)}")
-    dec = '@njit(cache=True, error_model="numpy")'
-    lines += ["", "", dec, "def rhs(x, w, p, t, dx):", *defs, *dx, "    return", "", "",
-              dec, "def out(x, w, p, t, y, dv, detail):", *defs, *ys,
-              "    if detail:", *("    " + s for s in dv), "        pass", "    return", ""]
-    lines += _driver(method, hold, nx, ny, nd)
+    lines = [HEADER.format(version=VERSION, what=spec.kind, method=method, hold=hold, nx=len(dx), ny=len(ys)),
+             *g.table_lines(), "", "",
+             '@njit(cache=True, error_model="numpy")',
+             "def stage(x, w, p, t, k, c, rec, H, tn, dx, y, dv, mode):",
+             *g.stage,
+             *(f"    dx[{j}] = {e}" for j, e in enumerate(dx)),
+             "    if mode == 0:",
+             "        return",
+             *g.outs,
+             *(f"    y[{j}] = {e}" for j, e in enumerate(ys)),
+             "    if mode == 2:",
+             *(f"        dv[{j}] = {e}" for j, e in enumerate(detail)),
+             "        pass",
+             "    return", "", ""]
+    lines += _driver(method, hold, len(dx), len(ys), len(detail), g.nw, len(g.data_delays),
+                     len(g.state_delays))
     return "\n".join(lines) + "\n"
 
 
@@ -294,13 +415,42 @@ def _window(hold: str, c: float) -> str:
     return "w0" if c == 0.0 else "w1"
 
 
-def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
-    """The integration loop: every member, the method's stages with the hold's stage inputs."""
-    cs = TABLEAU_C[method]
+def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, ndd: int, nsd: int) -> list[str]:
+    """The integration loop: every member, the method's stages with the hold's stage inputs. The
+    outputs at sample k come from the stage at c = 0 of step k where that stage reads the
+    sample's inputs (linear and zoh holds), else from a call of their own after it; `ndd`
+    data-only delays per member (DD [M, N, ndd]) extend the exogenous vector, `nsd` state delays
+    keep a history per member (TN [M, nsd] delay times in samples)."""
+    own_call = hold == "average"
+    nwt = nw + ndd
 
+    def call(w: str, c: float, xs: str, kk: str, mode: str, rec: str) -> str:
+        return f"stage({xs}, {w}, p, T0 + (k + {c!r}) * h, k, {c!r}, {rec}, H, tn, {kk}, y, dv, {mode})"
+
+    def inputs(b: str, kk: str, ind: str) -> list[str]:
+        if ndd == 0:
+            return [f"{ind}{b} = Es[{kk}]"]
+        return [f"{ind}for j in range({nw}):", f"{ind}    {b}[j] = Es[{kk}, j]",
+                f"{ind}for j in range({ndd}):", f"{ind}    {b}[{nw} + j] = Dm[{kk}, j]"]
+
+    def take(ind: str) -> list[str]:
+        return [f"{ind}if k < ns:",
+                f"{ind}    for j in range({ny}):",
+                f"{ind}        Y[m, k, j] = y[j]",
+                f"{ind}    if detail:",
+                f"{ind}        for j in range({nd}):",
+                f"{ind}            D[m, k, j] = dv[j]",
+                f"{ind}else:",
+                f"{ind}    Y[m, k] = np.nan",
+                f"{ind}    if detail:",
+                f"{ind}        D[m, k] = np.nan"]
+
+    ind = " " * 12
+    stages = {"rk4": [("h2", 0.0), ("h2", 0.5), ("h", 0.5), (None, 1.0)],
+              "rk2": [("h2", 0.0), (None, 0.5)], "euler": [(None, 0.0)]}[method]
     body = [
         '@njit(cache=True, error_model="numpy")',
-        "def run(theta, E, t0, dt, x0, n, detail):",
+        "def run(theta, E, DD, TN, t0, dt, x0, n, detail):",
         "    B = theta.shape[0]",
         "    S, N, nw = E.shape",
         "    M = B * S",
@@ -310,83 +460,64 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int) -> list[str]:
         "    first = np.full(M, N)",
         f"    x = np.empty({nx})",
         f"    xs = np.empty({nx})",
-        *(f"    k{i + 1} = np.empty({nx})" for i in range(len(cs))),
+        *(f"    k{i + 1} = np.empty({nx})" for i in range(len(stages))),
+        f"    kx = np.empty({nx})",
         f"    y = np.empty({ny})",
         f"    dv = np.empty({nd})",
-        "    wm = np.empty(nw)",
+        f"    wm = np.empty({nwt})",
+        *([f"    w0 = np.empty({nwt})", f"    w1 = np.empty({nwt})"] if ndd else []),
+        f"    H = np.zeros((N, {max(nsd, 1)}))",
         "    h = dt",
         "    h2 = 0.5 * dt",
         "    h6 = dt / 6.0",
+        "    out = 2 if detail else 1",
         "    for m in range(M):",
         "        s = m % S",
         "        p = theta[m // S]",
         "        T0 = t0[s]",
         "        Es = E[s]",
+        "        Dm = DD[m]",
+        "        tn = TN[m]",
         "        ns = n[s]",
         f"        for j in range({nx}):",
         "            x[j] = x0[m, j]",
         "        for k in range(N):",
-        "            w0 = Es[k]",
-        "            bad = False",
-        f"            for j in range({nx}):",
-        "                X[m, k, j] = x[j]",
-        f"                if not (abs(x[j]) <= {DIVERGED!r}):",
-        "                    bad = True",
-        "            if bad and k < ns:",
-        "                first[m] = k",
-        "                X[m, k:] = np.nan",
-        "                Y[m, k:] = np.nan",
-        "                if detail:",
-        "                    D[m, k:] = np.nan",
-        "                break",
-        "            if k < ns:",
-        "                out(x, w0, p, T0 + (k + 0.0) * h, y, dv, detail)",
-        f"                for j in range({ny}):",
-        "                    Y[m, k, j] = y[j]",
-        "                if detail:",
-        f"                    for j in range({nd}):",
-        "                        D[m, k, j] = dv[j]",
-        "            else:",
-        "                Y[m, k] = np.nan",
-        "                if detail:",
-        "                    D[m, k] = np.nan",
-        "            if k == N - 1:",
-        "                break",
-        "            w1 = Es[k + 1]",
-        "            for j in range(nw):",
-        "                wm[j] = 0.5 * (w0[j] + w1[j])",
+        *inputs("w0", "k", ind),
+        f"{ind}bad = False",
+        f"{ind}for j in range({nx}):",
+        f"{ind}    X[m, k, j] = x[j]",
+        f"{ind}    if not (abs(x[j]) <= {DIVERGED!r}):",
+        f"{ind}        bad = True",
+        f"{ind}if bad and k < ns:",
+        f"{ind}    first[m] = k",
+        f"{ind}    X[m, k:] = np.nan",
+        f"{ind}    Y[m, k:] = np.nan",
+        f"{ind}    if detail:",
+        f"{ind}        D[m, k:] = np.nan",
+        f"{ind}    break",
+        f"{ind}mode = out if k < ns else 0",
+        f"{ind}if k == N - 1:",
+        f"{ind}    {call('w0', 0.0, 'x', 'kx', 'mode', 'True')}",
+        *take(ind + "    "),
+        f"{ind}    break",
+        *inputs("w1", "k + 1", ind),
+        f"{ind}for j in range({nwt}):",
+        f"{ind}    wm[j] = 0.5 * (w0[j] + w1[j])",
     ]
-    if method == "rk4":
-        body += [
-            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
-            f"            for j in range({nx}):",
-            "                xs[j] = x[j] + h2 * k1[j]",
-            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k2)",
-            f"            for j in range({nx}):",
-            "                xs[j] = x[j] + h2 * k2[j]",
-            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k3)",
-            f"            for j in range({nx}):",
-            "                xs[j] = x[j] + h * k3[j]",
-            f"            rhs(xs, {_window(hold, 1.0)}, p, T0 + (k + 1.0) * h, k4)",
-            f"            for j in range({nx}):",
-            "                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])",
-        ]
-    elif method == "rk2":
-        body += [
-            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
-            f"            for j in range({nx}):",
-            "                xs[j] = x[j] + h2 * k1[j]",
-            f"            rhs(xs, {_window(hold, 0.5)}, p, T0 + (k + 0.5) * h, k2)",
-            f"            for j in range({nx}):",
-            "                x[j] = x[j] + h * k2[j]",
-        ]
-    else:
-        body += [
-            f"            rhs(x, {_window(hold, 0.0)}, p, T0 + (k + 0.0) * h, k1)",
-            f"            for j in range({nx}):",
-            "                x[j] = x[j] + h * k1[j]",
-        ]
-    body += ["    return X, Y, D, first", ""]
+    for i, (coef, c) in enumerate(stages):
+        xs, kk = ("x", "k1") if i == 0 else ("xs", f"k{i + 1}")
+        if i == 0:
+            body.append(ind + call(_window(hold, c), c, xs, kk, "0" if own_call else "mode", "True"))
+            if own_call:
+                body.append(ind + call("w0", 0.0, "x", "kx", "mode", "False"))
+            body += take(ind)
+        else:
+            body.append(ind + call(_window(hold, c), c, xs, kk, "0", "False"))
+        if coef is not None:
+            body += [f"{ind}for j in range({nx}):", f"{ind}    xs[j] = x[j] + {coef} * k{i + 1}[j]"]
+    update = {"rk4": "x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])", "rk2": "x[j] + h * k2[j]",
+              "euler": "x[j] + h * k1[j]"}[method]
+    body += [f"{ind}for j in range({nx}):", f"{ind}    x[j] = {update}", "    return X, Y, D, first", ""]
     return body
 
 
@@ -415,14 +546,23 @@ def _load(source: str):
 
 
 class Kernel:
-    """A state-space model's compiled kernel (loaded lazily: numba imported on first run)."""
+    """A model's compiled kernel (loaded lazily: numba imported on first run). `system` is the
+    model's System (built from the spec when None); `sensitive` whether exact sensitivities
+    exist (the state-space kind without delay())."""
 
-    def __init__(self, spec: Spec):
+    def __init__(self, spec: Spec, system=None):
         why = unsupported(spec)
         if why is not None:
             raise TsidError(f"{spec.path}: options.backend = 'compiled' does not support {why}")
-        self.source = kernel_source(spec)
-        self.nd = len(spec.definitions)
+        if system is None:
+            from .core import Model
+
+            system = Model(spec).system
+        self.source = kernel_source(spec, system)
+        self.detail_names = [(group, n) for group in ("definitions", "coefficients")
+                             for n in system.extras.get(group, {})]
+        self.delays = bool(system.delays)
+        self.sensitive = spec.kind == "state-space" and not self.delays
         self.spec = spec
         self._mod = None
         self._sens = None
@@ -455,14 +595,20 @@ class Kernel:
                                    col, np.ascontiguousarray(n, dtype=np.int64))
 
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
-            n: np.ndarray, detail: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            n: np.ndarray, detail: bool, DD: np.ndarray | None = None, TN: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
-        also past its segment's n samples), first [M] sample of divergence (N: none)."""
+        also past its segment's n samples; nd the `detail_names`), first [M] sample of
+        divergence (N: none). DD [M, N, ndd] the data-only delays' values at the samples and
+        TN [M, nsd] the state delays' times in samples (System._compiled computes both)."""
         mod = self.module()
-        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
+        M, N = theta.shape[0] * E.shape[0], E.shape[1]
+        DD = np.zeros((M, N, 0)) if DD is None else np.ascontiguousarray(DD, dtype=float)
+        TN = np.zeros((M, 0)) if TN is None else np.ascontiguousarray(TN, dtype=float)
+        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float), DD, TN,
                        np.ascontiguousarray(t0, dtype=float), float(dt),
                        np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
-                       bool(detail and self.nd > 0))
+                       bool(detail and self.detail_names))
 
 
 # -- exact sensitivities: forward mode through the same Runge-Kutta step --------------------------
@@ -607,9 +753,10 @@ def _tangent(target: str, e: Node, em: _Emitter, tangents: dict[str, str], param
 
 def sensitivity_source(spec: Spec) -> str | None:
     """Numba source of the kernel with exact output sensitivities (None when unsupported)."""
-    base = kernel_source(spec)
-    if base is None:
+    if spec.kind != "state-space" or _has_delay(spec):
         return None
+    base = HEADER.format(version=VERSION, what="sensitivities", method=spec.options["method"],
+                         hold=spec.options["input_hold"], nx=len(spec.states), ny=len(spec.outputs))
     exo, states, names, prep, ids = _names(spec)
     params = {n: i for i, n in enumerate(names)}
     tangents = {n: f"Sx[{i}" for i, n in enumerate(states)}

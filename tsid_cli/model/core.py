@@ -22,7 +22,6 @@ import numpy as np
 
 from ..common.expr import build, names, substitute
 from ..errors import TsidError
-from .compiled import wanted
 from .spec import Parameter, Spec, load_spec, model_files, spec_from_text
 from .statespace import build_statespace
 from .system import Point, SimResult
@@ -88,8 +87,6 @@ class Model:
         self.signals = list(spec.signals)
         self.options = dict(spec.options)
         self.aircraft = None
-        if spec.kind != "state-space":
-            wanted(spec)                  # refuses options.backend = 'compiled' (state-space only)
         if spec.kind == "state-space":
             self.system, self.exo = build_statespace(spec)
             self.states = list(spec.states)
@@ -325,7 +322,7 @@ class Model:
             why = unsupported(self.spec)
             if why is not None:
                 raise TsidError(f"{self.path}: the compiled backend does not support {why}")
-            self.system.kernel = Kernel(self.spec)
+            self.system.kernel = Kernel(self.spec, self.system)
         return self
 
     def sensitivities(self, theta, data: Prepared, cols, x0=None, dx0=None):

@@ -35,6 +35,7 @@ from ..common.expr import Node, fold, name, names, num, parse, substitute
 from ..common.physics import EXP_TROPO, GAMMA, H_TROPO, LAPSE, P0, R_AIR, T0, T11, G
 from ..errors import TsidError
 from .aircraft import _sensor
+from .compiled import Kernel, wanted
 from .spec import (
     AC_FORCE,
     AC_MASS,
@@ -268,6 +269,9 @@ def build_reduced(spec: Spec) -> tuple[System, list[str], ReducedInfo]:
     system = System(b, deriv, outs, dslots, yslots, extras, spec.options["method"], spec.options["input_hold"],
                     derived=derived)
     system.exo_read = [s for s in b.exo_outputs if s in {b.slot[n] for n in reads if n in b.slot}]
+    system.codegen = {"gen": gen, "needed": needed}   # what compiled.py's generator needs
+    if wanted(spec):
+        system.kernel = Kernel(spec, system)
     return system, exo, ReducedInfo(spec, states, system)
 
 

@@ -84,5 +84,5 @@ def build_statespace(spec: Spec) -> tuple[System, list[str]]:
 
     system.affine = affine
     if wanted(spec):
-        system.kernel = Kernel(spec)
+        system.kernel = Kernel(spec, system)
     return system, exo

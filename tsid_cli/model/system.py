@@ -198,6 +198,7 @@ class System:
         self.linear_fast_path = True     # False: always the generic integration (tests compare both)
         self._linear_ok: bool | None = None   # the affine hook's verdict, once asked
         self.kernel = None               # compiled backend (compiled.Kernel): replaces the generic integration
+        self.codegen: dict = {}          # what the kind module tells compiled.py's generator
 
     # -- set-up ------------------------------------------------------------------------------
     def fresh(self, thetaM: np.ndarray, overrides: dict[str, float] | None = None) -> tuple[list, Ctx]:
@@ -366,19 +367,36 @@ class System:
         """True when the compiled kernel integrates this model (not the linear fast path), so its
         forward-mode sensitivities (compiled.Kernel.sensitivities) match what simulate gives."""
         linear = self.linear_fast_path and self.affine is not None and self._linear_ok is not False
-        return self.kernel is not None and not linear
+        return self.kernel is not None and self.kernel.sensitive and not linear
 
     def _compiled(self, theta, E, t0, dt, n, x0, detail) -> SimResult:
         """The generic integration by the compiled kernel (compiled.py): same members, same
-        order, masked in the kernel as `_package` masks."""
+        order, masked in the kernel as `_package` masks. The delays' set-up is this runtime's:
+        delay times per member (from parameters, or signals at each segment's first sample) and
+        the data-only delays' values at every sample."""
         B = theta.shape[0]
         S, N, _ = E.shape
-        X, Y, D, first = self.kernel.run(theta, E, t0, dt, x0.reshape(B * S, -1), n, detail)
-        names = list(self.extras.get("definitions", {})) if detail else []
-        shape = (B, S, N)
-        defs = {k: D[:, :, i].reshape(shape) for i, k in enumerate(names)} if D.shape[2] else {}
+        M = B * S
+        DD = TN = None
+        if self.delays:
+            seg = np.tile(np.arange(S), B)
+            v, ctx = self.fresh(np.repeat(theta, S, axis=0))
+            Et = np.ascontiguousarray(E.transpose(1, 2, 0))[:, :, seg]      # [N, nw, M]
+            t0M = t0[seg].astype(float)
+            self.first_sample_taus(v, Et[0], t0M)
+            Dt = self._data_delays(v, ctx, Et, t0M, dt, N, seg)             # [N, ndd, M] or None
+            if Dt is not None:
+                DD = Dt.transpose(2, 0, 1)
+            TN = np.stack([np.broadcast_to(v[d.tau_slot] / dt, (M,)) for d in self.delays if not d.data]
+                          + [np.zeros(M)], axis=1)[:, :-1]
+        X, Y, D, first = self.kernel.run(theta, E, t0, dt, x0.reshape(M, -1), n, detail, DD, TN)
+        groups: dict[str, dict[str, np.ndarray]] = {"definitions": {}, "coefficients": {}}
+        if detail and D.shape[2]:
+            for i, (g, k) in enumerate(self.kernel.detail_names):
+                groups[g][k] = D[:, :, i].reshape(B, S, N)
         return SimResult(y=Y.reshape(B, S, N, -1), x=X.reshape(B, S, N, -1),
-                         diverged=(first < N).reshape(B, S), coefficients={}, definitions=defs)
+                         diverged=(first < N).reshape(B, S), coefficients=groups["coefficients"],
+                         definitions=groups["definitions"])
 
     def _exo_series(self, v, wslots, Wx, tt, eslots) -> np.ndarray:
         """Exogenous values at K points: Wx [K, nw, M] data, tt [K, M] times -> [K, n_exo, M]."""
