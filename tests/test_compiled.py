@@ -1,12 +1,13 @@
 """The compiled backend (tsid_cli/model/compiled.py) against the numpy runtime, the reference.
 
-Checked: every state-space model file of the repository (pipelines/*/*.toml; the affine ones
-through the generic integration, which is what the kernel replaces) and a model using every
-operator, function and table form, for each integration method and input hold, over a batch of
-parameter vectors and segments of unequal length: outputs, states and definitions agree to
-1e-10 relative. The aircraft-kind files and models with delay() are not supported: the backend
-says why, a file asking for it is refused, TSID_BACKEND leaves them on numpy. Kernels are cached
-on disk by the hash of their source.
+Checked: every model file of the repository (pipelines/*/*.toml; the affine ones through the
+generic integration, which is what the kernel replaces), the aircraft models of the tests and
+the docs (full 6-DoF with and without position, wind, sensors, body axes; the reduced form),
+and a model using every operator, function, table form and delay() kind, for each integration
+method and input hold, over a batch of parameter vectors and segments of unequal length:
+outputs, states, definitions, coefficients and terms agree to 1e-10 relative. What the backend
+cannot run it names, a file asking for it is refused, TSID_BACKEND leaves it on numpy. Kernels
+are cached on disk by the hash of their source.
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_aircraft import AIRCRAFT, docs_models
 
 from tsid_cli.errors import TsidError
-from tsid_cli.model import compiled, load_model, model_from_text
+from tsid_cli.model import TRIM_ROW, compiled, load_model, model_from_text
+from tsid_cli.model.spec import spec_from_text
 
 ROOT = Path(__file__).resolve().parents[1]
 REL = 1e-10
@@ -62,10 +65,36 @@ def segments(m, lengths, dt, seed):
     return out
 
 
+# plausible flight values (SI) for the channels an aircraft file reads; others: small signals
+FLIGHT = {"v_tas": 100.0, "v_trim": 100.0, "h": 2000.0, "alpha": 0.05, "theta": 0.05, "qbar": 5500.0,
+          "rho": 1.0, "mach": 0.3, "a_sound": 332.0, "thrust_1": 3.0e4, "thrust_2": 3.0e4, "thrust": 6.0e4,
+          "mass": 4.0e4, "m_plane0": 4.0e4, "xcg": 0.1, "x_plane": 0.1, "x_load0": 0.83, "m_load": 0.0,
+          "t_load0": 100.0, "t_load_out": 101.0, "fuel_rate": 0.5, "pla": 0.6, "load_exit": 0.0,
+          "trim_de": -0.02, "alpha_trim": 0.05}
+
+
+def flight_segments(m, lengths, dt, seed):
+    """Smooth random channels about FLIGHT's values (a tenth of a radian, a percent of the
+    others), every exogenous, first-sample, output and signal channel; the trim-table row."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, n in enumerate(lengths):
+        t = 0.3 * i + dt * np.arange(n)
+        seg = {"t": t}
+        for c in dict.fromkeys(m.exo + m.first_sample_channels() + m.outputs + m.signals):
+            f, ph = rng.uniform(0.2, 1.5), rng.uniform(0, 6)
+            base = FLIGHT.get(c, 0.0)
+            amp = 0.01 * base if base and c not in ("alpha", "theta", "trim_de") else 0.02
+            seg[c] = base + amp * (np.sin(f * t + ph) + 0.3 * np.sign(np.sin(2.1 * f * t)))
+        seg[TRIM_ROW] = {r.column: FLIGHT.get(r.column, 0.02) for r in m.spec.references.values() if r.column}
+        out.append(seg)
+    return out
+
+
 def compare(m, data, theta):
     """Numpy generic integration against the kernel: worst relative difference."""
     m.system.linear_fast_path = False
-    kernel = compiled.Kernel(m.spec)
+    kernel = compiled.Kernel(m.spec, m.system)
     m.system.kernel = None
     ref = m.simulate(theta, data)
     m.system.kernel = kernel
@@ -73,14 +102,15 @@ def compare(m, data, theta):
     assert not ref.diverged.any()
     assert np.array_equal(ref.diverged, new.diverged)
     worst = 0.0
-    pairs = [(ref.y, new.y), (ref.x, new.x)] + [(ref.definitions[k], new.definitions[k][..., None])
-                                                 for k in ref.definitions]
+    pairs = [(ref.y, new.y), (ref.x, new.x)]
+    for group in ("definitions", "coefficients"):
+        a, b = getattr(ref, group), getattr(new, group)
+        assert set(a) == set(b), group
+        pairs += [(a[k][..., None], b[k][..., None]) for k in a]
     for a, b in pairs:
-        a = a if a.ndim == 4 else a[..., None]
         assert np.array_equal(np.isnan(a), np.isnan(b))
         scale = np.nanmax(np.abs(a), axis=(0, 1, 2)) + 1e-300
         worst = max(worst, float(np.nanmax(np.abs(a - b) / scale, initial=0.0)))
-    assert set(new.definitions) == set(ref.definitions)
     return worst
 
 
@@ -122,10 +152,12 @@ c = "clip(x3, -0.04, 0.04) + min(x1, x2, 0.01) - max(x1, -x2) + sign(x2) * 0.01"
 e = "exp(-x1**2) + log(1 + x3**2) + sqrt(abs(x2)) + x1**3 + abs(x2)**1.7 + abs(x1)**0.5"
 f = "atan(x1) + atan2(x2, 1 + x1) + hypot(x1, x3) + asin(0.5 * tanh(x3)) + acos(0.5 * tanh(x1))"
 g = "tan(0.3 * x2) + (x1 < x2 or x3 != 0) - (x1 <= x3) + (x2 == x2) + 0.1 * s + 0.01 * t"
+dd = "delay(u, 0.07) + delay(s * v, p4 * 0.1)"
+sd = "delay(x1 + a, 0.13) + delay(x2, 0.025 + 0.01 * s) + delay(x3 * u, p2 * 0.02)"
 [states]
 x1 = "x2"
-x2 = "-p1 * x1 - p2 * x2 + p3 * a + 0.1 * b + c / (1 + x3**2)"
-x3 = "-x3 / p4 + 0.05 * e + 0.02 * f - 0.01 * g + 0.02 * v"
+x2 = "-p1 * x1 - p2 * x2 + p3 * a + 0.1 * b + c / (1 + x3**2) + 0.3 * sd"
+x3 = "-x3 / p4 + 0.05 * e + 0.02 * f - 0.01 * g + 0.02 * v + 0.1 * dd"
 [outputs]
 y1 = "x1"
 y2 = "a + b * c"
@@ -150,25 +182,48 @@ def test_every_operator_function_table_method_and_hold_agrees(method, hold):
     assert compare(m, data, theta) < REL
 
 
-def test_unsupported_models_are_named_refused_when_asked_and_left_on_numpy(monkeypatch):
-    aircraft = [p for p in model_files() if 'kind = "aircraft"' in p.read_text()]
-    assert aircraft
-    for p in aircraft:
-        why = compiled.unsupported(load_model(p).spec)
-        assert why is not None and "aircraft" in why
-    delayed = EVERY_OP.format(method="rk4", hold="linear").replace('"x2"\nx2 =', '"delay(x2, 0.1)"\nx2 =', 1)
-    assert "delay()" in compiled.unsupported(model_from_text(delayed).spec)
-    asked = delayed.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "compiled"')
-    with pytest.raises(TsidError, match=r"backend = 'compiled' does not support delay\(\)"):
-        model_from_text(asked, "m.toml")
+def aircraft_texts() -> list[tuple[str, str]]:
+    """(label, text) of every aircraft model: the repository's files, the tests' C-160 (with
+    and without position), its body-axes form, and the docs' complete aircraft examples."""
+    out = [(p.name, p.read_text()) for p in model_files() if 'kind = "aircraft"' in p.read_text()]
+    out += [("test-c160", AIRCRAFT.format(position="false")), ("test-c160-position", AIRCRAFT.format(position="true"))]
+    out += [(f"docs-{i}", b) for i, b in enumerate(docs_models()) if 'kind = "aircraft"' in b]
+    return out
+
+
+@pytest.mark.parametrize("label,text", aircraft_texts(), ids=lambda v: v if len(v) < 40 else "")
+def test_every_aircraft_model_agrees_with_numpy(label, text):
+    path = next((p for p in model_files() if p.name == label), None)
+    m = load_model(path) if path else model_from_text(text, f"{label}.toml")
+    assert compiled.unsupported(m.spec) is None
+    data = m.prepare(flight_segments(m, [120, 87], 0.02, 5))
+    rng = np.random.default_rng(6)
+    theta = m.theta0 * (1 + 0.01 * rng.standard_normal((3, len(m.theta0))))
+    assert compare(m, data, theta) < REL
+
+
+def test_the_backend_switch_for_both_kinds(monkeypatch):
+    """TSID_BACKEND and [options] backend choose the kernel for either kind; what the backend
+    cannot run (a delay inside a delay's argument, which the numpy runtime refuses too) is
+    named; an unknown backend is a user error."""
+    text = EVERY_OP.format(method="rk4", hold="linear")
+    nested = text.replace('[definitions]\n', '[definitions]\nlagged = "delay(u, 0.1)"\n', 1).replace(
+        '"x2"\nx2 =', '"delay(lagged + x1, 0.1)"\nx2 =', 1)
+    assert "delay() inside" in compiled.unsupported(spec_from_text(nested))
+    truth = ROOT / "pipelines" / "transall" / "truth.toml"
+    assert load_model(truth).system.kernel is None                     # numpy is the default
+    asked = EVERY_OP.format(method="rk4", hold="linear").replace('input_hold = "linear"',
+                                                                   'input_hold = "linear"\nbackend = "compiled"')
+    assert model_from_text(asked).backend == "compiled"
     monkeypatch.setenv("TSID_BACKEND", "compiled")
-    assert model_from_text(delayed).system.kernel is None
-    assert model_from_text(EVERY_OP.format(method="rk4", hold="linear")).system.kernel is not None
+    assert load_model(truth).backend == "compiled"
+    assert load_model(truth).use_backend("numpy").backend == "numpy"
+    assert model_from_text(text).system.kernel is not None
     monkeypatch.setenv("TSID_BACKEND", "fortran")
     with pytest.raises(TsidError, match="TSID_BACKEND"):
-        model_from_text(delayed)
+        model_from_text(text)
     with pytest.raises(TsidError, match=r"\[options\] backend = 'fast'"):
-        model_from_text(delayed.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "fast"'))
+        model_from_text(text.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "fast"'))
 
 
 def test_kernels_are_cached_on_disk_by_source_hash(cache):

@@ -161,10 +161,14 @@ def unsupported(spec: Spec) -> str | None:
         ac = spec.aircraft
         exprs += [*ac.mass.values(), *(e.thrust for e in ac.engines), *ac.wind.values(),
                   *(n for terms in ac.aero.values() for n in terms.values())]
+    delayed: set[str] = set()                 # definitions that read a delay, directly or not
+    for k, e in spec.definitions.items():
+        if any(n.op == "delay" or (n.op == "name" and n.value in delayed) for n in walk(e)):
+            delayed.add(k)
     for e in exprs:
         for n in walk(e):
-            if n.op == "delay" and any(m.op == "delay" for a in n.args for m in walk(a)):
-                return "a delay() inside another delay()'s argument"
+            if n.op == "delay" and any(m.op == "name" and m.value in delayed for m in walk(n.args[0])):
+                return "a delay() inside another delay()'s argument (through a definition)"
     return None
 
 
