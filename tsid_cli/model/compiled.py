@@ -73,16 +73,49 @@ def _sign(a):
     return a
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _below(grid, x):
+    lo = 0
+    hi = grid.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if grid[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo - 1
+
+
 @njit(cache=True, error_model="numpy")
 def _interp1(xg, yg, x):
-    return np.interp(x, xg, yg)
+    n = xg.shape[0]
+    if x != x:
+        return x
+    if x < xg[0]:
+        return yg[0]
+    if x >= xg[n - 1]:
+        return yg[n - 1]
+    j = _below(xg, x)
+    if xg[j] == x:
+        return yg[j]
+    slope = (yg[j + 1] - yg[j]) / (xg[j + 1] - xg[j])
+    r = slope * (x - xg[j]) + yg[j]
+    if r != r:
+        r = slope * (x - xg[j + 1]) + yg[j + 1]
+        if r != r and yg[j] == yg[j + 1]:
+            r = yg[j]
+    return r
 
 
 @njit(cache=True, error_model="numpy")
 def _cell(grid, x):
     n = grid.shape[0]
-    xc = min(max(x, grid[0]), grid[n - 1])
-    i = np.searchsorted(grid, xc, side="right") - 1
+    xc = x
+    if xc < grid[0]:
+        xc = grid[0]
+    if xc > grid[n - 1]:
+        xc = grid[n - 1]
+    i = n - 1 if xc != xc else _below(grid, xc)
     i = min(max(i, 0), n - 2)
     return i, (xc - grid[i]) / (grid[i + 1] - grid[i])
 
