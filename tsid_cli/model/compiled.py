@@ -362,16 +362,16 @@ class Gen:
     def delays(self) -> None:
         """The state-dependent delays at this point of the stage: the argument's value is
         recorded at each sample (stage c = 0, `rec`) in the member's history H [N, nsd] and read
-        back linearly interpolated tau (tn [nsd], in samples) earlier; within the current step
-        (tau shorter than the stage's offset) between the sample and the stage's own value: the
-        runtime's rule (compiler._state_delay_step)."""
+        back linearly interpolated tau (tn [n_delays], in samples) earlier; within the current
+        step (tau shorter than the stage's offset) between the sample and the stage's own value:
+        the runtime's rule (compiler._state_delay_step)."""
         for j, i in enumerate(self.state_delays):
             val = self.let(f"_val{i}", self.em(fold(self.b.delays[i].arg)))
             d = self.var(f"_d{i}")
             self.stage += [
                 "    if rec:",
                 f"        H[k, {j}] = {val}",
-                f"    f = max(k + c - tn[{j}], 0.0)",
+                f"    f = max(k + c - tn[{i}], 0.0)",
                 "    fk = min(f, k + 0.0)",
                 "    i0 = int(fk)",
                 "    fr = fk - i0",
@@ -437,8 +437,11 @@ def kernel_source(spec: Spec, system=None) -> str | None:
              *(f"        dv[{j}] = {e}" for j, e in enumerate(detail)),
              "        pass",
              "    return", "", ""]
-    lines += _driver(method, hold, len(dx), len(ys), len(detail), g.nw, len(g.data_delays),
-                     len(g.state_delays))
+    lines += ['@njit(cache=True, error_model="numpy")', "def data_delays(w, p, t, out):",
+              *(f"    out[{j}] = {g.em(fold(system.b.delays[i].arg))}" for j, i in enumerate(g.data_delays)),
+              "    return", "", ""]
+    lines += _driver(method, hold, len(dx), len(ys), len(detail), g.nw, g.data_delays,
+                     len(g.state_delays), len(system.b.delays))
     return "\n".join(lines) + "\n"
 
 
@@ -452,13 +455,16 @@ def _window(hold: str, c: float) -> str:
     return "w0" if c == 0.0 else "w1"
 
 
-def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, ndd: int, nsd: int) -> list[str]:
+def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, data: list[int], nsd: int,
+            n_delays: int) -> list[str]:
     """The integration loop: every member, the method's stages with the hold's stage inputs. The
     outputs at sample k come from the stage at c = 0 of step k where that stage reads the
-    sample's inputs (linear and zoh holds), else from a call of their own after it; `ndd`
-    data-only delays per member (DD [M, N, ndd]) extend the exogenous vector, `nsd` state delays
-    keep a history per member (TN [M, nsd] delay times in samples)."""
+    sample's inputs (linear and zoh holds), else from a call of their own after it. TN
+    [M, n_delays] are the delay times in samples; the data-only delays (`data`: their indices)
+    extend the exogenous vector, from each member's series of their arguments at the samples
+    interpolated tau earlier (system._data_delays' rule); `nsd` state delays keep a history."""
     own_call = hold == "average"
+    ndd = len(data)
     nwt = nw + ndd
 
     def call(w: str, c: float, xs: str, kk: str, mode: str, rec: str) -> str:
@@ -487,7 +493,7 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, ndd: int
               "rk2": [("h2", 0.0), (None, 0.5)], "euler": [(None, 0.0)]}[method]
     body = [
         '@njit(cache=True, error_model="numpy")',
-        "def run(theta, E, DD, TN, t0, dt, x0, n, detail):",
+        "def run(theta, E, TN, t0, dt, x0, n, detail):",
         "    B = theta.shape[0]",
         "    S, N, nw = E.shape",
         "    M = B * S",
@@ -504,6 +510,9 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, ndd: int
         f"    wm = np.empty({nwt})",
         *([f"    w0 = np.empty({nwt})", f"    w1 = np.empty({nwt})"] if ndd else []),
         f"    H = np.zeros((N, {max(nsd, 1)}))",
+        f"    Dm = np.empty((N, {ndd}))",
+        f"    DS = np.empty((N, {ndd}))",
+        f"    dsv = np.empty({ndd})",
         "    h = dt",
         "    h2 = 0.5 * dt",
         "    h6 = dt / 6.0",
@@ -513,9 +522,20 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, ndd: int
         "        p = theta[m // S]",
         "        T0 = t0[s]",
         "        Es = E[s]",
-        "        Dm = DD[m]",
         "        tn = TN[m]",
         "        ns = n[s]",
+        *([] if not ndd else [
+            "        for k in range(N):",
+            "            data_delays(Es[k], p, T0 + (k + 0.0) * h, dsv)",
+            f"            for j in range({ndd}):",
+            "                DS[k, j] = dsv[j]",
+            "        for k in range(N):",
+            *(ln for j, i in enumerate(data) for ln in (
+                f"            f = min(max(k - tn[{i}], 0.0), N - 1.0)",
+                "            i0 = int(f)",
+                "            fr = f - i0",
+                "            i1 = min(i0 + 1, N - 1)",
+                f"            Dm[k, {j}] = DS[i0, {j}] + fr * (DS[i1, {j}] - DS[i0, {j}])"))]),
         f"        for j in range({nx}):",
         "            x[j] = x0[m, j]",
         "        for k in range(N):",
@@ -632,17 +652,16 @@ class Kernel:
                                    col, np.ascontiguousarray(n, dtype=np.int64))
 
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
-            n: np.ndarray, detail: bool, DD: np.ndarray | None = None, TN: np.ndarray | None = None
+            n: np.ndarray, detail: bool, TN: np.ndarray | None = None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
         also past its segment's n samples; nd the `detail_names`), first [M] sample of
-        divergence (N: none). DD [M, N, ndd] the data-only delays' values at the samples and
-        TN [M, nsd] the state delays' times in samples (System._compiled computes both)."""
+        divergence (N: none). TN [M, n_delays]: each member's delay times in samples
+        (System._compiled computes them as the runtime does)."""
         mod = self.module()
-        M, N = theta.shape[0] * E.shape[0], E.shape[1]
-        DD = np.zeros((M, N, 0)) if DD is None else np.ascontiguousarray(DD, dtype=float)
+        M = theta.shape[0] * E.shape[0]
         TN = np.zeros((M, 0)) if TN is None else np.ascontiguousarray(TN, dtype=float)
-        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float), DD, TN,
+        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float), TN,
                        np.ascontiguousarray(t0, dtype=float), float(dt),
                        np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
                        bool(detail and self.detail_names))

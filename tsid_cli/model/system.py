@@ -371,25 +371,18 @@ class System:
 
     def _compiled(self, theta, E, t0, dt, n, x0, detail) -> SimResult:
         """The generic integration by the compiled kernel (compiled.py): same members, same
-        order, masked in the kernel as `_package` masks. The delays' set-up is this runtime's:
-        delay times per member (from parameters, or signals at each segment's first sample) and
-        the data-only delays' values at every sample."""
+        order, masked in the kernel as `_package` masks. The delay times per member are this
+        runtime's (from parameters, or signals at each segment's first sample)."""
         B = theta.shape[0]
         S, N, _ = E.shape
         M = B * S
-        DD = TN = None
+        TN = None
         if self.delays:
             seg = np.tile(np.arange(S), B)
-            v, ctx = self.fresh(np.repeat(theta, S, axis=0))
-            Et = np.ascontiguousarray(E.transpose(1, 2, 0))[:, :, seg]      # [N, nw, M]
-            t0M = t0[seg].astype(float)
-            self.first_sample_taus(v, Et[0], t0M)
-            Dt = self._data_delays(v, ctx, Et, t0M, dt, N, seg)             # [N, ndd, M] or None
-            if Dt is not None:
-                DD = Dt.transpose(2, 0, 1)
-            TN = np.stack([np.broadcast_to(v[d.tau_slot] / dt, (M,)) for d in self.delays if not d.data]
-                          + [np.zeros(M)], axis=1)[:, :-1]
-        X, Y, D, first = self.kernel.run(theta, E, t0, dt, x0.reshape(M, -1), n, detail, DD, TN)
+            v, _ = self.fresh(np.repeat(theta, S, axis=0))
+            self.first_sample_taus(v, E[seg, 0, :].T, t0[seg].astype(float))
+            TN = np.stack([np.broadcast_to(v[d.tau_slot] / dt, (M,)) for d in self.delays], axis=1)
+        X, Y, D, first = self.kernel.run(theta, E, t0, dt, x0.reshape(M, -1), n, detail, TN)
         groups: dict[str, dict[str, np.ndarray]] = {"definitions": {}, "coefficients": {}}
         if detail and D.shape[2]:
             for i, (g, k) in enumerate(self.kernel.detail_names):
