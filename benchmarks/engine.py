@@ -13,10 +13,14 @@ HFB-320 state-space model (nonlinear: the generic integration) simulated by the 
 by the compiled backend (tsid_cli/model/compiled.py) at batch 1, 64, 256, 1024, 4096 (us per
 member-step), the kernel's cold compile and warm load (fresh processes, empty and filled
 TSID_CACHE), and one HFB-320 output-error fit on the sample log with each backend (and with the
-exact sensitivities of the compiled backend instead of forward differences); and a numba
-prototype of the 6-DoF equations above (the same scalar equations, jitted by hand: what a compiled
-aircraft kind would cost; the aircraft kind itself stays on numpy).
-Run: .venv/bin/python benchmarks/engine.py [--steps N] [--no-backends]
+exact sensitivities of the compiled backend instead of forward differences); the 6-DoF model
+above on both backends and as a hand-written numba prototype of the same equations. With
+--transall WORK (a workspace of pipelines/transall with calibrate and trim, e.g. from `tsid run
+pipelines/transall --work WORK`): the aircraft files pipelines/transall/simulator.toml (full
+6-DoF, delays) and point-short-period-lag.toml (reduced form, delays) simulated on a calibrated
+elevator 3-2-1-1 at batch 1, 30, 256 on both backends (agreement and us per member-step), the
+simulator kernel's cold compile and warm load, and the point fit of the reduced-form model on
+that segment with each backend.
 """
 
 from __future__ import annotations
@@ -344,11 +348,13 @@ def backends(steps: int) -> None:
 
 
 def six_dof_numba(steps: int) -> None:
-    """The 6-DoF equations of rhs_scalar jitted by numba (parameters as an array), RK4 with linear
-    hold over every member: checked against the engine, then timed against it."""
+    """The 6-DoF model on the compiled backend and its equations (rhs_scalar) jitted by hand
+    (parameters as an array), RK4 with linear hold over every member: both checked against the
+    numpy engine, then timed against it."""
     import numba
 
     rhs = numba.njit(cache=False, error_model="numpy")(_rhs_nb)
+    os.environ.setdefault("TSID_CACHE", tempfile.mkdtemp(prefix="tsid-bench-cache-"))
 
     @numba.njit(cache=False, error_model="numpy")
     def run(X0, W, P, dt):
@@ -384,8 +390,16 @@ def six_dof_numba(steps: int) -> None:
     eng = m.simulate(m.theta0, data, detail=False).x[0, 0]
     err = np.max(np.abs(eng - got) / (np.abs(eng).max(axis=0) + 1e-9))
     assert err < 1e-9, f"numba prototype and engine disagree ({err:.2e})"
-    print(f"\n6-DoF aircraft: numba prototype of the same equations (checked to {err:.1e}; compile {compile_s:.1f} s)")
-    print(f"{'batch':>6} {'engine us/member-step':>22} {'numba us/member-step':>21} {'engine/numba':>13}")
+    mc = model_from_text(MODEL, "bench.toml").use_backend("compiled")
+    t0 = time.perf_counter()
+    comp = mc.simulate(m.theta0, data, detail=False).x[0, 0]
+    compile_c = time.perf_counter() - t0
+    err_c = np.max(np.abs(eng - comp) / (np.abs(eng).max(axis=0) + 1e-9))
+    print(f"\n6-DoF aircraft: the numpy engine against the compiled backend (agree to {err_c:.1e}; kernel ready "
+          f"in {compile_c:.1f} s) and a hand-written numba prototype of the same equations (checked to {err:.1e}; "
+          f"compile {compile_s:.1f} s)")
+    print(f"{'batch':>6} {'numpy us/member-step':>21} {'compiled us/member-step':>24} {'numpy/compiled':>15} "
+          f"{'prototype us/member-step':>25}")
     rng = np.random.default_rng(0)
     for B in (1, 64, 256, 1024, 4096):
         theta = m.theta0 * (1 + 0.05 * rng.standard_normal((B, len(m.theta0))))
@@ -398,9 +412,100 @@ def six_dof_numba(steps: int) -> None:
         e = (time.perf_counter() - t0) / reps / (B * (n - 1))
         t0 = time.perf_counter()
         for _ in range(3):
+            mc.simulate(theta, data, detail=False)
+        k = (time.perf_counter() - t0) / 3 / (B * (n - 1))
+        t0 = time.perf_counter()
+        for _ in range(3):
             run(X0, W, theta, dt)
         c = (time.perf_counter() - t0) / 3 / (B * (n - 1))
-        print(f"{B:>6} {e * 1e6:>22.3f} {c * 1e6:>21.3f} {e / c:>13.1f}")
+        print(f"{B:>6} {e * 1e6:>21.3f} {k * 1e6:>24.3f} {e / k:>15.1f} {c * 1e6:>25.3f}")
+
+
+TRANSALL = Path(__file__).resolve().parents[1] / "pipelines" / "transall"
+LOAD_AC = """
+import sys, time, numpy as np
+sys.path.insert(0, {bench!r})
+from engine import elevator_3211
+from tsid_cli.model import load_model
+m = load_model({path!r}).use_backend("compiled")
+segs, names = elevator_3211({work!r})
+data = m.prepare([{{k: (v[:3] if hasattr(v, "shape") else v) for k, v in segs[0].items()}}], names=names)
+t0 = time.perf_counter()
+m.simulate(m.theta0, data)
+print(time.perf_counter() - t0)
+"""
+
+
+def elevator_3211(work: Path | str, flight: str | None = None):
+    """The first elevator 3-2-1-1 of the workspace's trim table (of `flight` if given), its
+    calibrated samples with the trim-table row; ([segment], [name])."""
+    import pandas as pd
+
+    from tsid_cli.model import TRIM_ROW
+
+    work = Path(work)
+    table = pd.read_parquet(work / "trim" / "segments.parquet")
+    table = table[(table.kind == "elevator_3211") & ((table.flight == flight) if flight else True)]
+    row = table.iloc[0].to_dict()
+    df = pd.read_parquet(work / "calibrate" / f"{row['flight']}.parquet")
+    keep = (df.t >= row["t0"] - 1e-6) & (df.t <= row["t1"] + 1e-6)
+    seg = {c: df[c].to_numpy(dtype=float)[keep] for c in df.columns if df[c].dtype.kind in "fiub"}
+    seg[TRIM_ROW] = row
+    return [seg], [row["segment"]]
+
+
+def transall(work: Path) -> None:
+    """The Transall aircraft files on both backends (see the module docstring)."""
+    from tsid_cli.estimation.problem import fit_options, run_fit
+    from tsid_cli.model import load_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, TSID_CACHE=str(Path(tmp) / "cache"))
+        code = LOAD_AC.format(bench=str(Path(__file__).parent), path=str(TRANSALL / "simulator.toml"), work=str(work))
+        ready = [float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                      check=True).stdout.split()[-1]) for _ in range(3)]
+        print(f"\nsimulator.toml kernel ready in a fresh process: cold (compile) {ready[0]:.2f} s, warm (disk cache) "
+              f"{min(ready[1:]):.2f} s")
+        os.environ["TSID_CACHE"] = env["TSID_CACHE"]
+        segs, names = elevator_3211(work, "rampclosed_h08_v130_f00")
+        for file in ("simulator.toml", "point-short-period-lag.toml"):
+            m = load_model(TRANSALL / file)
+            data = m.prepare(segs, names=names)
+            print(f"\n{file} on {names[0]} ({data.N - 1} steps): numpy runtime against the compiled backend")
+            print(f"{'batch':>6} {'numpy us/member-step':>21} {'compiled us/member-step':>24} {'numpy/compiled':>15} "
+                  f"{'max rel difference':>19}")
+            rng = np.random.default_rng(0)
+            for B in (1, 30, 256):
+                theta = m.theta0 * (1 + 0.01 * rng.standard_normal((B, len(m.theta0))))
+                cost, y = {}, {}
+                for name in ("numpy", "compiled"):
+                    m.use_backend(name)
+                    m.simulate(theta[:1], data, detail=False)
+                    reps = 3 if (name == "compiled" or B == 1) else 1
+                    t0 = time.perf_counter()
+                    for _ in range(reps):
+                        y[name] = m.simulate(theta, data, detail=False).y
+                    cost[name] = (time.perf_counter() - t0) / reps / (B * (data.N - 1))
+                a = y["numpy"]
+                dev = float(np.nanmax(np.abs(y["compiled"] - a) / (np.nanmax(np.abs(a), axis=(0, 1, 2)) + 1e-300)))
+                print(f"{B:>6} {cost['numpy'] * 1e6:>21.2f} {cost['compiled'] * 1e6:>24.3f} "
+                      f"{cost['numpy'] / cost['compiled']:>15.1f} {dev:>19.1e}")
+        m = load_model(TRANSALL / "point-short-period-lag.toml")
+        fit_s, fits = {}, {}
+        for name in ("numpy", "compiled"):
+            m.use_backend(name)
+            data = m.prepare(segs, names=names)
+            best = np.inf
+            for _ in range(2 if name == "numpy" else 3):
+                t0 = time.perf_counter()
+                fits[name] = run_fit(m, data, fit_options({"input_noise": False}, "bench"), names, segments=segs)
+                best = min(best, time.perf_counter() - t0)
+            fit_s[name] = best
+        a, b = fits["numpy"].result, fits["compiled"].result
+        dev = float(np.max(np.abs(b.value - a.value) / a.std))
+        print(f"point-short-period-lag fit on {names[0]} (best of 2 / 3): numpy {fit_s['numpy']:.3f} s, compiled "
+              f"{fit_s['compiled']:.3f} s, numpy/compiled {fit_s['numpy'] / fit_s['compiled']:.1f}; "
+              f"{a.iterations} / {b.iterations} iterations, estimates {dev:.1e} sigma apart")
 
 
 def _rhs_nb(x, w, P):
@@ -464,6 +569,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--no-backends", action="store_true", help="only the numpy engine against the loops")
+    ap.add_argument("--transall", type=Path, help="a pipelines/transall workspace (calibrate, trim): the aircraft "
+                    "files on both backends")
     args = ap.parse_args()
     dt, n = 0.02, args.steps + 1
     m = model_from_text(MODEL, "bench.toml")
@@ -510,6 +617,8 @@ def main() -> None:
               f"{np_cost / per:>18.1f}")
     if not args.no_backends:
         backends(args.steps)
+    if args.transall:
+        transall(args.transall)
 
 
 if __name__ == "__main__":
