@@ -1,22 +1,27 @@
-"""Compiled backend (numba): a state-space model's equations as one machine-code kernel.
+"""Compiled backend (numba): a model's equations as one machine-code kernel.
 
-`kernel_source(spec) -> str | None` writes Python source for numba from the validated expression
-trees of the spec (never from the file's text: names become generated identifiers, numbers their
-exact repr, functions come from a fixed table), for the state-space kind without `delay(...)`;
-None (with `unsupported(spec)` saying why) otherwise. The kernel integrates every member
-(B parameter vectors x S segments) with the file's Runge-Kutta method and input hold, scalar code
-per member, and evaluates the outputs (and with `detail` the definitions) at every sample, in
-the same operation order as the numpy runtime (system.py), so the two agree to rounding.
-`Kernel(spec)` loads the kernel: compiled once and cached on disk under `cache_dir()`
+`kernel_source(spec, system) -> str | None` writes Python source for numba from the validated
+expression trees of the spec (never from the file's text: names become generated identifiers,
+numbers their exact repr, functions come from a fixed table), for both kinds (the aircraft
+kind's engine equations: compiled_aircraft.py) with `delay(...)`; None (with
+`unsupported(spec)` saying why) otherwise. `Gen` writes one stage function (state derivatives;
+outputs and detail values where asked); the driver integrates every member (B parameter vectors
+x S segments) with the file's Runge-Kutta method and input hold, scalar code per member, in the
+same operation order as the numpy runtime (system.py), so the two agree to rounding. Data-only
+delays are each member's argument series at the samples, interpolated; state delays a per-member
+history (the runtime's rules); their times come from the runtime (System._compiled).
+`Kernel(spec, system)` loads the kernel: compiled once and cached on disk under `cache_dir()`
 (`TSID_CACHE`, else the user's cache folder, `tsid/kernels/<sha256 of the source>.py`), so a
 second process loads machine code instead of compiling. `Kernel.run(theta [B, P], E [S, N, nw],
-t0 [S] s, dt s, x0 [M, nx], n [S], detail) -> X [M, N, nx], Y [M, N, ny], D [M, N, nd],
-first [M]`, masked as system.py's SimResult (a diverged member stops integrating there).
-`Kernel.sensitivities(theta [P], E, t0, dt, x0 [S, nx], S0 [S, nx, nf], cols [nf], n)` gives
-the outputs and their exact derivatives by the parameters `cols`: forward mode through every
-Runge-Kutta stage (`diff` differentiates the expression trees symbolically; the tangents are
-integrated with the states), i.e. the derivative of the discrete simulation, in a second kernel
-compiled and cached the same way.
+t0 [S] s, dt s, x0 [M, nx], n [S], detail, TN [M, n_delays]) -> X [M, N, nx], Y [M, N, ny],
+D [M, N, nd], first [M]`, masked as system.py's SimResult (a diverged member stops integrating
+there); D holds `detail_names` (definitions and variables, coefficients and terms).
+`Kernel.sensitivities(theta [P], E, t0, dt, x0 [S, nx], S0 [S, nx, nf], cols [nf], n)` (where
+`Kernel.sensitive`: the state-space kind without delays) gives the outputs and their exact
+derivatives by the parameters `cols`: forward mode through every Runge-Kutta stage (`diff`
+differentiates the expression trees symbolically; the tangents are integrated with the states),
+i.e. the derivative of the discrete simulation, in a second kernel compiled and cached the same
+way.
 `backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
 `TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
 """
@@ -40,7 +45,8 @@ DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERG
 VERSION = "3"        # bump when the generated code changes meaning: new cache keys
 
 # expression function -> numba-supported scalar function (the same numpy functions the numpy
-# runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf)
+# runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf; tables: np.interp's
+# rule in scalar code, which allocates nothing)
 UNARY = {"abs": "np.abs", "sqrt": "np.sqrt", "exp": "np.exp", "log": "np.log", "sin": "np.sin",
          "cos": "np.cos", "tan": "np.tan", "asin": "np.arcsin", "acos": "np.arccos",
          "atan": "np.arctan", "tanh": "np.tanh", "sign": "_sign"}
