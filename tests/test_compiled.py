@@ -205,7 +205,8 @@ def test_every_aircraft_model_agrees_with_numpy(label, text):
 def test_the_backend_switch_for_both_kinds(monkeypatch):
     """TSID_BACKEND and [options] backend choose the kernel for either kind; what the backend
     cannot run (a delay inside a delay's argument, which the numpy runtime refuses too) is
-    named; an unknown backend is a user error."""
+    named; models with delays or of the aircraft kind have no exact sensitivities (None: the
+    estimator takes differences); an unknown backend is a user error."""
     text = EVERY_OP.format(method="rk4", hold="linear")
     nested = text.replace('[definitions]\n', '[definitions]\nlagged = "delay(u, 0.1)"\n', 1).replace(
         '"x2"\nx2 =', '"delay(lagged + x1, 0.1)"\nx2 =', 1)
@@ -219,6 +220,9 @@ def test_the_backend_switch_for_both_kinds(monkeypatch):
     assert load_model(truth).backend == "compiled"
     assert load_model(truth).use_backend("numpy").backend == "numpy"
     assert model_from_text(text).system.kernel is not None
+    for m in (load_model(truth), model_from_text(text)):             # delays: no exact sensitivities
+        data = m.prepare(flight_segments(m, [30], 0.02, 1))
+        assert m.backend == "compiled" and m.sensitivities(m.theta0, data, [0]) is None
     monkeypatch.setenv("TSID_BACKEND", "fortran")
     with pytest.raises(TsidError, match="TSID_BACKEND"):
         model_from_text(text)
