@@ -191,7 +191,11 @@ def aircraft_texts() -> list[tuple[str, str]]:
     return out
 
 
-@pytest.mark.parametrize("label,text", aircraft_texts(), ids=lambda v: v if len(v) < 40 else "")
+HEAVY = ("truth.toml", "simulator.toml")      # their kernels compile in 15-30 s: in `make bench`
+
+
+@pytest.mark.parametrize("label,text", [pytest.param(*a, marks=pytest.mark.slow) if a[0] in HEAVY else a
+                                        for a in aircraft_texts()], ids=lambda v: v if len(v) < 40 else "")
 def test_every_aircraft_model_agrees_with_numpy(label, text):
     path = next((p for p in model_files() if p.name == label), None)
     m = load_model(path) if path else model_from_text(text, f"{label}.toml")
@@ -295,7 +299,13 @@ def worst_relative(a, b):
     return float(np.nanmax(np.abs(a - b) / scale))
 
 
-INITIAL_PARAM = (EVERY_OP.format(method="rk4", hold="linear").replace("x1 = 0.1\n", 'x1 = "x10"\n')
+def without_delays(text: str) -> str:
+    """EVERY_OP without its delay() definitions (exact sensitivities have no delays)."""
+    lines = [ln for ln in text.splitlines() if not ln.startswith(("dd = ", "sd = "))]
+    return "\n".join(lines).replace(" + 0.3 * sd", "").replace(" + 0.1 * dd", "") + "\n"
+
+
+INITIAL_PARAM = (without_delays(EVERY_OP.format(method="rk4", hold="linear")).replace("x1 = 0.1\n", 'x1 = "x10"\n')
                  .replace("p5 = 2.0\n", "p5 = 2.0\nx10 = 0.1\n"))
 
 
