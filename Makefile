@@ -23,6 +23,7 @@ demo: $(STAMP)
 	@echo "  local derivatives  $(WORK)/point-identify/estimates.parquet, figures in $(WORK)/point-identify/figures/"
 	@echo "  global model       $(WORK)/multipoint-identify/database.toml, figures in $(WORK)/multipoint-identify/figures/"
 	@echo "  increments         $(WORK)/increment-identify/database.toml, figures in $(WORK)/increment-identify/figures/"
+	@echo "The whole report on one page (open it in a browser): $(WORK)/report.html"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

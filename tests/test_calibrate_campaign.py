@@ -99,6 +99,18 @@ def test_pooled_fit_uses_the_excited_flights_and_every_flight_passes(campaign):
     assert {f"{n}.parquet" for n in FLIGHTS} <= set(outcome.outputs)
 
 
+def test_report_shows_every_estimated_error_with_its_sigmas_and_each_flight(campaign):
+    from tsid_cli.report import page
+
+    work, _, report = campaign
+    text = page.section_calibrate(work)
+    est = [e for e in report["errors"] if e["estimated"]]
+    for e in est:
+        assert f"<td>{e['name']}</td>" in text and f"data-v='{float(e['value'])!r}'" in text
+    assert "std_total [in unit]" in text and "rms alpha [deg]" in text and "rms v_tas [m/s]" in text
+    assert text.count("<img ") == len(FLIGHTS)
+
+
 @pytest.mark.parametrize("flight", FLIGHTS)
 def test_corrected_channels_match_the_truth(campaign, flight):
     work, _, _ = campaign

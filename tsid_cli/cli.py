@@ -751,11 +751,53 @@ def run(
         raise
     print_notes(ws)
     print_outcomes(outcomes, as_json)
+    written = write_report(ws)
     if not as_json:
         for o in outcomes:
             if o.status in ("ran", "up to date") and o.stage in AT_END:
                 AT_END[o.stage](ws)
         out.print(f"results: {ws.root} (tsid show STAGE prints a stage's again)", soft_wrap=True)
+        if written:
+            out.print(f"report: {written} (tsid report --open shows it)", soft_wrap=True)
+
+
+def write_report(ws, path: Path | None = None) -> Path | None:
+    """Write the workspace's HTML report after a run; a report that cannot be written is a
+    warning (the stages' results stand), not a failed run."""
+    from .report import page
+
+    try:
+        return page.write(ws, path)
+    except TsidError as e:
+        warn("report", str(e))
+        return None
+
+
+@app.command()
+def report(
+    work: WorkOpt = DEFAULT_WORK,
+    out_file: Annotated[Path | None, typer.Option(
+        "--out", "-o", help="The HTML file to write (default: WORK/report.html).")] = None,
+    open_it: Annotated[bool, typer.Option("--open", help="Open the report in the default browser.")] = False,
+) -> None:
+    """One self-contained HTML page with every stage's results in the workspace (figures embedded).
+
+    Example: tsid report --work tsid-work --open
+
+    Example: tsid report --work ws --out ws-report.html
+    """
+    from .report import page
+    from .workspace import Workspace
+
+    ws = Workspace(work)
+    ws.refuse_file()
+    path = page.write(ws, out_file)
+    out.print(f"report: {path}", soft_wrap=True)
+    if open_it:
+        import webbrowser
+
+        if not webbrowser.open(path.resolve().as_uri()):
+            warn("report", f"no browser to open {path} with; open the file by hand")
 
 
 def show_diagnose(ws) -> None:

@@ -199,8 +199,12 @@ _SHOWN = {"rad": (180.0 / math.pi, "deg"), "rad/s": (180.0 / math.pi, "deg/s"), 
 
 def display(name: str) -> tuple[float, str]:
     """(factor, unit) to show a channel's SI value at the edges (reports, figures, tables)."""
-    u = unit(name)
-    return _SHOWN.get(u, (1.0, u))
+    return shown(unit(name))
+
+
+def shown(si: str) -> tuple[float, str]:
+    """(factor, unit) to show a value in SI unit `si`: rad as deg, rad/s as deg/s, the rest as is."""
+    return _SHOWN.get(si, (1.0, si))
 
 
 def table() -> list[tuple[str, str, str]]:
