@@ -108,7 +108,7 @@ def test_report_shows_every_estimated_error_with_its_sigmas_and_each_flight(camp
     for e in est:
         assert f"<td>{e['name']}</td>" in text and f"data-v='{float(e['value'])!r}'" in text
     assert "std_total [in unit]" in text and "rms alpha [deg]" in text and "rms v_tas [m/s]" in text
-    assert text.count("<img ") == len(FLIGHTS)
+    assert text.count("<img ") == 2 * len(FLIGHTS)     # 7 outputs with residuals: two figures each
 
 
 @pytest.mark.parametrize("flight", FLIGHTS)

@@ -2,5 +2,6 @@
 position error and the air-data computer), the flight-path reconstruction (`reconstruction` the
 model, `sensor_errors` the catalogue of estimable errors, `fitting` the output-error fit,
 `noise` the measured-input noise, `segments` per-segment errors; `compat` holds their public
-names), `apply` (corrected flight channels) and `plots` (residual figures).
+names) and `apply` (corrected flight channels); the residual figures are drawn by
+report/figures.py.
 """

@@ -339,8 +339,9 @@ def section_point_identify(ws) -> str:
         out.append(table([("segment", ""), ("output", ""), ("samples", "1"), ("rms", IN), ("unit", ""),
                           ("Theil", "1")], rows, "fit per output and segment"))
         out.append(_correlations(corr[corr["fit"] == label]))
-        mine = {f"figures/{_file_name(f'{label}_{seg}')}.png" for seg in fit.get("segments", [])}
-        out.append(_figures([p for p in figures_of(ws, "point-identify") if f"figures/{p.name}" in mine],
+        mine = re.compile("|".join(re.escape(_file_name(f"{label}_{seg}")) + r"(-\d+)?\.png"
+                                   for seg in fit.get("segments", [])) or "$^")
+        out.append(_figures([p for p in figures_of(ws, "point-identify") if mine.fullmatch(p.name)],
                             "measured against model, with the residuals"))
     return "".join(out)
 

@@ -71,7 +71,8 @@ COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals 
                    "estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
                    "when not pooled), flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
                    "channels_failed, segments [[t0, t1] s], iterations, converged}}"),
-    "figures": Part("figures/*.png", "figures/<flight>.png: measured and reconstructed outputs"),
+    "figures": Part("figures/*.png", "figures/<flight>.png (-2, ... when split): measured and reconstructed "
+                                     "outputs with residuals"),
 })
 NUMBERS3 = Key("number")
 
@@ -287,12 +288,8 @@ def run(ctx: StageContext) -> None:
         cov = report["covariance"] if cfg["pool"] else report["flights"][name].get("covariance")
         write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}), cov)
         if cfg["figures"]:
-            from ..calibrate.plots import residual_figure
-
-            res, data = fits[name], datas[name]
-            out = ctx.out(f"figures/{name}.png")
-            residual_figure(out, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
-                            data.t, data.z, res.y, data.mask, data.outputs, res.rms, limits)
+            reconstruction_figures(ctx, name, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
+                                   datas[name], fits[name], limits)
         ctx.progress.advance(item=name)
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
@@ -300,6 +297,30 @@ def run(ctx: StageContext) -> None:
     written = [index[p.name] for p in given["tables"] if p.name in index]
     ctx.out("flights.json").write_text(json.dumps(written, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     ctx.rows("flights.json", len(written))
+
+
+FIGURE_POINTS = 2500    # samples drawn per line at most (every k-th valid one)
+
+
+def reconstruction_figures(ctx: StageContext, name: str, title: str, data, res, limits: dict[str, float]) -> None:
+    """Measured against reconstructed outputs with residuals, RMS and limit per output (the
+    figure module's style, report/figures.py): figures/<flight>.png, -2, ... when split."""
+    from ..report.figures import pages, time_histories
+
+    step = max(1, -(-int(data.mask.sum()) // FIGURE_POINTS))
+    keep = np.concatenate([np.flatnonzero(data.mask[s]) + s * data.mask.shape[1] for s in range(data.t.shape[0])])
+    keep = keep[::step]
+    t = data.t.reshape(-1)[keep]
+    z = data.z.reshape(-1, data.z.shape[-1])[keep]
+    y = res.y.reshape(-1, res.y.shape[-1])[keep]
+    outs = [(o, channels.unit(o), z[:, j], y[:, j]) for j, o in enumerate(data.outputs)]
+    stats = [{"rms": res.rms[o], "limit": limits.get(o)} for o in data.outputs]
+    split = pages(len(outs), 0)
+    for i, (ko, _) in enumerate(split):
+        path = ctx.out(f"figures/{name}.png" if i == 0 else f"figures/{name}-{i + 1}.png")
+        time_histories(path, t, [outs[k] for k in ko], [], title + (f" ({i + 1}/{len(split)})" if len(split) > 1
+                                                                    else ""),
+                       stats=[stats[k] for k in ko], labels=("measured", "reconstructed"))
 
 
 def model_error_hints(flights: list, fits: dict, entries: dict[str, list[dict]], cfg: dict,

@@ -27,8 +27,8 @@ gives none), `fits.parquet` (fit, segment, output, n, rms, theil, r: per output 
 units), `correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments
 used), `summary.json` (per fit: model file as the manifest names it, convergence, iterations,
 det R, colored, history, warnings, input-noise std per channel, the reference's source and largest
-deviations), `figures/<fit>_<segment>.png` and `models/<fit>.toml` (the fit's model file with the
-estimates filled in as values, their DEFAULT_SIGMA column as `std` and an [identified] table;
+deviations), `figures/<fit>_<segment>.png` (-2, -3, ... when split) and `models/<fit>.toml` (the
+fit's model file with the estimates filled in as values, their DEFAULT_SIGMA column as `std` and an [identified] table;
 `tsid diagnose --model` takes it).
 """
 
@@ -697,16 +697,25 @@ def _parquet(df, path: Path) -> None:
 
 
 def _figures(ctx: StageContext, fit, label: str) -> None:
+    """Per segment the measured outputs against the model with residuals and fit statistics,
+    then the inputs: figures/<fit>_<segment>.png, and -2, -3, ... when the panels need more
+    than one figure (report.figures.pages)."""
     from ..estimation.problem import _unit_of
-    from ..report.figures import time_histories
+    from ..report.figures import pages, time_histories
 
     r = fit.result
     for s, seg in enumerate(fit.segment_names):
         m = fit.mask[s]
         outs = [(o, _unit_of(o), fit.z[s, m, k], r.y[s, m, k]) for k, o in enumerate(fit.output_names)]
         ins = [(n, _unit_of(n), fit.u[s, m, k]) for k, n in enumerate(fit.input_names)] if fit.u.size else []
+        stats = [{"rms": float(r.rms[s, k]), "theil": float(r.theil[s, k])} for k in range(len(outs))]
         safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{label}_{seg}")
-        time_histories(ctx.out(f"figures/{safe}.png"), fit.t[s, m], outs, ins, title=f"{label}: {seg}")
+        split = pages(len(outs), len(ins))
+        for i, (ko, ki) in enumerate(split):
+            name = safe if i == 0 else f"{safe}-{i + 1}"
+            time_histories(ctx.out(f"figures/{name}.png"), fit.t[s, m], [outs[k] for k in ko], [ins[k] for k in ki],
+                           title=f"{label}: {seg}" + (f" ({i + 1}/{len(split)})" if len(split) > 1 else ""),
+                           stats=[stats[k] for k in ko])
 
 
 def summary(work: Workspace) -> dict[str, Any]:
