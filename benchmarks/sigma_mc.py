@@ -100,7 +100,7 @@ def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.
     est["seed"] = seed
     comp = json.loads((work.stage_dir("calibrate") / "compatibility.json").read_text())
     cal = pd.DataFrame([{"fit": "calibrate", "colored": "bartlett", "parameter": e["name"], "value": e["value"],
-                         "std": e["sigma"], "std_corrected": e["sigma_corrected"], "std_total": e["sigma_total"],
+                         "std": e["std"], "std_corrected": e["std_corrected"], "std_total": e["std_total"],
                          "truth": np.nan, "seed": seed, "free": True} for e in comp["errors"] if e["estimated"]])
     return pd.concat([est, cal], ignore_index=True)
 

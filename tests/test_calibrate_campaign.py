@@ -76,7 +76,7 @@ def test_pooled_sensor_errors_within_two_sigma_of_truth(campaign):
     truth = truth_errors(FLIGHTS[0])
     est = [e for e in report["errors"] if e["estimated"]]
     assert len(est) == 22
-    dev = {e["name"]: (e["value"] - truth[e["name"]]) / e["sigma_total"] for e in est}
+    dev = {e["name"]: (e["value"] - truth[e["name"]]) / e["std_total"] for e in est}
     within = sum(abs(d) <= 2.0 for d in dev.values())
     assert within >= 0.95 * len(dev), {k: round(v, 2) for k, v in dev.items()}
     assert all(abs(d) <= 3.0 for d in dev.values()), {k: round(v, 2) for k, v in dev.items()}
@@ -214,7 +214,7 @@ def test_whole_sample_campaign_as_the_pipeline_runs_it(tmp_path):
     calibrate(work, load_pipeline(PIPE).config["calibrate"])
     report = json.loads((work.stage_dir("calibrate") / "compatibility.json").read_text())
     truth = truth_errors(FLIGHTS[0])
-    dev = [(e["value"] - truth[e["name"]]) / e["sigma_total"] for e in report["errors"] if e["estimated"]]
+    dev = [(e["value"] - truth[e["name"]]) / e["std_total"] for e in report["errors"] if e["estimated"]]
     assert sum(abs(d) <= 2 for d in dev) >= 0.95 * len(dev) and max(map(abs, dev)) <= 3
     assert sorted(report["fit_flights"]) == [
         "geardn_h16_v140_f00", "gearup_h16_v140_f00", "ramp_h08_v130_f00", "rampclosed_h08_v130_f00",

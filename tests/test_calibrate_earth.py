@@ -180,7 +180,7 @@ def test_flat_earth_turns_the_round_earth_into_sensor_errors_and_says_so(ingeste
 
 def test_term_shifts_predict_the_flat_fit(ingested):
     """The first-order shifts that explain the warnings: their sum over the three terms is each
-    estimated bias within 2 sigma_total, the gravity offset's share of bias_az is g0 - g and the
+    estimated bias within 2 std_total, the gravity offset's share of bias_az is g0 - g and the
     transport rate's share of bias_q is -V/R, each to 5 %."""
     from tsid_cli.calibrate import compat
     from tsid_cli.calibrate.apply import Setup, fpr_data
@@ -193,7 +193,7 @@ def test_term_shifts_predict_the_flat_fit(ingested):
     est = {e["name"]: e for e in res.errors() if e["estimated"]}
     for name in ("bias_az", "bias_q", "bias_p"):
         total = sum(v[name] for v in res.term_shifts.values())
-        assert abs(est[name]["value"] - total) < 2 * est[name]["sigma_total"], (name, est[name], total)
+        assert abs(est[name]["value"] - total) < 2 * est[name]["std_total"], (name, est[name], total)
     g_offset = float(np.mean(G0 - normal_gravity(cols["lat"], cols["h"])))
     assert res.term_shifts["gravity offset"]["bias_az"] == pytest.approx(g_offset, rel=0.05)
     v_over_r = float(np.mean(cols["v_tas"])) / earth_radii(LAT0)[0]
@@ -209,8 +209,8 @@ def test_gravity_and_rotation_options_make_the_biases_vanish(ingested):
     est, warnings, doc, flight = calibrated(ingested, gravity="wgs84", earth_rotation=True)
     for name, e in est.items():
         if name.startswith("bias_"):
-            assert abs(e["value"]) < 3 * e["sigma_total"], (name, e)
-    assert abs(est["scale_alpha"]["value"] - 1) < 3 * est["scale_alpha"]["sigma_total"]
+            assert abs(e["value"]) < 3 * e["std_total"], (name, e)
+    assert abs(est["scale_alpha"]["value"] - 1) < 3 * est["scale_alpha"]["std_total"]
     assert not any("matches what the flat-earth model" in w for w in warnings), warnings
     assert doc["earth"] == {"gravity": "wgs84", "earth_rotation": True} and "model_error_hints" not in doc
     assert flight["residual_rms"]["alpha"] < 2 * NOISE["alpha"]

@@ -43,7 +43,7 @@ def test_attas_records_are_kinematically_consistent(tmp_path):
         assert f["residual_rms"]["phi"] < 0.3 * deg and f["residual_rms"]["v_tas"] < 0.2
         est = {e["name"]: e for e in f["errors"] if e["estimated"]}
         for k in ("scale_alpha", "scale_beta"):                 # where the record excites the vane
-            if est[k]["sigma_total"] < 0.03:
+            if est[k]["std_total"] < 0.03:
                 assert 0.75 < est[k]["value"] < 1.25, (name, k, est[k])
         assert abs(est["bias_alpha"]["value"]) < 2 * deg and abs(est["bias_q"]["value"]) < 0.5 * deg
         # attitudes and vanes within 0.2 s; the air-data computer's V and h lag up to a second

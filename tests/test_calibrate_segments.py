@@ -6,7 +6,7 @@ installation, except that the q gyro's bias drifts linearly (`bias_rate`, 4e-4 d
 -0.02 deg/s at the record start to +0.036 deg/s at its end). Calibrated per flight with the
 pipeline's sensor errors, a single q bias cannot follow the drift; with `per_segment =
 ["bias_q"]` each 35 s reconstruction segment gets its own. Measured (seed 160):
-- per-segment bias_q within 1.4 sigma_total of the truth's mean bias over each of the 4 segments;
+- per-segment bias_q within 1.4 std_total of the truth's mean bias over each of the 4 segments;
 - residual RMS theta 0.130 deg and alpha 0.107 deg with one q bias, 0.027 and 0.053 deg with one
   per segment (0.0235 and 0.051 deg on the same flight without drift);
 - the corrected q follows the drift (its error low-passed over 10 s: RMS 4.8e-5 rad/s against
@@ -117,11 +117,11 @@ def test_per_segment_bias_follows_the_drift(drifting, fits):
     assert len(rows) == 4 and all(r["identifiable"] for r in rows)
     assert [[r["t0"], r["t1"]] for r in rows] == flight["segments"]
     truth = drifting / "logs" / "truth" / f"{FLIGHT}.json"
-    dev = [(r["value"] - truth_bias_q(truth, r["t_mid"])) / r["sigma_total"] for r in rows]
+    dev = [(r["value"] - truth_bias_q(truth, r["t_mid"])) / r["std_total"] for r in rows]
     assert sum(abs(d) <= 2.0 for d in dev) >= 0.95 * len(dev), np.round(dev, 2)
     # the drift between segments is resolved many times over, not hidden in wide sigmas
     step = np.diff([r["value"] for r in rows])
-    assert np.all(step > 5 * max(r["sigma_total"] for r in rows)), step
+    assert np.all(step > 5 * max(r["std_total"] for r in rows)), step
 
 
 def test_one_bias_per_flight_leaves_the_drift_in_the_residuals(fits):
@@ -169,7 +169,7 @@ def test_pooled_fit_with_per_segment_errors_and_unexcited_segments(drifting):
     truths = {FLIGHT: drifting / "logs" / "truth" / f"{FLIGHT}.json", CHECK: LOGS / "truth" / f"{CHECK}.json"}
     for f, truth in truths.items():
         assert report["flights"][f]["pass"]
-        dev += [(r["value"] - truth_bias_q(truth, r["t_mid"])) / r["sigma_total"] for r in table[f]["bias_q"]]
+        dev += [(r["value"] - truth_bias_q(truth, r["t_mid"])) / r["std_total"] for r in table[f]["bias_q"]]
     assert sum(abs(d) <= 2.0 for d in dev) >= 0.95 * len(dev), np.round(dev, 2)
     # roll excitation only in the bank-to-bank manoeuvres (55 s and 76 s) of the excited flight:
     # none in the first segment (elevator inputs) and the last (thrust step); the check flight's
@@ -186,7 +186,7 @@ def test_pooled_fit_with_per_segment_errors_and_unexcited_segments(drifting):
     bias_p = next(e["value"] for e in report["errors"] if e["name"] == "bias_p")
     assert np.allclose(check["p"], check["p_meas"] - bias_p)
     good = [r for r in table[FLIGHT]["scale_p"] if r["identifiable"]]
-    assert all(abs(r["value"] - 1.0) < 2.0 * r["sigma_total"] for r in good)
+    assert all(abs(r["value"] - 1.0) < 2.0 * r["std_total"] for r in good)
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -205,7 +205,7 @@ def test_bad_per_segment_names_the_entry(extra, message):
 def test_per_segment_rate_biases_over_the_sample_campaign(tmp_path):
     """The twelve sample logs (constant gyro biases), the pipeline's pooled fit with per-segment
     p and q biases (about 1 to 3 minutes): 34 segments, every one identifiable, every flight
-    passes. Measured: 64 of the 68 values within 2 sigma_total of the truth (94.1 %; a Gaussian
+    passes. Measured: 64 of the 68 values within 2 std_total of the truth (94.1 %; a Gaussian
     scatter puts 3.1 beyond on average), the largest -3.9 (bias_p in the last segment of
     ramp_h08_v130_f00) and -3.2 (bias_q, first segment of gearup_h16_v140_f00)."""
     logs = sorted(LOGS.glob("*.csv.gz"))
@@ -220,7 +220,7 @@ def test_per_segment_rate_biases_over_the_sample_campaign(tmp_path):
         for e in f["segment_errors"]:
             value = np.deg2rad(sensors[e["channel"]]["bias"])
             assert all(r["identifiable"] for r in e["segments"])
-            dev += [(r["value"] - value) / r["sigma_total"] for r in e["segments"]]
+            dev += [(r["value"] - value) / r["std_total"] for r in e["segments"]]
     dev = np.abs(dev)
     assert len(dev) == 68
     assert np.mean(dev <= 2.0) >= 0.9 and dev.max() < 4.5, np.round(np.sort(dev)[-6:], 2)

@@ -137,7 +137,7 @@ def test_reconstruction_recovers_known_sensor_errors():
     assert res.converged
     est = {e["name"]: e for e in res.errors() if e["estimated"]}
     assert set(est) == set(TRUTH)
-    dev = np.array([(est[k]["value"] - v) / est[k]["sigma_total"] for k, v in TRUTH.items()])
+    dev = np.array([(est[k]["value"] - v) / est[k]["std_total"] for k, v in TRUTH.items()])
     assert np.all(np.abs(dev) < 3.0), dict(zip(TRUTH, dev.round(2), strict=True))
     # the input noise is estimated from the data (second differences), close to what was added
     assert np.allclose([res.input_noise[c] for c in compat.INPUTS], NOISE_U, rtol=0.15)

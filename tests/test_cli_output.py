@@ -69,7 +69,7 @@ def test_a_table_wider_than_the_console_is_not_cut(monkeypatch, capsys, columns)
     monkeypatch.setenv("COLUMNS", columns)
     shown = console()
     table = Table(title="sensor errors")
-    for col in ("error", "value", "sigma", "sigma (input noise)", "unit"):
+    for col in ("error", "value", "std", "std_total", "unit"):
         table.add_column(col, no_wrap=True)
     table.add_row("beta0_system_error_of_the_vane", "2.91365e-05", "1.2e-07", "3.4e-07", "rad")
     table.add_row("sb040_flight_with_a_long_name", "-0.000123456", "2e-06", "", "1")

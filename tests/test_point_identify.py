@@ -72,7 +72,7 @@ def test_tc3_estimates_stand_beside_the_published_values(tc3):
     assert fit["reference"]["max_rel_deviation"] < 5e-5
     done = tsid("run", PIPES / "attas-tc3", "--work", tc3)
     assert done.returncode == 0, done.stderr
-    assert "reference" in done.stdout and "dev/sigma" in done.stdout and "Jategaonkar" in done.stdout
+    assert "reference" in done.stdout and "dev/std_total" in done.stdout and "Jategaonkar" in done.stdout
     row = next(line for line in done.stdout.splitlines() if " Ldr " in line)
     assert "1.1452" in row and "1/s^2" in row
 
@@ -97,6 +97,22 @@ def test_tc3_stage_outputs_figures_and_rerun(tc3):
                                                         "correlation.parquet", "summary.json"}
     again = run("attas-tc3", tc3)
     assert [o.status for o in again] == ["up to date", "up to date"]
+
+
+def test_tc3_estimates_say_at_which_flight_condition_they_hold(tc3):
+    """Without a trim stage the condition is the mean of the segments' samples; units in the
+    field metadata; what the records lack (mass, configuration) is NaN."""
+    import pyarrow.parquet as pq
+
+    path = tc3 / "point-identify" / "estimates.parquet"
+    est = pd.read_parquet(path)
+    flights = [pd.read_parquet(tc3 / "ingest" / f"{f}.parquet") for f in ("fAttasAilRud1", "fAttasAilRud2")]
+    for col, channel in (("h", "h"), ("v_tas", "v_tas"), ("mach", "mach"), ("alpha_trim", "alpha")):
+        want = np.mean([f[channel].mean() for f in flights])
+        assert est[col].nunique() == 1 and est[col].iloc[0] == pytest.approx(want, rel=1e-12), col
+    assert est["mass"].isna().all() and (est["load_state"] == "").all()
+    units = {f.name: (f.metadata or {}).get(b"unit", b"").decode() for f in pq.read_schema(path)}
+    assert units["h"] == "m" and units["v_tas"] == "m/s" and units["alpha_trim"] == "rad" and units["mach"] == "1"
 
 
 def test_tc11_both_initial_state_variants(tmp_path):
@@ -320,3 +336,18 @@ def test_reference_naming_an_unknown_parameter_fails_the_run(elv, tmp_path):
            "reference": "ref.toml"}
     with ws.lock(), pytest.raises(TsidError, match=r"ref.toml: \[fits.fit\] values: 'Mqq' is not a parameter"):
         run_stage(ws, stage.plan(ws, cfg, tmp_path), stage.run, force=True)
+
+
+def test_flight_condition_of_a_fit_is_the_mean_over_its_segments_of_the_trim_table():
+    from tsid_cli.stages.point_identify import CONDITION, condition
+
+    table = pd.DataFrame({"segment": ["a", "b", "c"], "h": [2400.0, 2500.0, 9999.0], "v_tas": [100.0, 110.0, 1.0],
+                          "alpha_trim": [0.02, np.nan, 0.5], "load_state": ["none", "dropped", "none"]})
+    samples = [{"h": np.full(5, 1.0), "mach": np.full(5, 0.3)}, {"h": np.full(5, 2.0), "mach": np.full(5, 0.4)},
+               {"h": np.full(5, 3.0)}]
+    got = condition(table, samples, [0, 1])
+    assert set(got) == set(CONDITION)
+    assert got["h"] == 2450.0 and got["v_tas"] == 105.0 and got["alpha_trim"] == 0.02   # the table wins
+    assert got["mach"] == pytest.approx(0.35)          # not in the table: from the samples
+    assert got["load_state"] == "none,dropped" and np.isnan(got["mass"])
+    assert np.isnan(condition(table, samples, [1, 2])["mach"])   # a segment without the channel

@@ -158,8 +158,15 @@ def test_a_missing_number_is_blank_not_nan():
 
 
 def test_compatibility_sigma_keys_of_an_older_file_are_read():
-    old = {"errors": [{"name": "bias_q", "value": 1e-3, "sigma": 1e-5, "sigma_total": 2e-5, "estimated": True}]}
-    assert page._named_sigmas(old)["errors"][0]["std_total"] == 2e-5
+    from tsid_cli.calibrate.compat import current_keys
+
+    old = {"errors": [{"name": "bias_q", "value": 1e-3, "sigma": 1e-5, "sigma_total": 2e-5, "estimated": True}],
+           "flights": {"f": {"segment_errors": [{"name": "bias_q", "sigma_even": 3e-5,
+                                                 "segments": [{"sigma_corrected": 4e-5}]}]}}}
+    new = current_keys(old)
+    assert new["errors"][0]["std_total"] == 2e-5 and new["errors"][0]["std"] == 1e-5
+    seg = new["flights"]["f"]["segment_errors"][0]
+    assert seg["std_even"] == 3e-5 and seg["segments"][0]["std_corrected"] == 4e-5
 
 
 def test_the_page_needs_a_stage_that_ran(tmp_path):

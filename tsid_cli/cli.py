@@ -313,6 +313,10 @@ def calibrate(
     show_calibrate(ws)
 
 
+def _g2(v: float | None) -> str:
+    return "" if v is None else f"{v:.2g}"
+
+
 def show_calibrate(ws) -> None:
     """The sensor errors with their sigmas, per-segment errors, and the residual RMS per flight."""
     from .common.channels import display
@@ -321,25 +325,24 @@ def show_calibrate(ws) -> None:
     report = stage.summary(ws)
     first = next(iter(report.get("flights", {}).values()), {})
     errors = report.get("errors") or first.get("errors", [])
-    table = Table(title=f"sensor errors ({report.get('mode', '')})")
-    for col, just in (("error", "left"), ("value", "right"), ("sigma", "right"), ("sigma (input noise)", "right"),
+    table = Table(title=f"sensor errors ({report.get('mode', '')}; std_total: with the input noise)")
+    for col, just in (("error", "left"), ("value", "right"), ("std", "right"), ("std_total", "right"),
                       ("unit", "left")):
         table.add_column(col, justify=just)
     for e in errors:
         if e["estimated"]:
-            table.add_row(e["name"], f"{e['value']:.5g}", f"{e['sigma']:.2g}" if e["sigma"] is not None else "",
-                          f"{e['sigma_total']:.2g}" if e["sigma_total"] is not None else "", e["unit"])
+            table.add_row(e["name"], f"{e['value']:.5g}", _g2(e["std"]), _g2(e["std_total"]), e["unit"])
     out.print(table)
     if report.get("per_segment"):
-        table = Table(title="per-segment sensor errors (sigma with input noise)")
-        for col in ("flight", "error", "segment", "t (s)", "value", "sigma", "unit", "identifiable"):
-            table.add_column(col, justify="right" if col in ("value", "sigma") else "left")
+        table = Table(title="per-segment sensor errors")
+        for col in ("flight", "error", "segment", "t (s)", "value", "std_total", "unit", "identifiable"):
+            table.add_column(col, justify="right" if col in ("value", "std_total") else "left")
         for flight, f in report["flights"].items():
             for e in f["segment_errors"]:
                 for r in e["segments"]:
-                    sig = f"{r['sigma_total']:.2g}" if r["sigma_total"] is not None else ""
                     table.add_row(flight, e["name"], r["segment"], f"{r['t0']:.1f}-{r['t1']:.1f}",
-                                  f"{r['value']:.5g}", sig, e["unit"], "yes" if r["identifiable"] else "[red]no[/]")
+                                  f"{r['value']:.5g}", _g2(r["std_total"]), e["unit"],
+                                  "yes" if r["identifiable"] else "[red]no[/]")
         out.print(table)
     table = Table(title="compatibility per flight (residual RMS; angles in deg)")
     table.add_column("flight")
@@ -486,8 +489,9 @@ def show_point_identify(ws) -> None:
 
 def print_estimates(summary: dict) -> None:
     """One table per fit: parameter, estimate, the default sigma (point_identify.DEFAULT_SIGMA) and
-    it in % of the value, the Cramer-Rao sigma, unit, flags; with a reference file the Cramer-Rao
-    and default sigmas, the reference value and the deviation in sigmas (std_total)."""
+    it in % of the value, the Cramer-Rao sigma (std), unit, flags; with a reference file std and
+    the default sigma, the reference value and the deviation in std_total; columns named as
+    estimates.parquet names them."""
     from .stages.point_identify import DEFAULT_SIGMA
 
     for fit in summary["fits"]:
@@ -500,9 +504,9 @@ def print_estimates(summary: dict) -> None:
             title = f"{fit['fit']}: {fit['method']}, R^2 {fitted}"
         table = Table(title=title,
                       box=box.SIMPLE_HEAD if ref else box.HEAVY_HEAD, pad_edge=not ref)
-        cols = [("parameter", "left"), ("estimate", "right"), ("sigma CR" if ref else "sigma", "right")]
-        cols += ([("total", "right"), ("reference", "right"), ("dev/sigma", "right")] if ref
-                 else [("sigma %", "right"), ("sigma CR", "right")])
+        cols = [("parameter", "left"), ("estimate", "right"), ("std" if ref else DEFAULT_SIGMA, "right")]
+        cols += ([(DEFAULT_SIGMA, "right"), ("reference", "right"), ("dev/std_total", "right")] if ref
+                 else [(f"{DEFAULT_SIGMA} %", "right"), ("std", "right")])
         cols += [("unit", "left")] + ([("flags", "left")] if flags or not ref else [])
         for col, just in cols:
             table.add_column(col, justify=just, no_wrap=col != "flags")
@@ -635,12 +639,12 @@ def show_increment_identify(ws) -> None:
     doc = increment_summary(ws)
     table = Table(title="increments (each group on its segments, basic model fixed)", box=box.SIMPLE_HEAD)
     for col, just in [("group", "left"), ("effect", "left"), ("parameter", "left"), ("estimate", "right"),
-                      ("sigma", "right"), ("unit", "left")]:
+                      ("std_total", "right"), ("unit", "left")]:
         table.add_column(col, justify=just, no_wrap=True)
     for r in (r for r in doc["increments"] if r["free"]):        # the held ones are in increments.parquet
         sigma = r["std_total"]
         shown = "" if sigma is None or sigma != sigma else f"{sigma:.2g}"
-        table.add_row(r["group"], r["effect"], r["parameter"], f"{r['value']:.5g}", shown, r["unit"] or "-")
+        table.add_row(r["group"], r["effect"], r["parameter"], f"{r['value']:.5g}", shown, r["unit"] or "1")
     out.print(table)
     for r in doc["evidence"]:
         out.print(f"{r['group']}: {r['effect']} {'significant' if r['significant'] else 'not significant'} (LR p "

@@ -4,13 +4,14 @@ The kinematics driven by measured accelerations and rates, fitted by output-erro
 measured air data and attitudes, in modules by concept:
 - `reconstruction`: the model (states, inputs, outputs, `FprData`, `Reconstruction`, `concat`);
 - `sensor_errors`: the catalogue of estimable sensor errors (`Param`, `catalog`, bounds);
-- `fitting`: the fit (`fit` -> `Compatibility`, `sensitivities`);
+- `fitting`: the fit (`fit` -> `Compatibility`, `sensitivities`; `current_keys` reads an older
+  compatibility.json);
 - `noise`: the measured-input noise and its share of the covariance;
 - `segments`: per-segment errors and whether each segment resolves them.
 """
 
 from ..common.signals import shift
-from .fitting import Compatibility, fit, sensitivities
+from .fitting import Compatibility, current_keys, fit, sensitivities
 from .noise import input_noise, input_noise_info
 from .reconstruction import AIR, INPUTS, OUTPUTS, STATES, FprData, Reconstruction, concat, initial_states, kinematics
 from .segments import WEAK_RATIO, even_share, segment_errors
@@ -18,6 +19,6 @@ from .sensor_errors import BOUNDS, DEFAULT_FREE, STATE_UNITS, Param, catalog
 
 __all__ = [
     "AIR", "BOUNDS", "DEFAULT_FREE", "INPUTS", "OUTPUTS", "STATES", "STATE_UNITS", "WEAK_RATIO", "Compatibility",
-    "FprData", "Param", "Reconstruction", "catalog", "concat", "even_share", "fit", "initial_states",
+    "FprData", "Param", "Reconstruction", "catalog", "concat", "current_keys", "even_share", "fit", "initial_states",
     "input_noise", "input_noise_info", "kinematics", "segment_errors", "sensitivities", "shift",
 ]

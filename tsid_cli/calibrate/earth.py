@@ -147,8 +147,8 @@ def hints(errors: list[dict], shifts: dict[str, dict[str, float]], lat: float | 
           rotation: bool) -> list[str]:
     """Warnings for estimated input biases that match what the left-out terms make of them:
     `shifts` {term: {error name: first-order change of its estimate}} (fitting.term_shifts). The
-    biases tested are those whose shifts sum to at least RESOLVED_SIGMA sigma_total from zero;
-    they match when, together, sum ((bias - shift) / sigma_total)^2 stays within the MATCH_LEVEL
+    biases tested are those whose shifts sum to at least RESOLVED_SIGMA std_total from zero;
+    they match when, together, sum ((bias - shift) / std_total)^2 stays within the MATCH_LEVEL
     quantile of chi-square with one degree of freedom per bias (a sensor error that happens to lie
     near one term is not enough: every resolved term must be there). One line per bias; `lat`
     (rad) and `h` (m) describe the flight."""
@@ -158,7 +158,7 @@ def hints(errors: list[dict], shifts: dict[str, dict[str, float]], lat: float | 
     for e in errors:
         name = e["name"]
         parts = {t: v[name] for t, v in shifts.items() if name in v}
-        sigma = e.get("sigma_total") or e.get("sigma")
+        sigma = e.get("std_total") or e.get("std")
         if name not in INPUT_BIASES or not parts or not e.get("estimated") or not sigma:
             continue
         total = sum(parts.values())

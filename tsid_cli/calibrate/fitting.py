@@ -53,17 +53,17 @@ class Compatibility:
                 continue
             out.append({
                 "name": p.name, "channel": p.channel, "kind": p.kind, "value": float(self.value[i]),
-                "sigma": number(self.std[i]) if p.free else None,
-                "sigma_corrected": number(self.std_corrected[i]) if p.free else None,
-                "sigma_total": number(self.std_total[i]) if p.free else None,
+                "std": number(self.std[i]) if p.free else None,
+                "std_corrected": number(self.std_corrected[i]) if p.free else None,
+                "std_total": number(self.std_total[i]) if p.free else None,
                 "unit": p.unit, "estimated": p.free,
             })
         return out
 
     def covariance(self) -> dict | None:
         """Covariance of the whole fit's estimated sensor errors (compatibility.json `covariance`):
-        names, units, and the matrices `corrected` (colored residuals: sigma_corrected's) and
-        `total` (Cramer-Rao plus measured-input noise: sigma_total's), in the errors' units
+        names, units, and the matrices `corrected` (colored residuals: std_corrected's) and
+        `total` (Cramer-Rao plus measured-input noise: std_total's), in the errors' units
         (rad, s, 1, m/s^2, ...). None when nothing is estimated."""
         keep = [i for i, p in enumerate(self.params) if p.free and p.kind != "initial" and not p.segment
                 and p.name not in self.per_segment]
@@ -175,3 +175,16 @@ def sensitivities(model: Reconstruction, theta: np.ndarray, idx: np.ndarray,
     y = dense(model.simulate(batch)[0])
     sens = np.moveaxis(y[1:] - y[0], 0, -1) / step[:, None, None, :]
     return sens * (cols >= 0)[:, None, None, :], cols
+
+
+OLD_KEYS = {"sigma": "std", "sigma_corrected": "std_corrected", "sigma_total": "std_total", "sigma_even": "std_even"}
+
+
+def current_keys(report: dict) -> dict:
+    """A compatibility.json document with today's keys: tsid 0.4 and earlier wrote
+    sigma, sigma_corrected, sigma_total (and sigma_even) for std, std_corrected, std_total."""
+    if isinstance(report, dict):
+        return {OLD_KEYS.get(k, k): current_keys(v) for k, v in report.items()}
+    if isinstance(report, list):
+        return [current_keys(v) for v in report]
+    return report

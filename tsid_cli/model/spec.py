@@ -188,6 +188,14 @@ class Spec:
     includes: list[str] = field(default_factory=list)   # paths of the included files
 
 
+DIMENSIONLESS = ("-", "none", "dimensionless")   # spellings of dimensionless read as "1"
+
+
+def dimensionless(unit: str) -> str:
+    """A parameter's unit with dimensionless spelled one way, "1" (as in every artefact)."""
+    return "1" if unit.strip().lower() in DIMENSIONLESS else unit
+
+
 def load_spec(path: str | Path) -> Spec:
     path = Path(path)
     label = str(path)
@@ -509,7 +517,7 @@ class _Loader:
                     k, self.number(f"{where} value", v["value"]), v.get("free", True),
                     self.number(f"{where} lower", v.get("lower", -math.inf), finite=False),
                     self.number(f"{where} upper", v.get("upper", math.inf), finite=False),
-                    str(v.get("unit", "")), str(v.get("description", "")),
+                    dimensionless(str(v.get("unit", ""))), str(v.get("description", "")),
                     self.number(f"{where} std", v["std"]) if "std" in v else math.nan,
                 )
                 if not isinstance(p.free, bool):

@@ -23,6 +23,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+from ..calibrate.compat import current_keys
 from ..common import channels
 from ..errors import TsidError
 from ..workspace import atomic_write_text
@@ -228,7 +229,7 @@ ERROR_COLUMNS = [("error", ""), ("channel", ""), ("kind", ""), ("value", IN), ("
 
 
 def section_calibrate(ws) -> str:
-    rep = _named_sigmas(_json(ws.stage_dir("calibrate") / "compatibility.json"))
+    rep = current_keys(_json(ws.stage_dir("calibrate") / "compatibility.json"))
     flights = rep.get("flights", {})
     state = "converged" if rep.get("converged", True) else "<span class=fail>NOT converged</span>"
     out = [f"<p>mode {H.escape(str(rep.get('mode', '')))}; {state}; std: Cramer-Rao, std_corrected: for colored "
@@ -254,28 +255,6 @@ def section_calibrate(ws) -> str:
                      rows, "compatibility per flight: residual RMS of the reconstruction"))
     out.append(_figures(figures_of(ws, "calibrate"), "measured against reconstructed, per flight"))
     return "".join(out)
-
-
-def _named_sigmas(rep: dict) -> dict:
-    """compatibility.json's sigma keys under the names of the Parquet tables (std, std_corrected,
-    std_total); a file written before the rename keeps its keys, read both."""
-    def fix(e: dict) -> dict:
-        e = dict(e)
-        for old, new in (("sigma", "std"), ("sigma_corrected", "std_corrected"), ("sigma_total", "std_total")):
-            if old in e and new not in e:
-                e[new] = e.pop(old)
-        return e
-
-    rep = dict(rep)
-    rep["errors"] = [fix(e) for e in rep.get("errors") or []]
-    flights = {}
-    for name, f in rep.get("flights", {}).items():
-        f = dict(f)
-        f["errors"] = [fix(e) for e in f.get("errors", [])]
-        f["segment_errors"] = [{**e, "segments": [fix(r) for r in e["segments"]]} for e in f.get("segment_errors", [])]
-        flights[name] = f
-    rep["flights"] = flights
-    return rep
 
 
 TRIM_COLUMNS = ("flight", "segment", "kind", "t0", "t1", "duration", "channel", "h", "v_tas", "mach", "qbar",
@@ -322,6 +301,8 @@ def section_point_identify(ws) -> str:
         for w in fit.get("warnings", []):
             out.append(f"<p class=warn>{H.escape(str(w))}</p>")
         params = [{k: _rec(v) for k, v in r.items()} for r in est[est["fit"] == label].to_dict("records")]
+        if params:
+            out.append(_condition(params[0]))
         ref = any(p.get("reference") is not None for p in params)
         rows = [[p["parameter"], p.get("kind", ""), (p["value"], "{:.6g}"), *[(p.get(s), "{:.3g}") for s in SIGMAS],
                  (p.get("rel_std"), "{:.3g}"), p.get("unit") or "1", p.get("free"), p.get("flags") or "",
@@ -344,6 +325,20 @@ def section_point_identify(ws) -> str:
         out.append(_figures([p for p in figures_of(ws, "point-identify") if mine.fullmatch(p.name)],
                             "measured against model, with the residuals"))
     return "".join(out)
+
+
+CONDITION = (("h", "h", "m", 1.0, "{:.0f}"), ("v_tas", "V", "m/s", 1.0, "{:.1f}"), ("mach", "Mach", "1", 1.0, "{:.3f}"),
+             ("alpha_trim", "alpha_trim", "deg", 180 / math.pi, "{:.2f}"), ("mass", "mass", "kg", 1.0, "{:.0f}"),
+             ("xcg_mac", "c.g.", "% MAC", 1.0, "{:.1f}"), ("flap_deg", "flap", "deg", 1.0, "{:g}"))
+
+
+def _condition(row: dict) -> str:
+    """The flight condition estimates.parquet gives a fit (its mean over the fit's segments)."""
+    parts = [f"{label} {fmt.format(row[key] * k)}" + ("" if unit == "1" else f" {unit}")
+             for key, label, unit, k, fmt in CONDITION if row.get(key) is not None]
+    parts += [f"{key} {100 * row[key]:.0f} %" for key in ("dsb", "gear", "ramp") if row.get(key)]
+    parts += [f"load {row['load_state']}"] if row.get("load_state") not in (None, "", "none") else []
+    return f"<p>flight condition (mean over the fit's segments): {H.escape(', '.join(parts))}</p>" if parts else ""
 
 
 def _file_name(label: str) -> str:

@@ -67,8 +67,8 @@ SENSOR_ROLES = ("alpha", "beta", "pitot", "accel")
 
 
 COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals per flight, figures", {
-    "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, sigma, sigma_total, unit, "
-                   "estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
+    "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, std, std_corrected, std_total, "
+                   "unit, estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
                    "when not pooled), flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
                    "channels_failed, segments [[t0, t1] s], iterations, converged}}"),
     "figures": Part("figures/*.png", "figures/<flight>.png (-2, ... when split): measured and reconstructed "
@@ -216,7 +216,7 @@ def run(ctx: StageContext) -> None:
             entries[name] = res.errors()
         if per:
             table = compat.segment_errors(res, pooled)
-            even = {e: v["sigma_even"] for e, v in table.items()}
+            even = {e: v["std_even"] for e, v in table.items()}
             segs.update(split_segments(table, chosen, [p.segments for p in parts]))
     fits: dict[str, Any] = {}
     if cfg["pool"]:
@@ -380,11 +380,11 @@ def segment_warnings(table: dict[str, dict]) -> list[str]:
         weak = [r for r in rows if not r["identifiable"]]
         if not weak:
             continue
-        where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, sigma "
-                          f"{'none' if r['sigma_total'] is None else format(r['sigma_total'], '.3g')})" for r in weak)
+        where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, std_total "
+                          f"{'none' if r['std_total'] is None else format(r['std_total'], '.3g')})" for r in weak)
         then = ("the correction interpolates over it from the other segments" if len(weak) < len(rows)
                 else "no segment resolves it: it stays at its nominal value (no correction)")
-        even = "no segment has a finite one" if v["sigma_even"] is None else format(v["sigma_even"], ".3g")
+        even = "no segment has a finite one" if v["std_even"] is None else format(v["std_even"], ".3g")
         out.append(f"per-segment {e} is not identifiable in segment(s) {where}: sigma above {WEAK_RATIO:g} x the "
                    f"sigma of an even share of the fit's information ({even}; no excitation); {then}")
     return out
@@ -570,5 +570,7 @@ def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: d
 
 def summary(work: Workspace) -> dict[str, Any]:
     """compatibility.json of the last run (for the CLI)."""
+    from ..calibrate.compat import current_keys
+
     path = work.stage_dir(STAGE_NAME) / "compatibility.json"
-    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+    return current_keys(json.loads(path.read_text(encoding="utf-8"))) if path.is_file() else {}

@@ -19,7 +19,7 @@ calibration's sensor errors, as point-identify's default) and an [identified] ta
 fit, which sigma `std` holds, segments, condition range of alpha rad, mach, flap rad, h m,
 v_tas m/s), `estimates.parquet` (parameter, kind, value, std, std_corrected, std_calibration,
 std_total_cal, rel_std, unit, free),
-`fits.parquet` (per segment and output, plus 'all': n, rms, theil, r), `summary.json`,
+`fits.parquet` (per segment and output, plus 'all': n, rms, theil, noise_var), `summary.json`,
 `conditions.parquet` (per point fit and guided parameter: its condition alpha rad, mach, h m,
 v_tas m/s, mass kg, xcg_mac % MAC, the point estimate and sigma, the global model's local derivative there and its
 sigma, and the deviation in the two sigmas combined), `guidance.parquet` (per guided parameter
@@ -61,8 +61,9 @@ DATABASE = Artefact("database", "the basic aerodynamic database: a global model 
                       columns={"parameter": "", "kind": "", "value": "", "std": "", "std_corrected": "",
                                "std_calibration": "", "std_total_cal": "", "rel_std": "1", "unit": "",
                                "free": ""}),
-    "fits": Part("fits.parquet", "per segment (and 'all') and output: n, rms (output unit), theil, r",
-                 columns={"segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "r": ""}),
+    "fits": Part("fits.parquet", "per segment (and 'all') and output: n, rms (output unit), theil, "
+                                         "noise_var (R's diagonal, output unit^2)",
+                 columns={"segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "noise_var": ""}),
     "conditions": Part("conditions.parquet", "per point fit and guided parameter: condition, point estimate, the "
                        "global model's local derivative there, both sigmas",
                        columns={"fit": "", "parameter": "", "derivative": "", "alpha": "rad", "mach": "1",
@@ -173,10 +174,10 @@ def run(ctx: StageContext) -> None:
     for s, seg in enumerate(fit.segment_names):
         for k, out in enumerate(fit.output_names):
             rows.append({"segment": seg, "output": out, "n": int(n_seg[s]), "rms": r.rms[s, k],
-                         "theil": r.theil[s, k], "r": r.r[k]})
+                         "theil": r.theil[s, k], "noise_var": r.r[k]})
     for k, out in enumerate(fit.output_names):
         rows.append({"segment": "all", "output": out, "n": int(n_seg.sum()), "rms": r.rms_total[k],
-                     "theil": r.theil_total[k], "r": r.r[k]})
+                     "theil": r.theil_total[k], "noise_var": r.r[k]})
     cond, guide = guidance(ctx, db, fit, table, p)
     tables = {"estimates.parquet": est, "fits.parquet": pd.DataFrame(rows), "conditions.parquet": cond,
               "guidance.parquet": guide}

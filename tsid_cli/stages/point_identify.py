@@ -18,17 +18,20 @@ records that join manoeuvres with time gaps, as the published ATTAS files do),
 `reference` (a TOML file of published values per fit, `read_reference`: the estimates are
 compared with them).
 Makes `estimates` in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value,
-std, std_corrected, colored (its definition), std_input, std_total, std_calibration, std_total_cal, rel_std,
-start, unit, free,
-flags, description; std_input from white noise on the recorded input channels, estimation/inputnoise.py),
-reference and deviation_sigma = (value - reference) / std_total (NaN where the reference file
-gives none), `fits.parquet` (fit, segment, output, n, rms, theil, r: per output and segment, plus segment
-'all'), `residuals.parquet` (fit, segment, t s, output, measured, model, residual; output
-units), `correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments
-used), `summary.json` (per fit: model file as the manifest names it, convergence, iterations,
-det R, colored, history, warnings, input-noise std per channel, the reference's source and largest
-deviations), `figures/<fit>_<segment>.png` (-2, -3, ... when split) and `models/<fit>.toml` (the
-fit's model file with the estimates filled in as values, their DEFAULT_SIGMA column as `std` and an [identified] table;
+std, std_corrected, colored (its definition), std_input, std_total, std_calibration, std_total_cal,
+rel_std, start, unit, free, flags, description; std_input from white noise on the recorded input
+channels, estimation/inputnoise.py; reference and deviation_sigma = (value - reference) /
+std_total, NaN where the reference file gives none; the flight condition the fit holds at,
+CONDITION: h, v_tas, mach, alpha_trim, mass, xcg_mac, flap_deg, dsb, gear, ramp, load_state, units
+in the field metadata), `fits.parquet` (fit, segment, output, n, rms, theil, noise_var: the
+estimated noise variance, R's diagonal, output unit^2; per output and segment, plus segment
+'all'), `residuals.parquet` (fit, segment, t s, output, measured, model, residual; output units),
+`correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments used, with
+the trim table's units), `summary.json` (per fit: model file as the manifest names it,
+convergence, iterations, det R, colored, history, warnings, input-noise std per channel, the
+reference's source and largest deviations), `figures/<fit>_<segment>.png` (-2, -3, ... when
+split) and `models/<fit>.toml` (the fit's model file with the estimates filled in as values,
+their DEFAULT_SIGMA column as `std` and an [identified] table;
 `tsid diagnose --model` takes it).
 """
 
@@ -114,6 +117,9 @@ SEGMENT = {
     "t1": Key("number", unit="s", doc="end (default: the flight's)"),
     "name": Key("string", doc="the segment's label (default flight@t0-t1)"),
 }
+CONDITION = {"h": "m", "v_tas": "m/s", "mach": "1", "alpha_trim": "rad", "mass": "kg", "xcg_mac": "%",
+             "flap_deg": "deg", "dsb": "1", "gear": "1", "ramp": "1", "load_state": ""}  # where a fit's estimates hold
+FALLBACK = {"h": "h", "v_tas": "v_tas", "mach": "mach", "alpha_trim": "alpha", "mass": "mass"}  # from the samples
 ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, with the fits' residuals", {
     "estimates": Part("estimates.parquet", "one row per fit and parameter; value, std .. std_total in the "
                       "parameter's unit", columns={"fit": "", "parameter": "", "kind": "", "value": "", "std": "",
@@ -121,9 +127,10 @@ ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, wit
                                                    "std_calibration": "", "std_total_cal": "",
                                                    "rel_std": "1", "start": "", "unit": "", "free": "",
                                                    "flags": "", "description": "", "reference": "",
-                                                   "deviation_sigma": "1"}),
-    "fits": Part("fits.parquet", "per fit, segment (and 'all') and output: n, rms (output unit), theil, r",
-                 columns={"fit": "", "segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "r": ""}),
+                                                   "deviation_sigma": "1", **CONDITION}),
+    "fits": Part("fits.parquet", "per fit, segment (and 'all') and output: n, rms (output unit), theil, "
+                                         "noise_var (R's diagonal, output unit^2)",
+                 columns={"fit": "", "segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "noise_var": ""}),
     "residuals": Part("residuals.parquet", "measured, model and residual per sample (output units)",
                       columns={"fit": "", "segment": "", "t": "s", "output": "", "measured": "", "model": "",
                                "residual": ""}),
@@ -516,6 +523,7 @@ def run(ctx: StageContext) -> None:
         std_input, std_total = sig["std_input"], sig["std_total"]
         std_cal, std_total_cal = sig["std_calibration"], sig["std_total_cal"]
         ref, dev = reference_columns(refs.get(label), r.names, r.value, std_total, p.get("reference", ""), label)
+        cond = condition(table, segments, rows_of_unit[label])
         for j, name in enumerate(r.names):
             est_rows.append({
                 "fit": label, "parameter": name, "kind": fit.kinds[j], "value": r.value[j],
@@ -525,16 +533,16 @@ def run(ctx: StageContext) -> None:
                 "rel_std": r.rel_std[j],
                 "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
                 "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
-                "reference": ref[j], "deviation_sigma": dev[j],
+                "reference": ref[j], "deviation_sigma": dev[j], **cond,
             })
         n_seg = fit.mask.sum(axis=1)
         for s, seg in enumerate(names):
             for k, out in enumerate(fit.output_names):
                 fit_rows.append({"fit": label, "segment": seg, "output": out, "n": int(n_seg[s]),
-                                 "rms": r.rms[s, k], "theil": r.theil[s, k], "r": r.r[k]})
+                                 "rms": r.rms[s, k], "theil": r.theil[s, k], "noise_var": r.r[k]})
         for k, out in enumerate(fit.output_names):
             fit_rows.append({"fit": label, "segment": "all", "output": out, "n": int(n_seg.sum()),
-                             "rms": r.rms_total[k], "theil": r.theil_total[k], "r": r.r[k]})
+                             "rms": r.rms_total[k], "theil": r.theil_total[k], "noise_var": r.r[k]})
         for s, seg in enumerate(names):
             m = fit.mask[s]
             for k, out in enumerate(fit.output_names):
@@ -573,8 +581,9 @@ def run(ctx: StageContext) -> None:
         "correlation.parquet": pd.DataFrame(corr_rows, columns=["fit", "parameter", "other", "corr"]),
         "segments.parquet": table.drop(columns=["parquet"]),
     }
+    units_of = {"estimates.parquet": CONDITION, "segments.parquet": table_units(ctx.artefacts.get("segments"), table)}
     for name, df in tables.items():
-        _parquet(df, ctx.out(name))
+        _parquet(df, ctx.out(name), units_of.get(name, {}))
         ctx.rows(name, len(df))
     ctx.out("summary.json").write_text(json.dumps({"fits": summary}, indent=2, default=_json_default) + "\n",
                                        encoding="utf-8")
@@ -692,8 +701,43 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _parquet(df, path: Path) -> None:
-    write_parquet(path, df, {"t": channels.unit("t")})
+def _parquet(df, path: Path, units: dict[str, str]) -> None:
+    write_parquet(path, df, {"t": channels.unit("t"), **units})
+
+
+def condition(table, segments: list[dict[str, np.ndarray]], rows: list[int]) -> dict[str, Any]:
+    """The flight condition a fit's estimates hold at (CONDITION, SI units as named there): the
+    mean over its segments of the segment table's values (trim's: at each manoeuvre's start),
+    else of the segments' samples (FALLBACK's channels); a text column's values joined by ','
+    where they differ; NaN (or '') where neither has it."""
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
+
+    out: dict[str, Any] = {}
+    for key in CONDITION:
+        if key in table.columns:
+            vals = table[key].iloc[rows]
+            if not is_numeric_dtype(vals) or is_bool_dtype(vals):
+                out[key] = ",".join(dict.fromkeys(str(v) for v in vals if v is not None and v == v))
+            else:
+                v = vals.to_numpy(dtype=float)
+                out[key] = float(np.nanmean(v)) if np.isfinite(v).any() else np.nan
+        elif key in FALLBACK and all(FALLBACK[key] in segments[j] for j in rows):
+            out[key] = float(np.mean([np.nanmean(segments[j][FALLBACK[key]]) for j in rows]))
+        else:
+            out[key] = "" if CONDITION[key] == "" else np.nan
+    return out
+
+
+def table_units(trim: Found | None, table) -> dict[str, str]:
+    """Column -> unit of the segment table used: the trim table's field metadata, and s for the
+    times."""
+    import pyarrow.parquet as pq
+
+    units = {c: "s" for c in ("t0", "t1", "duration")}
+    if trim is not None and trim["table"]:
+        schema = pq.read_schema(trim["table"][0])
+        units.update({f.name: (f.metadata or {}).get(b"unit", b"").decode() for f in schema if f.metadata})
+    return {c: u for c, u in units.items() if c in table.columns and u}
 
 
 def _figures(ctx: StageContext, fit, label: str) -> None:
