@@ -208,42 +208,49 @@ def candidate_rows(diag: Diagnosis) -> list[dict]:
 
 # -- figures --------------------------------------------------------------------------------------
 def _shown(name: str, values: np.ndarray) -> tuple[str, np.ndarray]:
-    if name in ANGLES:
-        return "deg", values * DEG
-    if name in RATES:
-        return "deg/s", values * DEG
-    return unit_of(name), values
+    """The unit a figure draws a signal in (rad as deg, rad/s as deg/s) and the values in it."""
+    from ..common.channels import shown
+
+    unit = "rad" if name in ANGLES else "rad/s" if name in RATES else unit_of(name)
+    k, drawn = shown(unit)
+    return drawn, values * k
 
 
 def compare_plot(path: Path, title: str, t: np.ndarray, names: list[str], flight: np.ndarray,
                  models: list[tuple[str, np.ndarray, str, str]], inputs: list[tuple[str, np.ndarray]]) -> None:
-    """Stacked time histories: flight (solid black) and models (label, [N, k], colour, style)."""
+    """Stacked time histories: flight (solid black) and models (label, [N, k], colour, style), in
+    the figure style of every stage (report/figures.py)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
+    from ..report.figures import FLIGHT, INPUTS, style
+
     rows = len(names) + len(inputs)
-    fig, axes = plt.subplots(rows, 1, sharex=True, figsize=(7.5, 1.1 * rows + 0.9), squeeze=False)
+    fig, axes = plt.subplots(rows, 1, sharex=True, figsize=(7.5, 1.1 * rows + 1.2), squeeze=False)
     axes = axes[:, 0]
     for k, name in enumerate(names):
         unit, fz = _shown(name, flight[:, k])
-        axes[k].plot(t, fz, color="black", lw=0.9, label="flight")
-        for label, y, colour, style in models:
-            axes[k].plot(t, _shown(name, y[:, k])[1], color=colour, ls=style, lw=1.0, label=label)
-        axes[k].set_ylabel(f"{name}\n[{unit}]", fontsize=7)
+        axes[k].plot(t, fz, label="flight", **FLIGHT)
+        for label, y, colour, line in models:
+            axes[k].plot(t, _shown(name, y[:, k])[1], color=colour, ls=line, lw=1.0, label=label)
+        axes[k].set_ylabel(f"{name}\n[{unit or '1'}]", fontsize=7)
     for j, (name, u) in enumerate(inputs):
         ax = axes[len(names) + j]
         unit, v = _shown(name, u)
-        ax.plot(t, v, color="tab:blue", lw=0.9)
-        ax.set_ylabel(f"{name}\n[{unit}]" if unit else name, fontsize=7)
+        ax.plot(t, v, **INPUTS)
+        ax.set_ylabel(f"{name}\n[{unit or '1'}]", fontsize=7)
     for ax in axes:
-        ax.grid(True, lw=0.3, alpha=0.6)
-        ax.tick_params(labelsize=7)
-    axes[0].legend(loc="upper right", fontsize=6, frameon=False, ncol=3)
+        style(ax)
+    fig.align_ylabels(axes)
     axes[-1].set_xlabel("time [s]", fontsize=8)
     fig.suptitle(title, fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))
+    if names:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper right", ncol=3, fontsize=6, frameon=False,
+                   bbox_to_anchor=(0.98, 1 - 0.28 / fig.get_figheight()))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)

@@ -701,8 +701,8 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _parquet(df, path: Path, units: dict[str, str]) -> None:
-    write_parquet(path, df, {"t": channels.unit("t"), **units})
+def _parquet(df, path: Path, units: dict[str, str] | None = None) -> None:
+    write_parquet(path, df, {"t": channels.unit("t"), **(units or {})})
 
 
 def condition(table, segments: list[dict[str, np.ndarray]], rows: list[int]) -> dict[str, Any]:
