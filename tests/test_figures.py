@@ -20,7 +20,8 @@ def test_pages_keep_every_panel_and_at_most_eight_per_figure(n_out, n_in):
     assert all(2 * len(o) + len(i) <= F.MAX_PANELS for o, i in split)
     assert sorted(k for o, _ in split for k in o) == list(range(n_out))
     assert set(k for _, i in split for k in i) == set(range(n_in))
-    if n_out and n_in <= 4:     # the inputs beside every output
+    assert len(split) == max(1, -(-(2 * n_out + n_in) // F.MAX_PANELS))     # no more figures than needed
+    if n_out and len(split) == -(-n_out // ((F.MAX_PANELS - n_in) // 2 or 1)):   # room for the inputs beside each
         assert all(i == list(range(n_in)) for _, i in split)
 
 

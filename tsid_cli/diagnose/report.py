@@ -438,7 +438,7 @@ def html(doc: dict, figs: list[tuple[str, Path, str]]) -> str:
     parts.append("<h2>How far it shrinks</h2>")
     for e in hf["effects"]:
         parts.append(f"<h3>{H.escape(e['candidate'])}: {H.escape(e['description'])}</h3>")
-        parts.append(_table(["parameter", "value", "sigma (colored)", "unit", "description"],
+        parts.append(_table(["parameter", "value", "std_corrected", "unit", "description"],
                             [[p["parameter"], _num(p["value"], "{:.5g}"), _num(p["std_corrected"], "{:.2g}"),
                               H.escape(p["unit"]), H.escape(p["description"])] for p in e["estimates"]]))
     for which in ("fit", "holdout"):

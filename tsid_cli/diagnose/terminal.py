@@ -113,7 +113,7 @@ def tables(doc: dict) -> list:
     hf = doc["how_far"]
     for e in hf["effects"]:
         t = _table(f"how far: {e['candidate']} (step {e['step']}): {e['description']}",
-                   [("parameter", "left"), ("estimate", "right"), ("sigma", "right"), ("unit", "left")])
+                   [("parameter", "left"), ("estimate", "right"), ("std_corrected", "right"), ("unit", "left")])
         for p in e["estimates"]:
             t.add_row(p["parameter"], _g(p["value"], "{:.5g}"), _g(p["std_corrected"], "{:.2g}"), p["unit"])
         out.append(t)

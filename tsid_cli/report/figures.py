@@ -45,10 +45,10 @@ def break_gaps(t: np.ndarray, *ys: np.ndarray) -> tuple[np.ndarray, ...]:
 
 def pages(n_outputs: int, n_inputs: int, most: int = MAX_PANELS) -> list[tuple[list[int], list[int]]]:
     """(output indices, input indices) per figure, each of at most `most` panels (an output takes
-    two: signal and residual). The inputs go on every figure when they leave room for two
-    outputs; otherwise outputs and inputs fill the figures in order."""
-    if n_outputs and 4 + n_inputs <= most:
-        per = (most - n_inputs) // 2
+    two: signal and residual). The inputs go on every figure when that takes no more figures
+    than filling them in order (outputs, then inputs), which is done otherwise."""
+    per = (most - n_inputs) // 2
+    if n_outputs and per >= 1 and -(-n_outputs // per) <= -(-(2 * n_outputs + n_inputs) // most):
         return [(list(range(i, min(i + per, n_outputs))), list(range(n_inputs))) for i in range(0, n_outputs, per)]
     out, page, used = [], ([], []), 0
     for kind, k, size in [*((0, k, 2) for k in range(n_outputs)), *((1, k, 1) for k in range(n_inputs))]:
