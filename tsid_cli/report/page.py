@@ -142,10 +142,11 @@ def figures_of(ws, stage: str) -> list[Path]:
             if (ws.stage_dir(stage) / n).is_file()]
 
 
-def _figures(paths: list[Path], what: str) -> str:
+def _figures(paths: list[Path], what: str, folded: bool = False) -> str:
+    """The figures under a summary line that folds them (folded: shut at first)."""
     if not paths:
         return ""
-    return f"<details open><summary>{what} ({len(paths)})</summary>" + "".join(
+    return f"<details{'' if folded else ' open'}><summary>{what} ({len(paths)})</summary>" + "".join(
         figure(p, p.stem) for p in paths) + "</details>"
 
 
@@ -253,7 +254,8 @@ def section_calibrate(ws) -> str:
                 "{:.3g}") for n in names]] for flight, f in flights.items()]
     out.append(table([("flight", ""), ("errors", ""), ("result", ""), *[(f"rms {n}", shown[n][1]) for n in names]],
                      rows, "compatibility per flight: residual RMS of the reconstruction"))
-    out.append(_figures(figures_of(ws, "calibrate"), "measured against reconstructed, per flight"))
+    shown = figures_of(ws, "calibrate")
+    out.append(_figures(shown, "measured against reconstructed, per flight", folded=len(shown) > 6))
     return "".join(out)
 
 
