@@ -123,21 +123,40 @@ def console_lines(stderr: str) -> list[str]:
     return [x for x in stderr.splitlines() if ":CONSOLE" in x]
 
 
-@needs_browser
-def test_page_loads_in_chromium_without_console_messages(tc3, tmp_path):
-    rc = chromium("--dump-dom", (tc3 / "report.html").as_uri())
+def loads_with_figures(page_path, shot):
+    """The page loads in Chromium with no console message, its script runs to the end, and a
+    1200 x 3000 screenshot has coloured pixels (the figures' red and blue lines; text is grey)."""
+    rc = chromium("--dump-dom", page_path.as_uri())
     assert rc.returncode == 0, rc.stderr[-2000:]
     assert console_lines(rc.stderr) == []
-    assert 'data-sortable="ready"' in rc.stdout   # the sort script ran to its end
-    shot = tmp_path / "shot.png"
-    chromium(f"--screenshot={shot}", "--window-size=1200,3000", "--hide-scrollbars", (tc3 / "report.html").as_uri())
+    assert 'data-sortable="ready"' in rc.stdout
+    chromium(f"--screenshot={shot}", "--window-size=1200,3000", "--hide-scrollbars", page_path.as_uri())
     import matplotlib.image as mpimg
 
     rgb = mpimg.imread(shot)[..., :3]
     assert rgb.shape[:2] == (3000, 1200)
-    colour = (rgb.max(axis=2) - rgb.min(axis=2)) > 0.3     # the figures' red and blue lines; text is grey
+    colour = (rgb.max(axis=2) - rgb.min(axis=2)) > 0.3
     rows = np.flatnonzero(colour.sum(axis=1) > 0)
     assert colour.sum() > 2000 and rows.size > 500, "no figure drawn in the screenshot"
+
+
+@needs_browser
+def test_page_loads_in_chromium_without_console_messages(tc3, tmp_path):
+    loads_with_figures(tc3 / "report.html", tmp_path / "shot.png")
+
+
+@pytest.mark.slow
+@needs_browser
+def test_the_demo_report_loads_in_chromium(tmp_path):
+    """`make demo`'s run (the whole Transall pipeline, about 10 min on 2 cores) and its report."""
+    rc = tsid("run", TRANSALL, "--work", tmp_path / "w")
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    page_path = tmp_path / "w" / "report.html"
+    assert f"report: {page_path}" in rc.stdout
+    text = page_path.read_text(encoding="utf-8")
+    for stage in ("ingest", "calibrate", "trim", "point-identify", "multipoint-identify", "increment-identify"):
+        assert f"<section id='{stage}'" in text
+    loads_with_figures(page_path, tmp_path / "shot.png")
 
 
 @needs_browser
@@ -150,6 +169,18 @@ def test_a_header_click_sorts_numbers_as_numbers(tmp_path):
     assert console_lines(rc.stderr) == []
     names = re.findall(r"<tr><td>(\w)</td>", rc.stdout)
     assert names[:3] == ["b", "c", "a"], rc.stdout
+
+
+@needs_browser
+def test_numbers_written_as_text_sort_as_numbers_too(tmp_path):
+    """Tables of diagnose's report (embedded as it wrote them) carry no sort key: '10' after '9'."""
+    doc = ("<!DOCTYPE html><html><body><table><thead><tr><th>n</th><th>x</th></tr></thead><tbody>"
+           "<tr><td>a</td><td>10</td></tr><tr><td>b</td><td>9</td></tr><tr><td>c</td><td>-1e-3</td></tr>"
+           f"</tbody></table><script>{page.SORT_JS}document.querySelectorAll('th')[1].click();</script></body></html>")
+    (tmp_path / "t.html").write_text(doc, encoding="utf-8")
+    rc = chromium("--dump-dom", (tmp_path / "t.html").as_uri())
+    assert console_lines(rc.stderr) == []
+    assert re.findall(r"<tr><td>(\w)</td>", rc.stdout) == ["c", "b", "a"], rc.stdout
 
 
 def test_a_missing_number_is_blank_not_nan():

@@ -38,7 +38,8 @@ document.querySelectorAll('table').forEach(function (t) {
     th.addEventListener('click', function () {
       var body = t.tBodies[0], up = th.dataset.dir !== 'up';
       var key = function (r) { var c = r.cells[k]; if (!c) return null; var v = c.dataset.v;
-        if (v !== undefined) return parseFloat(v); var s = c.textContent.trim(); return s === '' ? null : s; };
+        if (v !== undefined) return parseFloat(v); var s = c.textContent.trim();
+        return s === '' ? null : (isNaN(Number(s)) ? s : Number(s)); };
       var rows = Array.prototype.slice.call(body.rows).sort(function (a, b) {
         var x = key(a), y = key(b);
         if (x === null || y === null) return (x === null) - (y === null);
