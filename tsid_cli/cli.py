@@ -492,6 +492,7 @@ def print_estimates(summary: dict) -> None:
     it in % of the value, the Cramer-Rao sigma (std), unit, flags; with a reference file std and
     the default sigma, the reference value and the deviation in std_total; columns named as
     estimates.parquet names them."""
+    from .report.page import condition_text
     from .stages.point_identify import DEFAULT_SIGMA
 
     for fit in summary["fits"]:
@@ -502,8 +503,9 @@ def print_estimates(summary: dict) -> None:
         if fit.get("regression") is not None:
             fitted = ", ".join(f"{e['equation']} {e['r2']:.4f}" for g in fit["regression"] for e in g["equations"])
             title = f"{fit['fit']}: {fit['method']}, R^2 {fitted}"
-        table = Table(title=title,
-                      box=box.SIMPLE_HEAD if ref else box.HEAVY_HEAD, pad_edge=not ref)
+        at = condition_text(fit["estimates"][0]) if fit["estimates"] else ""
+        table = Table(title=title, caption=f"at {at} (mean over the fit's segments)" if at else None,
+                      caption_justify="left", box=box.SIMPLE_HEAD if ref else box.HEAVY_HEAD, pad_edge=not ref)
         cols = [("parameter", "left"), ("estimate", "right"), ("std" if ref else DEFAULT_SIGMA, "right")]
         cols += ([(DEFAULT_SIGMA, "right"), ("reference", "right"), ("dev/std_total", "right")] if ref
                  else [(f"{DEFAULT_SIGMA} %", "right"), ("std", "right")])

@@ -335,13 +335,20 @@ CONDITION = (("h", "h", "m", 1.0, "{:.0f}"), ("v_tas", "V", "m/s", 1.0, "{:.1f}"
              ("xcg_mac", "c.g.", "% MAC", 1.0, "{:.1f}"), ("flap_deg", "flap", "deg", 1.0, "{:g}"))
 
 
-def _condition(row: dict) -> str:
-    """The flight condition estimates.parquet gives a fit (its mean over the fit's segments)."""
+def condition_text(row: dict) -> str:
+    """A fit's flight condition in words from an estimates.parquet row (None or NaN left out):
+    'h 2443 m, V 108.9 m/s, Mach 0.329, alpha_trim 2.12 deg, ...'."""
+    row = {k: _rec(v) for k, v in row.items()}
     parts = [f"{label} {fmt.format(row[key] * k)}" + ("" if unit == "1" else f" {unit}")
              for key, label, unit, k, fmt in CONDITION if row.get(key) is not None]
     parts += [f"{key} {100 * row[key]:.0f} %" for key in ("dsb", "gear", "ramp") if row.get(key)]
     parts += [f"load {row['load_state']}"] if row.get("load_state") not in (None, "", "none") else []
-    return f"<p>flight condition (mean over the fit's segments): {H.escape(', '.join(parts))}</p>" if parts else ""
+    return ", ".join(parts)
+
+
+def _condition(row: dict) -> str:
+    text = condition_text(row)
+    return f"<p>flight condition (mean over the fit's segments): {H.escape(text)}</p>" if text else ""
 
 
 def _file_name(label: str) -> str:
