@@ -237,3 +237,7 @@ def test_user_candidate_figures_and_a_self_contained_report(campaign):
     final = tomllib.loads((out / "model.toml").read_text(encoding="utf-8"))
     assert final["identified"]["effects"] == ["brake_pitch"]
     assert "brake_pitch_dCm" in final["parameters"]
+    r = tsid("report", "--work", "ws", cwd=campaign)          # the workspace's one page holds the diagnosis
+    whole = (campaign / "ws" / "report.html").read_text(encoding="utf-8")
+    assert r.returncode == 0 and "<section id='diagnose'" in whole and "<section id='point-identify'" in whole
+    assert whole.count("data:image/png;base64,") >= len(doc["figures"]) and "https://" not in whole

@@ -768,14 +768,15 @@ def run(
 
 
 def write_report(ws, path: Path | None = None) -> Path | None:
-    """Write the workspace's HTML report after a run; a report that cannot be written is a
-    warning (the stages' results stand), not a failed run."""
+    """Write the workspace's HTML report after a run; a report that cannot be written (an
+    unreadable artefact, or one of an older tsid that lacks a column) is a warning naming it:
+    the stages' results stand, `tsid report` says the same with its exit code."""
     from .report import page
 
     try:
         return page.write(ws, path)
-    except TsidError as e:
-        warn("report", str(e))
+    except (TsidError, KeyError, ValueError, OSError) as e:
+        warn("report", f"not written: {type(e).__name__ + ': ' if not isinstance(e, TsidError) else ''}{e}")
         return None
 
 
