@@ -137,7 +137,7 @@ def loads_with_figures(page_path, shot):
     assert rgb.shape[:2] == (3000, 1200)
     colour = (rgb.max(axis=2) - rgb.min(axis=2)) > 0.3
     rows = np.flatnonzero(colour.sum(axis=1) > 0)
-    assert colour.sum() > 2000 and rows.size > 500, "no figure drawn in the screenshot"
+    assert colour.sum() > 2000 and rows.size > 200, "no figure drawn in the screenshot"  # the links: ~15 rows
 
 
 @needs_browser

@@ -144,11 +144,15 @@ def figures_of(ws, stage: str) -> list[Path]:
 
 
 def _figures(paths: list[Path], what: str, folded: bool = False) -> str:
-    """The figures under a summary line that folds them (folded: shut at first)."""
+    """The figures under a summary line that folds them; folded: only the first shown at first,
+    the others under a second fold."""
     if not paths:
         return ""
-    return f"<details{'' if folded else ' open'}><summary>{what} ({len(paths)})</summary>" + "".join(
-        figure(p, p.stem) for p in paths) + "</details>"
+    first, rest = (paths[:1], paths[1:]) if folded else (paths, [])
+    more = (f"<details><summary>the other {len(rest)}</summary>" + "".join(figure(p, p.stem) for p in rest)
+            + "</details>") if rest else ""
+    return (f"<details open><summary>{what} ({len(paths)})</summary>" + "".join(figure(p, p.stem) for p in first)
+            + more + "</details>")
 
 
 def _json(path: Path) -> Any:
