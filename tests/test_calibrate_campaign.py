@@ -76,7 +76,7 @@ def test_pooled_sensor_errors_within_two_sigma_of_truth(campaign):
     truth = truth_errors(FLIGHTS[0])
     est = [e for e in report["errors"] if e["estimated"]]
     assert len(est) == 22
-    dev = {e["name"]: (e["value"] - truth[e["name"]]) / e["sigma_total"] for e in est}
+    dev = {e["name"]: (e["value"] - truth[e["name"]]) / e["std_total"] for e in est}
     within = sum(abs(d) <= 2.0 for d in dev.values())
     assert within >= 0.95 * len(dev), {k: round(v, 2) for k, v in dev.items()}
     assert all(abs(d) <= 3.0 for d in dev.values()), {k: round(v, 2) for k, v in dev.items()}
@@ -97,6 +97,18 @@ def test_pooled_fit_uses_the_excited_flights_and_every_flight_passes(campaign):
         assert f["residual_rms"]["alpha"] < np.deg2rad(0.08)          # vane noise 0.05 deg / 1.07
         assert (work.stage_dir("calibrate") / "figures" / f"{name}.png").stat().st_size > 10_000
     assert {f"{n}.parquet" for n in FLIGHTS} <= set(outcome.outputs)
+
+
+def test_report_shows_every_estimated_error_with_its_sigmas_and_each_flight(campaign):
+    from tsid_cli.report import page
+
+    work, _, report = campaign
+    text = page.section_calibrate(work)
+    est = [e for e in report["errors"] if e["estimated"]]
+    for e in est:
+        assert f"<td>{e['name']}</td>" in text and f"data-v='{float(e['value'])!r}'" in text
+    assert "std_total [in unit]" in text and "rms alpha [deg]" in text and "rms v_tas [m/s]" in text
+    assert text.count("<img ") == 2 * len(FLIGHTS)     # 7 outputs with residuals: two figures each
 
 
 @pytest.mark.parametrize("flight", FLIGHTS)
@@ -202,7 +214,7 @@ def test_whole_sample_campaign_as_the_pipeline_runs_it(tmp_path):
     calibrate(work, load_pipeline(PIPE).config["calibrate"])
     report = json.loads((work.stage_dir("calibrate") / "compatibility.json").read_text())
     truth = truth_errors(FLIGHTS[0])
-    dev = [(e["value"] - truth[e["name"]]) / e["sigma_total"] for e in report["errors"] if e["estimated"]]
+    dev = [(e["value"] - truth[e["name"]]) / e["std_total"] for e in report["errors"] if e["estimated"]]
     assert sum(abs(d) <= 2 for d in dev) >= 0.95 * len(dev) and max(map(abs, dev)) <= 3
     assert sorted(report["fit_flights"]) == [
         "geardn_h16_v140_f00", "gearup_h16_v140_f00", "ramp_h08_v130_f00", "rampclosed_h08_v130_f00",

@@ -67,11 +67,12 @@ SENSOR_ROLES = ("alpha", "beta", "pitot", "accel")
 
 
 COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals per flight, figures", {
-    "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, sigma, sigma_total, unit, "
-                   "estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
+    "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, std, std_corrected, std_total, "
+                   "unit, estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
                    "when not pooled), flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
                    "channels_failed, segments [[t0, t1] s], iterations, converged}}"),
-    "figures": Part("figures/*.png", "figures/<flight>.png: measured and reconstructed outputs"),
+    "figures": Part("figures/*.png", "figures/<flight>.png (-2, ... when split): measured and reconstructed "
+                                     "outputs with residuals"),
 })
 NUMBERS3 = Key("number")
 
@@ -215,7 +216,7 @@ def run(ctx: StageContext) -> None:
             entries[name] = res.errors()
         if per:
             table = compat.segment_errors(res, pooled)
-            even = {e: v["sigma_even"] for e, v in table.items()}
+            even = {e: v["std_even"] for e, v in table.items()}
             segs.update(split_segments(table, chosen, [p.segments for p in parts]))
     fits: dict[str, Any] = {}
     if cfg["pool"]:
@@ -287,12 +288,8 @@ def run(ctx: StageContext) -> None:
         cov = report["covariance"] if cfg["pool"] else report["flights"][name].get("covariance")
         write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}), cov)
         if cfg["figures"]:
-            from ..calibrate.plots import residual_figure
-
-            res, data = fits[name], datas[name]
-            out = ctx.out(f"figures/{name}.png")
-            residual_figure(out, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
-                            data.t, data.z, res.y, data.mask, data.outputs, res.rms, limits)
+            reconstruction_figures(ctx, name, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
+                                   datas[name], fits[name], limits)
         ctx.progress.advance(item=name)
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
@@ -300,6 +297,30 @@ def run(ctx: StageContext) -> None:
     written = [index[p.name] for p in given["tables"] if p.name in index]
     ctx.out("flights.json").write_text(json.dumps(written, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     ctx.rows("flights.json", len(written))
+
+
+FIGURE_POINTS = 2500    # samples drawn per line at most (every k-th valid one)
+
+
+def reconstruction_figures(ctx: StageContext, name: str, title: str, data, res, limits: dict[str, float]) -> None:
+    """Measured against reconstructed outputs with residuals, RMS and limit per output (the
+    figure module's style, report/figures.py): figures/<flight>.png, -2, ... when split."""
+    from ..report.figures import pages, time_histories
+
+    step = max(1, -(-int(data.mask.sum()) // FIGURE_POINTS))
+    keep = np.concatenate([np.flatnonzero(data.mask[s]) + s * data.mask.shape[1] for s in range(data.t.shape[0])])
+    keep = keep[::step]
+    t = data.t.reshape(-1)[keep]
+    z = data.z.reshape(-1, data.z.shape[-1])[keep]
+    y = res.y.reshape(-1, res.y.shape[-1])[keep]
+    outs = [(o, channels.unit(o), z[:, j], y[:, j]) for j, o in enumerate(data.outputs)]
+    stats = [{"rms": res.rms[o], "limit": limits.get(o)} for o in data.outputs]
+    split = pages(len(outs), 0)
+    for i, (ko, _) in enumerate(split):
+        path = ctx.out(f"figures/{name}.png" if i == 0 else f"figures/{name}-{i + 1}.png")
+        time_histories(path, t, [outs[k] for k in ko], [], title + (f" ({i + 1}/{len(split)})" if len(split) > 1
+                                                                    else ""),
+                       stats=[stats[k] for k in ko], labels=("measured", "reconstructed"))
 
 
 def model_error_hints(flights: list, fits: dict, entries: dict[str, list[dict]], cfg: dict,
@@ -359,11 +380,11 @@ def segment_warnings(table: dict[str, dict]) -> list[str]:
         weak = [r for r in rows if not r["identifiable"]]
         if not weak:
             continue
-        where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, sigma "
-                          f"{'none' if r['sigma_total'] is None else format(r['sigma_total'], '.3g')})" for r in weak)
+        where = ", ".join(f"{r['segment']} ({r['t0']:.1f}-{r['t1']:.1f} s, std_total "
+                          f"{'none' if r['std_total'] is None else format(r['std_total'], '.3g')})" for r in weak)
         then = ("the correction interpolates over it from the other segments" if len(weak) < len(rows)
                 else "no segment resolves it: it stays at its nominal value (no correction)")
-        even = "no segment has a finite one" if v["sigma_even"] is None else format(v["sigma_even"], ".3g")
+        even = "no segment has a finite one" if v["std_even"] is None else format(v["std_even"], ".3g")
         out.append(f"per-segment {e} is not identifiable in segment(s) {where}: sigma above {WEAK_RATIO:g} x the "
                    f"sigma of an even share of the fit's information ({even}; no excitation); {then}")
     return out
@@ -549,5 +570,7 @@ def write_flight(ctx: StageContext, name: str, cols: dict, meta: dict, fields: d
 
 def summary(work: Workspace) -> dict[str, Any]:
     """compatibility.json of the last run (for the CLI)."""
+    from ..calibrate.compat import current_keys
+
     path = work.stage_dir(STAGE_NAME) / "compatibility.json"
-    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+    return current_keys(json.loads(path.read_text(encoding="utf-8"))) if path.is_file() else {}
