@@ -49,8 +49,9 @@ def state_space_files() -> list[Path]:
     return [p for p in model_files() if 'kind = "state-space"' in p.read_text()]
 
 
-def segments(m, lengths, dt, seed):
-    """Smooth random channels for every exogenous, first-sample and output channel."""
+def waves(m, lengths, dt, seed, value):
+    """One segment per length with a smooth random wave w for every exogenous, first-sample,
+    output and signal channel c, recorded as value(c, w)."""
     rng = np.random.default_rng(seed)
     out = []
     for i, n in enumerate(lengths):
@@ -58,11 +59,15 @@ def segments(m, lengths, dt, seed):
         seg = {"t": t}
         for c in dict.fromkeys(m.exo + m.first_sample_channels() + m.outputs + m.signals):
             f, ph = rng.uniform(0.2, 1.5), rng.uniform(0, 6)
-            scale = 2000.0 if "thrust" in c else 0.05
-            seg[c] = scale * (np.sin(f * t + ph) + 0.3 * np.sign(np.sin(2.1 * f * t))) + (
-                5000.0 if "thrust" in c else 0.0)
+            seg[c] = value(c, np.sin(f * t + ph) + 0.3 * np.sign(np.sin(2.1 * f * t)))
         out.append(seg)
     return out
+
+
+def segments(m, lengths, dt, seed):
+    """Smooth random channels for every exogenous, first-sample and output channel."""
+    return waves(m, lengths, dt, seed,
+                 lambda c, w: 2000.0 * w + 5000.0 if "thrust" in c else 0.05 * w)
 
 
 # plausible flight values (SI) for the channels an aircraft file reads; others: small signals
@@ -76,18 +81,13 @@ FLIGHT = {"v_tas": 100.0, "v_trim": 100.0, "h": 2000.0, "alpha": 0.05, "theta": 
 def flight_segments(m, lengths, dt, seed):
     """Smooth random channels about FLIGHT's values (a tenth of a radian, a percent of the
     others), every exogenous, first-sample, output and signal channel; the trim-table row."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for i, n in enumerate(lengths):
-        t = 0.3 * i + dt * np.arange(n)
-        seg = {"t": t}
-        for c in dict.fromkeys(m.exo + m.first_sample_channels() + m.outputs + m.signals):
-            f, ph = rng.uniform(0.2, 1.5), rng.uniform(0, 6)
-            base = FLIGHT.get(c, 0.0)
-            amp = 0.01 * base if base and c not in ("alpha", "theta", "trim_de") else 0.02
-            seg[c] = base + amp * (np.sin(f * t + ph) + 0.3 * np.sign(np.sin(2.1 * f * t)))
+    def value(c, w):
+        base = FLIGHT.get(c, 0.0)
+        return base + (0.01 * base if base and c not in ("alpha", "theta", "trim_de") else 0.02) * w
+
+    out = waves(m, lengths, dt, seed, value)
+    for seg in out:
         seg[TRIM_ROW] = {r.column: FLIGHT.get(r.column, 0.02) for r in m.spec.references.values() if r.column}
-        out.append(seg)
     return out
 
 
