@@ -393,3 +393,17 @@ def test_default_holdout_keeps_both_configurations_of_a_kind_together():
     # a switch that moves within a segment is one setting ("varies"), whatever its level
     moving = {"t": t, "dsb": np.where((t > 3) & (t < 6), 0.4, 0.0)}
     assert configurations([moving, {**moving, "dsb": 2.5 * moving["dsb"]}], 0.02) == [(("dsb", "varies"),)] * 2
+
+
+def test_significant_candidates_are_ranked_on_one_kappa():
+    # the flap-30 case: increments with the larger corrected LR (their own kappa is 3x
+    # the lag's) against the lag that fits better with fewer parameters
+    from tsid_cli.diagnose.search import Tested, ranked
+
+    step = Tested("speedbrake", 1, "significant", evidence={"lr": 25355.0, "kappa": 0.0277, "df": 3})
+    lag = Tested("speedbrake_lag", 1, "significant", evidence={"lr": 27108.0, "kappa": 0.0098, "df": 1})
+    assert -0.0277 * 25355 + 6 < -0.0098 * 27108 + 2          # each on its own kappa: the step wins
+    best = ranked([(step, None, None), (lag, None, None)])
+    assert best[0] is lag
+    assert step.evidence["aic_ranked"] == pytest.approx(-np.median([0.0277, 0.0098]) * 25355 + 6)
+    assert ranked([]) is None

@@ -196,7 +196,7 @@ def confounded(b: B.Built, segs: list[dict], current: F.Run, residual: np.ndarra
     out = {}
     for j, n in enumerate(b.free):
         x, xu = X[..., j], Xu[..., j]
-        if not np.any(x != 0.0) or np.allclose(x, xu, rtol=0.0, atol=0.0):
+        if not np.any(x != 0.0) or np.array_equal(x, xu):
             continue
         vif = SC.inflation(residual, x, xu, mask)
         if vif > VIF_MAX:
