@@ -7,10 +7,10 @@ STAGE.config): `model` (a model file: a database, a point model, the truth with 
 withheld), `where` (filter over the segment table; default every segment), `holdout` (filter:
 the selected segments it matches are withheld from every estimate; default every other segment
 of each kind and configuration (`split`), "none" for no holdout), `candidates` (a candidate
-file added to the shipped library), `only` (candidate names to test), the statistical settings (`alpha`, `alpha_screen`,
-`min_effect`, `min_share`, `max_refits`, `max_steps`), the nuisance parameters (`x0_states`, `biases`),
-`colored`, `workers`, `figures`, `dt` (s). Method and thresholds: tsid_cli/diagnose/search.py
-and docs/diagnose.md.
+file added to the shipped library), `only` (candidate names to test), the statistical
+settings (`alpha`, `alpha_screen`, `min_effect`, `min_share`, `max_refits`, `max_steps`), the
+nuisance parameters (`x0_states`, `biases`), `colored`, `workers`, `figures`, `dt` (s).
+Method and thresholds: tsid_cli/diagnose/search.py and docs/diagnose.md.
 Makes `diagnosis` in WORK/diagnose/: `report.json` (schema "tsid-diagnose/1", docs/diagnose.md),
 `candidates.parquet` (one row per step and candidate: status, screening and refit statistics,
 estimates), `report.html` (self-contained), `model.toml` (the model with the effects found,
