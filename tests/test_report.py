@@ -205,3 +205,9 @@ def test_the_page_needs_a_stage_that_ran(tmp_path):
 
     with pytest.raises(TsidError, match="no stage has run"):
         page.page(Workspace(tmp_path))
+
+
+def test_text_cells_are_escaped_whatever_they_start_with():
+    t = page.table([("flight", "")], [["<script>alert(1)</script>"], [page.Markup("<span class=fail>fail</span>")]])
+    assert "<script>" not in t and "&lt;script&gt;" in t
+    assert "<span class=fail>fail</span>" in t

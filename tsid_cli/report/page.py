@@ -106,9 +106,15 @@ def _num(v: Any, fmt: str = "{:.6g}", k: float = 1.0) -> tuple[str, str | None]:
     return fmt.format(x), repr(x)
 
 
+class Markup(str):
+    """A table cell that is HTML of ours (a highlighted word), inserted as it is; every other
+    text is escaped, whatever it starts with (flight and parameter names come from users' files)."""
+
+
 def table(columns: list[tuple[str, str]], rows: list[list[Any]], caption: str = "") -> str:
     """An HTML table: columns (header, unit: '' none shown, '1' dimensionless), rows of cells
-    (numbers are formatted with 6 significant digits unless given as (value, fmt) or text)."""
+    (numbers are formatted with 6 significant digits unless given as (value, fmt) or text;
+    `Markup` cells are inserted unescaped)."""
     head = "".join(f"<th>{H.escape(c)}{f' [{H.escape(u)}]' if u else ''}</th>" for c, u in columns)
     body = []
     for row in rows:
@@ -119,7 +125,7 @@ def table(columns: list[tuple[str, str]], rows: list[list[Any]], caption: str = 
                 c, fmt = c
             if isinstance(c, bool) or c is None or isinstance(c, str):
                 text = "" if c is None else ("yes" if c is True else "no" if c is False else c)
-                cells.append(f"<td>{text if text.startswith('<') else H.escape(text)}</td>")
+                cells.append(f"<td>{text if isinstance(c, Markup) else H.escape(text)}</td>")
             else:
                 text, key = _num(c, fmt)
                 cells.append(f"<td class='n' data-v='{key}'>{text}</td>" if key else f"<td class='n'>{text}</td>")
@@ -254,7 +260,7 @@ def section_calibrate(ws) -> str:
                           ("std_total", IN), ("unit", ""), ("identifiable", "")], seg, "per-segment sensor errors"))
     names = list(next(iter(flights.values()), {}).get("residual_rms", {}))
     shown = {n: _shown(channels.unit(n)) for n in names}
-    rows = [[flight, f.get("source", ""), "pass" if f.get("pass") else "<span class=fail>fail</span>",
+    rows = [[flight, f.get("source", ""), "pass" if f.get("pass") else Markup("<span class=fail>fail</span>"),
              *[(_rec(f["residual_rms"].get(n)) * shown[n][0] if _rec(f["residual_rms"].get(n)) is not None else None,
                 "{:.3g}") for n in names]] for flight, f in flights.items()]
     out.append(table([("flight", ""), ("errors", ""), ("result", ""), *[(f"rms {n}", shown[n][1]) for n in names]],
