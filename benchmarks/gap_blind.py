@@ -200,13 +200,13 @@ def selection(work: Path, flights: list[str], kinds: list[str] | None):
     keep = table["flight"].isin(flights) & (table["kind"].isin(kinds) if kinds else True)
     table = table[keep].reset_index(drop=True)
     segs = load_segments(table)
-    flags = split(table, None, configurations(segs, float(np.median(np.diff(segs[0]["t"])))))
+    dt = float(np.median(np.diff(segs[0]["t"])))
+    flags = split(table, None, configurations(segs, dt))
     recs = {}
     for f, p in dict(zip(table["flight"], table["parquet"], strict=True)).items():
         df = pd.read_parquet(p)
         recs[f] = {c: df[c].to_numpy(float) for c in df.columns}
     rows = table.drop(columns=["parquet"]).to_dict("records")
-    dt = float(np.median(np.diff(segs[0]["t"])))
 
     def sel(mask):
         idx = [i for i in range(len(rows)) if mask[i]]

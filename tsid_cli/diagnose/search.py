@@ -29,7 +29,7 @@ shrinks once it is added, on the fit segments and on holdout segments the estima
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.ndimage import median_filter
@@ -206,8 +206,6 @@ def confounded(b: B.Built, segs: list[dict], current: F.Run, residual: np.ndarra
 
 def held(b: B.Built, bad: dict[str, float], notes: list[str]) -> B.Built:
     """The candidate with the confounded parameters `bad` held at their start values (noted)."""
-    from dataclasses import replace
-
     signals = ", ".join(s for s in b.candidate.signals if s in b.model.signals)
     notes.append(", ".join(f"{b.local[n]} (variance inflation {v:.3g})" for n, v in bad.items())
                  + f" held at the start value: in the fit data {signals} is at one setting wherever "
