@@ -45,6 +45,7 @@ CAMPAIGN = ROOT / "pipelines" / "transall" / "campaign.toml"
 SIMULATOR = ROOT / "pipelines" / "transall" / "simulator.toml"
 PIPELINE = ROOT / "pipelines" / "transall" / "pipeline.toml"
 CALIBRATION = "sysid_h08_v190_f00_cg28"
+OUTPUTS = ["v_tas", "alpha", "beta", "phi", "theta", "psi", "h"]
 CONFIG_CANDIDATES = {"speedbrake", "speedbrake_lag", "gear", "ramp", "load_drop"}
 EFFECT_SHARE = 0.1
 
@@ -68,6 +69,9 @@ EFFECTS = {
         "4600": ["drop4600_h02_v130_f20"], "4000": ["drop4000_h02_v130_f20"]}),
 }
 GROUPS = [(101, "none"), (202, "light"), (303, "none"), (404, "light")]
+# calibrate settings of the turbulent groups: a wind varying along each flight, estimated with the
+# INS ground velocities (the air-data errors come from the smooth-air calibration flight)
+GROUND = ["v_north", "v_east", "v_down"]
 
 
 def combos() -> list[tuple[str, str]]:
@@ -135,11 +139,14 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
     if (work / "trim" / "manifest.json").exists():
         return work
     logs = folder / "logs"
-    for (_, withhold), tests in sorted(mine.items(), key=lambda kv: str(kv[0][1])):
-        names = sorted(set(tests) | ({CALIBRATION} if withhold is None else set()))
-        where = folder / (withhold or "full")
-        say(f"simulating {', '.join(names)} (seed {seed}, turbulence {turb}, withheld {withhold or 'nothing'})")
-        simulate_campaign(campaign_file(out, turb), where, seed=seed, only=names,
+    flown = [(withhold, sorted(set(tests) | ({CALIBRATION} if withhold is None and turb == "none" else set())), turb)
+             for (_, withhold), tests in sorted(mine.items(), key=lambda kv: str(kv[0][1]))]
+    if turb != "none":
+        flown.append((None, [CALIBRATION], "none"))     # the air-data calibration flight: in smooth air, as in practice
+    for withhold, names, turbulence in flown:
+        where = folder / (withhold or "full") / ("" if turbulence == turb else "calm")
+        say(f"simulating {', '.join(names)} (seed {seed}, turbulence {turbulence}, withheld {withhold or 'nothing'})")
+        simulate_campaign(campaign_file(out, turbulence), where, seed=seed, only=names,
                           withhold=[withhold] if withhold else None)
         logs.mkdir(parents=True, exist_ok=True)
         (logs / "truth").mkdir(exist_ok=True)
@@ -149,9 +156,14 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
             for ext in (".parquet", ".json"):
                 shutil.copy(where / "truth" / f"{n}{ext}", logs / "truth" / f"{flight}{ext}")
     base = tomllib.loads(PIPELINE.read_text(encoding="utf-8"))
+    rough = {"wind": "varying", "outputs": [*base["calibrate"].get("outputs", OUTPUTS), *GROUND],
+             "skews": [*base["calibrate"]["skews"], *GROUND],
+             "estimate": [*base["calibrate"]["estimate"], *(f"skew_{c}" for c in GROUND)]}
     names = sorted(p.stem for p in logs.glob("*.csv"))
     cal = dict(base["calibrate"])
     cal["fit_flights"] = [CALIBRATION]
+    if turb != "none":
+        cal.update(rough)
     geo = base["trim"]["geometry"]
     lines = [f'name = "blind-g{group}"', 'stages = ["ingest", "calibrate", "trim"]',
              "logs = [" + ", ".join(f'"logs/{n}.csv"' for n in names) + "]", "",

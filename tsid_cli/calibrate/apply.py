@@ -26,7 +26,7 @@ from ..common.files import read_toml
 from ..common.signals import rate_derivative, shift, smooth
 from ..errors import TsidError
 from . import airdata, levers
-from .reconstruction import INPUTS, OUTPUTS, FprData
+from .reconstruction import GROUND, INPUTS, OUTPUTS, FprData, wind_basis
 
 ACCEL = ("ax", "ay", "az")
 RATES = ("p", "q", "r")
@@ -38,7 +38,7 @@ RATE_SMOOTH_S = 0.2       # low-pass window (quadratic) of the rates in the leve
 @dataclass
 class Setup:
     """channels: reconstruction output -> data channel; positions: 'alpha', 'beta', 'pitot',
-    'accel' -> (x, y, z) m or None (at the c.g.); cg: fixed c.g. (m) used without an xcg channel."""
+    'accel', 'ins' -> (x, y, z) m or None (at the c.g.); cg: fixed c.g. (m) used without an xcg channel."""
 
     channels: dict[str, str]
     positions: dict[str, tuple[float, float, float] | None] = field(default_factory=dict)
@@ -46,7 +46,7 @@ class Setup:
 
     @property
     def outputs(self) -> tuple[str, ...]:
-        return tuple(o for o in OUTPUTS if o in self.channels)
+        return tuple(o for o in (*OUTPUTS, *GROUND) if o in self.channels)
 
 
 def sensor_positions(map_path: Path | str | None) -> dict[str, tuple[float, float, float]]:
@@ -88,14 +88,15 @@ def omega_dot(cols: dict[str, np.ndarray], omega: np.ndarray, dt: float) -> np.n
 
 def fpr_data(cols: dict[str, np.ndarray], setup: Setup, segment_s: float,
              breaks: list[tuple[float, float]] = (), min_s: float = 5.0, earth: np.ndarray | None = None,
-             terms: dict[str, np.ndarray] | None = None) -> FprData:
+             terms: dict[str, np.ndarray] | None = None, wind: float | None = None) -> FprData:
     """The flight cut into reconstruction segments of about segment_s (padded, masked).
 
     breaks: time windows (s) where the kinematics do not hold for this data (e.g. a load moving
     the c.g. faster than the recorded c.g. follows); they are left out and start new segments.
     Pieces shorter than min_s are dropped. earth [N, 6]: per-sample earth terms of a round,
     rotating earth (earth.environment), None for the flat, still one; terms: the same with each
-    left-out term added (earth.variants)."""
+    left-out term added (earth.variants); wind: None for air-relative states, 0 for a steady
+    wind per segment, else the knot spacing (s) of a varying one (reconstruction.wind_basis)."""
     t = cols["t"]
     dt = float(np.median(np.diff(t)))
     omega = np.stack([cols[c] for c in RATES], axis=-1)
@@ -105,7 +106,7 @@ def fpr_data(cols: dict[str, np.ndarray], setup: Setup, segment_s: float,
     outs = setup.outputs
     z = np.stack([measured(cols, setup, o) for o in outs], axis=-1)
     ok = np.isfinite(z).all(axis=1) & np.isfinite(u).all(axis=1)
-    arms = {"alpha": arm(cols, setup, "alpha"), "beta": arm(cols, setup, "beta"), "pitot": arm(cols, setup, "pitot")}
+    arms = {role: arm(cols, setup, role) for role in ("alpha", "beta", "pitot", "ins")}
     keep = np.ones(t.size, bool)
     for a, b in breaks:
         keep &= ~((t >= a) & (t <= b))
@@ -128,10 +129,11 @@ def fpr_data(cols: dict[str, np.ndarray], setup: Setup, segment_s: float,
     for s, p in enumerate(parts):
         mask[s, : p.size] = ok[p]
     rates = smooth(omega, dt, RATE_SMOOTH_S, 2)
+    times = np.stack([np.concatenate([t[p], t[p[-1]] + dt * np.arange(1, n - p.size + 1)]) for p in parts])
     return FprData(
+        wind=None if wind is None else wind_basis(mask, times, wind or None, segment_s),
         rates=np.stack([pad(rates, p) for p in parts]),
-        t=np.stack([np.concatenate([t[p], t[p[-1]] + dt * np.arange(1, n - p.size + 1)]) for p in parts]),
-        u=np.stack([pad(u, p) for p in parts]), z=np.stack([pad(z, p) for p in parts]), mask=mask, dt=dt,
+        t=times, u=np.stack([pad(u, p) for p in parts]), z=np.stack([pad(z, p) for p in parts]), mask=mask, dt=dt,
         outputs=outs, arms={k: np.stack([pad(v, p) for p in parts]) for k, v in arms.items()},
         names=[f"{s + 1}" for s in range(len(parts))],
         earth=None if earth is None else np.stack([pad(earth, p) for p in parts]),
@@ -235,6 +237,9 @@ def correct(cols: dict[str, np.ndarray], setup: Setup, values: dict[str, float],
         out["v_tas"] = v_cg
     if "h" in sensed:
         out["h"] = sensed["h"]
+    for o in GROUND:
+        if o in sensed:
+            out[o] = sensed[o]
     if "pe_k0" in values and "v_tas" in sensed and "h" in sensed:
         air = airdata.correct(out["h"], out["v_tas"], out.get("alpha", alpha_s), values["pe_k0"],
                               values["pe_kalpha"], adc_temperature(cols, measured(cols, setup, "v_tas"), dt))

@@ -13,12 +13,25 @@ measured air data and attitudes, in modules by concept:
 from ..common.signals import shift
 from .fitting import Compatibility, current_keys, fit, sensitivities
 from .noise import input_noise, input_noise_info
-from .reconstruction import AIR, INPUTS, OUTPUTS, STATES, FprData, Reconstruction, concat, initial_states, kinematics
+from .reconstruction import (
+    AIR,
+    GROUND,
+    INPUTS,
+    OUTPUTS,
+    STATES,
+    FprData,
+    Reconstruction,
+    concat,
+    initial_states,
+    kinematics,
+    wind_basis,
+)
 from .segments import WEAK_RATIO, even_share, segment_errors
 from .sensor_errors import BOUNDS, DEFAULT_FREE, STATE_UNITS, Param, catalog
 
 __all__ = [
-    "AIR", "BOUNDS", "DEFAULT_FREE", "INPUTS", "OUTPUTS", "STATES", "STATE_UNITS", "WEAK_RATIO", "Compatibility",
-    "FprData", "Param", "Reconstruction", "catalog", "concat", "current_keys", "even_share", "fit", "initial_states",
-    "input_noise", "input_noise_info", "kinematics", "segment_errors", "sensitivities", "shift",
+    "AIR", "BOUNDS", "DEFAULT_FREE", "GROUND", "INPUTS", "OUTPUTS", "STATES", "STATE_UNITS", "WEAK_RATIO",
+    "Compatibility", "FprData", "Param", "Reconstruction", "catalog", "concat", "current_keys", "even_share", "fit",
+    "initial_states", "input_noise", "input_noise_info", "kinematics", "segment_errors", "sensitivities", "shift",
+    "wind_basis",
 ]

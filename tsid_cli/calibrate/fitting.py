@@ -16,7 +16,7 @@ import numpy as np
 from ..estimation.inputnoise import linear_total
 from ..estimation.oem import dense
 from .noise import input_noise, input_noise_info
-from .reconstruction import INPUTS, STATES, FprData, Reconstruction, initial_states
+from .reconstruction import INPUTS, STATES, FprData, Reconstruction, initial_states, initial_wind
 from .sensor_errors import BOUNDS, STATE_UNITS, Param
 
 
@@ -96,11 +96,13 @@ def fit(data: FprData, shared: list[Param], *, per_segment: tuple[str, ...] = ()
     x0 = initial_states(data, shared, th_shared)
     seg = data.names or [str(s) for s in range(data.segments)]
     local = [shared[i] for i in model.local]
-    blocks = np.concatenate([x0, np.tile([p.value for p in local], (data.segments, 1))], axis=1)
+    blocks = np.concatenate([x0, np.tile([p.value for p in local], (data.segments, 1)),
+                             initial_wind(data, shared, th_shared)], axis=1)
     theta0 = np.concatenate([th_shared, blocks.reshape(-1)])
     params = list(shared) + [q for n in seg for q in (
         *(Param(f"x0_{x}_{n}", 0.0, True, STATE_UNITS[x], "initial", x, n) for x in STATES),
-        *(Param(f"{p.name}_{n}", p.value, True, p.unit, p.kind, p.channel, n) for p in local))]
+        *(Param(f"{p.name}_{n}", p.value, True, p.unit, p.kind, p.channel, n) for p in local),
+        *(Param(f"{w}_{n}", 0.0, True, "m/s", "wind", w.rstrip("0123456789"), n) for w in model.wind_names()))]
     free = np.array([p.free and p.name not in per_segment for p in shared] + [True] * blocks.size)
     lower = np.array([BOUNDS.get(p.kind, (-np.inf, np.inf))[0] for p in params])
     upper = np.array([BOUNDS.get(p.kind, (-np.inf, np.inf))[1] for p in params])

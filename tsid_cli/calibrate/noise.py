@@ -42,7 +42,8 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, wk: np.ndarray, c
         return model.derivative(x, u, seg)
 
     f0 = _f(x, u)
-    y0 = model.observe(x, u, par, seg, skew=False)                        # [S, N, ny]
+    wind = model.wind_of(theta[None])[0]
+    y0 = model.observe(x, u, par, seg, skew=False, wind=wind)             # [S, N, ny]
     hx = 1e-6 * np.maximum(np.abs(x), 1.0)
     hu = 1e-6 * np.maximum(np.abs(u), 1.0)
     A = np.empty((x.shape[0], nx, nx, S))
@@ -51,14 +52,14 @@ def input_noise_info(model: Reconstruction, theta: np.ndarray, wk: np.ndarray, c
         xp = x.copy()
         xp[:, i] += hx[:, i]
         A[:, :, i] = (_f(xp, u) - f0) / hx[:, i][:, None]
-        C[..., i] = (model.observe(xp, u, par, seg, skew=False) - y0) / hx[:, i].T[:, :, None]
+        C[..., i] = (model.observe(xp, u, par, seg, skew=False, wind=wind) - y0) / hx[:, i].T[:, :, None]
     B = np.empty((x.shape[0], nx, len(INPUTS), S))
     D = np.empty(y0.shape + (len(INPUTS),))
     for j in range(len(INPUTS)):
         up = u.copy()
         up[:, j] += hu[:, j]
         B[:, :, j] = (_f(x, up) - f0) / hu[:, j][:, None]
-        D[..., j] = (model.observe(x, up, par, seg, skew=False) - y0) / hu[:, j].T[:, :, None]
+        D[..., j] = (model.observe(x, up, par, seg, skew=False, wind=wind) - y0) / hu[:, j].T[:, :, None]
     Ad = np.moveaxis(A, -1, 1) * d.dt                                     # [N, S, 7, 7]
     phi_t = np.swapaxes(np.eye(nx) + Ad + 0.5 * Ad @ Ad, -1, -2)
     b_t = np.swapaxes(np.moveaxis(B, -1, 1) * d.dt, -1, -2)               # [N, S, 6, 7]

@@ -1,15 +1,23 @@
 """Flight-path reconstruction (FPR): the kinematic model that calibrate fits to flight data.
 
-States (air-relative body velocities, attitudes, altitude): u v w (m/s), phi theta psi (rad),
-h (m). With a steady wind the air-relative body velocities obey the same equations as the
-inertial ones, so no wind parameters are needed:
+States (body velocities, attitudes, altitude): u v w (m/s), phi theta psi (rad), h (m). Without
+a wind model (`FprData.wind` None) the velocities are air-relative: under a steady wind they obey
+the same equations as the inertial ones, so no wind parameters are needed. With one they are
+ground velocities, and the air velocity is u v w less the wind W(t) (north, east, down, m/s)
+turned into body axes: W(t) = sum_k wind[s, :, k] b_k(t), per segment s its own values on a basis
+b [S, N, K] (one constant: a steady wind; K > 1: linear between K knots, a wind that varies as
+turbulence does on time scales longer than the knot spacing). The wind values are per-segment
+parameters (`wind_n<k>`, `wind_e<k>`, `wind_d<k>`); the ground-velocity outputs v_north v_east
+v_down (INS/GPS, at the `ins` lever arm) tie the states to the earth. The kinematics:
     u' = r v - q w - g sin(theta) + ax      phi'   = p + (q sin(phi) + r cos(phi)) tan(theta)
     v' = p w - r u + g cos(theta) sin(phi) + ay   theta' = q cos(phi) - r sin(phi)
     w' = q u - p v + g cos(theta) cos(phi) + az   psi' = (q sin(phi) + r cos(phi)) / cos(theta)
     h' = u sin(theta) - (v sin(phi) + w cos(phi)) cos(theta)
+h' is the climb rate of the states' velocity (inertial with a wind model).
 Inputs (INPUTS): specific force at the c.g. ax ay az (m/s^2) and rates p q r (rad/s), each read as
 measured = true + bias_<ch>. Outputs (OUTPUTS): v_tas, alpha, beta seen at the pitot and vane
-positions (lever arms, `levers.flow_at`) and phi theta psi h; each read as
+positions (lever arms, `levers.flow_at`), phi theta psi h, and (with a wind model) the ground
+velocities v_north v_east v_down at the INS; each read as
 measured(t) = scale_<ch> * true(t - skew_<ch>) + bias_<ch>. Any channel may carry a time skew
 (s), inputs included. Each segment has its own initial state, and the sensor errors named in
 `per_segment` have one value per segment.
@@ -43,6 +51,7 @@ from . import airdata, earth, levers
 STATES = ("u", "v", "w", "phi", "theta", "psi", "h")
 INPUTS = ("ax", "ay", "az", "p", "q", "r")
 OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
+GROUND = ("v_north", "v_east", "v_down")     # outputs of a reconstruction with a wind model
 AIR = ("v_tas", "alpha", "beta")
 
 
@@ -57,7 +66,9 @@ class FprData:
     noise does not enter the predicted flow angles sample by sample (it would make the fit prefer
     time skews that average neighbouring samples); earth [S, N, 6] (optional): the earth terms of
     a round, rotating earth (earth.environment); terms: per term the chosen model leaves out,
-    the earth terms with it added (earth.variants; the fit says what each does to its estimates).
+    the earth terms with it added (earth.variants; the fit says what each does to its estimates);
+    wind [S, N, K] (optional): the basis of each segment's wind (`wind_basis`), which makes the
+    velocity states ground velocities.
     """
 
     t: np.ndarray
@@ -71,6 +82,12 @@ class FprData:
     rates: np.ndarray | None = None
     earth: np.ndarray | None = None     # [S, N, 6] earth terms (earth.environment); None: flat, still, g0
     terms: dict[str, np.ndarray] = field(default_factory=dict)   # left-out term -> [S, N, 6] (earth.variants)
+    wind: np.ndarray | None = None      # [S, N, K] wind basis (wind_basis); None: air-relative states
+
+    @property
+    def knots(self) -> int:
+        """Wind values per component and segment (0: no wind model)."""
+        return 0 if self.wind is None else self.wind.shape[2]
 
     @property
     def segments(self) -> int:
@@ -80,25 +97,94 @@ class FprData:
 def initial_states(data: FprData, shared: list[Param], theta: np.ndarray) -> np.ndarray:
     """Start values of every segment's state [S, 7] from its first valid samples, with the
     sensor errors in theta removed."""
-    val = dict(zip([p.name for p in shared], theta, strict=True))
     x0 = np.zeros((data.segments, len(STATES)))
+    z = corrected(data, shared, theta)
     for s in range(data.segments):
         k = int(np.flatnonzero(data.mask[s])[0])
-        z = {ch: (data.z[s, k, j] - val[f"bias_{ch}"]) / val[f"scale_{ch}"] for j, ch in enumerate(data.outputs)}
-        speed, alpha, beta = z.get("v_tas", 100.0), z.get("alpha", 0.0), z.get("beta", 0.0)
-        x0[s, :3] = levers.body_velocity(np.float64(speed), np.float64(alpha), np.float64(beta))
-        x0[s, 3:] = [z.get("phi", 0.0), z.get("theta", 0.0), z.get("psi", 0.0), z.get("h", 0.0)]
+        at = {ch: z[ch][s, k] for ch in z}
+        x0[s, 3:] = [at.get("phi", 0.0), at.get("theta", 0.0), at.get("psi", 0.0), at.get("h", 0.0)]
+        if data.wind is not None and all(c in at for c in GROUND):
+            x0[s, :3] = ned_to_body(np.array([at[c] for c in GROUND]), *x0[s, 3:6])
+        else:
+            x0[s, :3] = levers.body_velocity(np.float64(at.get("v_tas", 100.0)), np.float64(at.get("alpha", 0.0)),
+                                             np.float64(at.get("beta", 0.0)))
     return x0
+
+
+def corrected(data: FprData, shared: list[Param], theta: np.ndarray) -> dict[str, np.ndarray]:
+    """Measured outputs [S, N] with the sensor errors in theta (biases, scale factors) removed."""
+    val = dict(zip([p.name for p in shared], theta, strict=True))
+    return {ch: (data.z[..., j] - val[f"bias_{ch}"]) / val[f"scale_{ch}"] for j, ch in enumerate(data.outputs)}
+
+
+def initial_wind(data: FprData, shared: list[Param], theta: np.ndarray) -> np.ndarray:
+    """Start values of every segment's wind [S, 3 K] (north values, east, down; m/s): per sample
+    the ground velocity less the air velocity measured (lever arms ignored), fitted by least
+    squares on the segment's wind basis; a component without its ground velocity starts at 0."""
+    S, K = data.segments, data.knots
+    out = np.zeros((S, 3, K))
+    z = corrected(data, shared, theta)
+    if not K or not all(c in z for c in ("v_tas", "alpha", "phi", "theta", "psi")):
+        return out.reshape(S, -1)
+    air = levers.body_velocity(z["v_tas"], z["alpha"], z.get("beta", np.zeros_like(z["alpha"])))   # [S, N, 3]
+    air_ned = body_to_ned(np.moveaxis(air, -1, 0), z["phi"], z["theta"], z["psi"])                   # [3, S, N]
+    for s in range(S):
+        m = data.mask[s]
+        basis = data.wind[s][m]                                                # [n, K]
+        for c, ch in enumerate(GROUND):
+            if ch in z:
+                out[s, c] = np.linalg.lstsq(basis, z[ch][s][m] - air_ned[c, s][m], rcond=None)[0]
+    return out.reshape(S, -1)
+
+
+def wind_basis(mask: np.ndarray, t: np.ndarray, knot_s: float | None, segment_s: float) -> np.ndarray:
+    """Wind basis [S, N, K] of segments with valid samples mask [S, N] at times t [S, N] (s):
+    knot_s None, one constant (a steady wind per segment); else hat functions on K knots spread
+    evenly over each segment's valid span, linear between them and held beyond, with
+    K = round(segment_s / knot_s) + 1 >= 2 for every segment (the nominal segment length sets
+    it, so that every flight of one fit has the same K)."""
+    S, N = mask.shape
+    if knot_s is None:
+        return np.ones((S, N, 1))
+    K = max(2, int(round(segment_s / knot_s)) + 1)
+    out = np.zeros((S, N, K))
+    eye = np.eye(K)
+    for s in range(S):
+        ts = t[s][mask[s]]
+        knots = np.linspace(ts[0], ts[-1], K)
+        for k in range(K):
+            out[s, :, k] = np.interp(t[s], knots, eye[k])
+    return out
+
+
+def body_to_ned(v: np.ndarray, phi, theta, psi) -> np.ndarray:
+    """Body-axis vector components v [3, ...] in north, east, down [3, ...] (Euler angles rad,
+    broadcast against v's trailing axes)."""
+    sf, cf, st, ct, sp, cp = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta), np.sin(psi), np.cos(psi)
+    x, y, z = v
+    return np.stack([ct * cp * x + (sf * st * cp - cf * sp) * y + (cf * st * cp + sf * sp) * z,
+                     ct * sp * x + (sf * st * sp + cf * cp) * y + (cf * st * sp - sf * cp) * z,
+                     -st * x + sf * ct * y + cf * ct * z])
+
+
+def ned_to_body(v: np.ndarray, phi, theta, psi) -> np.ndarray:
+    """North, east, down components v [3, ...] in body axes [3, ...] (the transpose of body_to_ned)."""
+    sf, cf, st, ct, sp, cp = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta), np.sin(psi), np.cos(psi)
+    n, e, d = v
+    return np.stack([ct * cp * n + ct * sp * e - st * d,
+                     (sf * st * cp - cf * sp) * n + (sf * st * sp + cf * cp) * e + sf * ct * d,
+                     (cf * st * cp + sf * sp) * n + (cf * st * sp - sf * cp) * e + cf * ct * d])
 
 
 class Reconstruction:
     """The FPR model as `simulate(theta[B, P]) -> (y, diverged[B, S])` for oem, y as oem's `Rows`
     (the distinct output histories [M, N, ny] and the row of every member and segment [B, S]).
 
-    theta = shared sensor-error parameters, then per segment a block of its 7 initial states and
-    its own values of the `per_segment` sensor errors (whose shared entries are placeholders the
-    blocks override). Members that share one segment's parameters (the finite-difference
-    perturbations of another segment's block) are integrated once.
+    theta = shared sensor-error parameters, then per segment a block of its 7 initial states, its
+    own values of the `per_segment` sensor errors (whose shared entries are placeholders the
+    blocks override) and, with a wind model, its 3 K wind values (north, east, down; m/s).
+    Members that share one segment's parameters (the finite-difference perturbations of another
+    segment's block) are integrated once, and members that differ in the wind only share it.
     """
 
     def __init__(self, data: FprData, shared: list[Param], per_segment: tuple[str, ...] = ()):
@@ -108,14 +194,21 @@ class Reconstruction:
         self.index = {p.name: i for i, p in enumerate(shared)}
         self.per_segment = tuple(per_segment)
         self.local = np.array([self.index[n] for n in self.per_segment], int)
-        self.block = len(STATES) + len(self.per_segment)
+        self.nw = 3 * data.knots
+        self.block = len(STATES) + len(self.per_segment) + self.nw
         self.skews = [(p.channel, i) for i, p in enumerate(shared) if p.kind == "skew"]
         self.driving = np.array([i for i, p in enumerate(shared) if p.channel in INPUTS], int)
 
     def names(self) -> list[str]:
         seg = self.data.names or [str(s) for s in range(self.data.segments)]
         return [p.name for p in self.shared] + [
-            name for n in seg for name in (*(f"x0_{x}_{n}" for x in STATES), *(f"{e}_{n}" for e in self.per_segment))]
+            name for n in seg for name in (*(f"x0_{x}_{n}" for x in STATES), *(f"{e}_{n}" for e in self.per_segment),
+                                           *(f"{w}_{n}" for w in self.wind_names()))]
+
+    def wind_names(self) -> list[str]:
+        """Names of one segment's wind values (wind_n0.., wind_e0.., wind_d0..)."""
+        K = self.data.knots
+        return [f"wind_{c}{k}" for c in "ned" for k in range(K)]
 
     def split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each segment's sensor errors par [B, S, ns] (shared ones with the segment's own
@@ -123,25 +216,32 @@ class Reconstruction:
         nb, ns, S, nx = theta.shape[0], self.ns, self.data.segments, len(STATES)
         blocks = theta[:, ns:].reshape(nb, S, self.block)
         par = np.repeat(theta[:, None, :ns], S, axis=1)
-        par[:, :, self.local] = blocks[:, :, nx:]
+        par[:, :, self.local] = blocks[:, :, nx: nx + self.local.size]
         return par, blocks[:, :, :nx]
+
+    def wind_of(self, theta: np.ndarray) -> np.ndarray:
+        """Each segment's wind values [B, S, 3 K] of a batch theta [B, P] (K = 0: empty)."""
+        nb, S = theta.shape[0], self.data.segments
+        return theta[:, self.ns:].reshape(nb, S, self.block)[:, :, self.block - self.nw:]
 
     def simulate(self, theta: np.ndarray) -> tuple[Rows, np.ndarray]:
         d, ns = self.data, self.ns
         rows, seg_of, inverse = self.members(theta)
-        y = self._run(rows[:, :ns], rows[:, ns:], seg_of)          # [M, N, ny]
+        nx = len(STATES)
+        y = self._run(rows[:, :ns], rows[:, ns: ns + nx], seg_of, rows[:, ns + nx:])     # [M, N, ny]
         bad_row = ~np.isfinite(np.where(d.mask[seg_of][..., None], y, 0.0)).all(axis=(1, 2))
         return Rows(y, inverse), bad_row[inverse]
 
     def members(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The distinct (segment sensor errors, segment initial state) rows [M, ns + 7] of a batch
-        theta [B, P], their segments [M] and the row of every (member, segment) [B, S]."""
+        """The distinct (segment sensor errors, initial state, wind) rows [M, ns + 7 + 3 K] of a
+        batch theta [B, P], their segments [M] and the row of every (member, segment) [B, S]."""
         nb, S = theta.shape[0], self.data.segments
         par, x0 = self.split(theta)
+        wind = self.wind_of(theta)
         rows, seg_of, inverse = [], [], np.empty((nb, S), int)
         count = 0
         for s in range(S):
-            key = np.concatenate([par[:, s], x0[:, s]], axis=1)
+            key = np.concatenate([par[:, s], x0[:, s], wind[:, s]], axis=1)
             uniq, inv = np.unique(key, axis=0, return_inverse=True)
             inverse[:, s] = count + inv.reshape(-1)
             count += len(uniq)
@@ -149,15 +249,16 @@ class Reconstruction:
             seg_of.append(np.full(len(uniq), s))
         return np.concatenate(rows), np.concatenate(seg_of), inverse
 
-    def _run(self, par: np.ndarray, x0: np.ndarray, seg: np.ndarray) -> np.ndarray:
-        """Outputs [M, N, ny] of M members with shared parameters par [M, ns], x0 [M, 7]; members
-        that differ only in output-sensor errors share one integration."""
+    def _run(self, par: np.ndarray, x0: np.ndarray, seg: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """Outputs [M, N, ny] of M members with shared parameters par [M, ns], x0 [M, 7] and wind
+        values [M, 3 K]; members that differ only in output-sensor errors or the wind share one
+        integration."""
         key = np.concatenate([par[:, self.driving], x0, seg[:, None]], axis=1)
         _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
         inv = inv.reshape(-1)
         u = self.inputs(par[first], seg[first])
         x = self.integrate(u, x0[first], seg[first])
-        return self.observe(x, u, par, seg, traj=inv)
+        return self.observe(x, u, par, seg, traj=inv, wind=wind)
 
     def inputs(self, par: np.ndarray, seg: np.ndarray) -> np.ndarray:
         """True inputs [N, 6, M]: measured ones skewed back and with their biases removed."""
@@ -203,20 +304,21 @@ class Reconstruction:
                            0, 1)
 
     def observe(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray,
-                skew: bool = True, traj: np.ndarray | None = None) -> np.ndarray:
-        """Measured-output model [M, N, ny] of M members with parameters par [M, ns] in segments
-        seg [M], from the states x [N, 7, K] and true inputs u [N, 6, K] of their trajectories
-        traj [M] (default: one trajectory per member). The true outputs are computed once per
-        trajectory and position-error coefficients."""
+                skew: bool = True, traj: np.ndarray | None = None, wind: np.ndarray | None = None) -> np.ndarray:
+        """Measured-output model [M, N, ny] of M members with parameters par [M, ns] and wind
+        values wind [M, 3 K] in segments seg [M], from the states x [N, 7, T] and true inputs
+        u [N, 6, T] of their trajectories traj [M] (default: one trajectory per member). The
+        true outputs are computed once per trajectory, position-error coefficients and wind."""
         d = self.data
         ix = self.index
         m = par.shape[0]
         traj = np.arange(m) if traj is None else traj
+        wind = np.zeros((m, 0)) if wind is None else wind
         pe = [ix[k] for k in ("pe_k0", "pe_kalpha") if k in ix]
-        key = np.concatenate([traj[:, None], par[:, pe]], axis=1)
+        key = np.concatenate([traj[:, None], par[:, pe], wind], axis=1)
         _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
         at = traj[first]
-        val = self.true_outputs(x[:, :, at], u[:, :, at], par[first], seg[first])    # [ny, K, N]
+        val = self.true_outputs(x[:, :, at], u[:, :, at], par[first], seg[first], wind[first])    # [ny, T, N]
         inv = inv.reshape(-1)
         y = np.empty((len(d.outputs), m, val.shape[-1]))
         lags = dict(self.skews) if skew else {}
@@ -226,9 +328,11 @@ class Reconstruction:
                 y[j] = shift(y[j], par[:, lags[ch]] / d.dt)
         return np.ascontiguousarray(np.moveaxis(y, 0, -1))
 
-    def true_outputs(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    def true_outputs(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray,
+                     wind: np.ndarray | None = None) -> np.ndarray:
         """Sensor-error-free outputs [ny, M, N] (air data at the sensors, with the static-source
-        position error when modelled) from states x [N, 7, M] and true inputs u [N, 6, M]."""
+        position error when modelled; ground velocities at the INS) from states x [N, 7, M],
+        true inputs u [N, 6, M] and (with a wind model) the wind values [M, 3 K]."""
         d = self.data
         ix = self.index
         if d.rates is None:
@@ -238,6 +342,12 @@ class Reconstruction:
             scale = np.stack([par[:, ix[f"scale_{ch}"]] for ch in ("p", "q", "r")])
             omega = (np.moveaxis(d.rates[seg], 0, -1) - bias[None]) / scale[None]
         vel = x[:, 0:3]
+        ground = vel
+        if d.wind is not None:
+            K = d.knots
+            w_ned = np.einsum("mnk,mck->cnm", d.wind[seg], wind.reshape(-1, 3, K))       # [3, N, M]
+            w_body = ned_to_body(w_ned, x[:, 3], x[:, 4], x[:, 5])
+            vel = vel - np.moveaxis(w_body, 0, 1)
         pe = "pe_k0" in ix
         if pe:
             alpha_cg = np.arctan2(x[:, 2], x[:, 0])
@@ -259,6 +369,10 @@ class Reconstruction:
                     val = np.arctan2(local[:, 2], local[:, 0])
                 else:
                     val = np.arcsin(local[:, 1] / speed)
+            elif ch in GROUND:
+                arm = np.moveaxis(d.arms["ins"][seg], 0, -1)
+                at_ins = np.moveaxis(ground + np.cross(omega, arm, axis=1), 1, 0)              # [3, N, M]
+                val = body_to_ned(at_ins, x[:, 3], x[:, 4], x[:, 5])[GROUND.index(ch)]
             else:
                 val = x[:, STATES.index(ch)]
             out[j] = val.T
@@ -310,6 +424,9 @@ def concat(parts: list[FprData], prefixes: list[str]) -> FprData:
     if len({p.earth is None for p in parts}) > 1:
         raise ValueError("flights with and without earth terms cannot share one fit")
     env = None if parts[0].earth is None else np.concatenate([pad(p.earth) for p in parts])
+    if len({p.knots for p in parts}) > 1:
+        raise ValueError("flights with different wind models cannot share one fit")
+    wind = None if parts[0].wind is None else np.concatenate([pad(p.wind) for p in parts])
     common = set.intersection(*(set(p.terms) for p in parts))
     terms = {k: np.concatenate([pad(p.terms[k]) for p in parts]) for k in parts[0].terms if k in common}
     return FprData(
@@ -319,5 +436,5 @@ def concat(parts: list[FprData], prefixes: list[str]) -> FprData:
         dt=parts[0].dt, outputs=parts[0].outputs,
         arms={k: np.concatenate([pad(p.arms[k]) for p in parts]) for k in parts[0].arms},
         names=[f"{pre}/{nm}" for p, pre in zip(parts, prefixes, strict=True) for nm in p.names], rates=rates,
-        earth=env, terms=terms,
+        earth=env, terms=terms, wind=wind,
     )

@@ -5,9 +5,10 @@ schema in STAGE.config, defaults and units in docs/calibrate.md): channels, outp
 per_segment, skews, position_error, pool, fit_flights, excitation_deg_s, segment_s, decimate,
 sensors, cg, breaks, break_s, stuck_s, max_rms, figures, gravity, earth_rotation (a round,
 rotating earth: calibrate/earth.py; an estimated input bias that matches a term the chosen
-kinematics leave out is warned about). Needs `flights` (ingest's: the tables
-and their index, whose sensor locations place the vanes and the IMU). Checks every flight has
-the reconstruction's channels and that no vane or gyro is stuck; fits the flight-path
+kinematics leave out is warned about), wind and wind_knot_s (a wind estimated per segment, steady
+or varying, with the INS ground velocities among the outputs: flights in turbulence). Needs
+`flights` (ingest's: the tables and their index, whose sensor locations place the vanes and the
+IMU). Checks every flight has the reconstruction's channels and that no vane or gyro is stuck; fits the flight-path
 reconstruction (pooled over the excited flights, or per flight; the biases and scale factors in
 `per_segment` once per reconstruction segment); checks every flight's residuals against `max_rms`.
 Makes `flights` in WORK/calibrate/: <flight>.parquet (the ingest columns with corrections
@@ -39,10 +40,12 @@ from . import Artefact, Need, Part, Stage
 from .ingest import FLIGHTS
 
 STAGE_NAME = "calibrate"
-OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
+GROUND = ("v_north", "v_east", "v_down")
+OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h", *GROUND)
+WIND = ("none", "steady", "varying")
 DEFAULTS: dict[str, Any] = {
     "channels": {},
-    "outputs": list(OUTPUTS),
+    "outputs": list(OUTPUTS[:7]),
     "estimate": ["bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",
                  "scale_alpha", "bias_alpha", "scale_beta", "bias_beta"],
     "per_segment": [],
@@ -58,12 +61,15 @@ DEFAULTS: dict[str, Any] = {
     "breaks": ["load_release"],
     "break_s": [0.5, 5.0],
     "stuck_s": 3.0,
-    "max_rms": {"v_tas": 1.0, "alpha": 0.3, "beta": 0.3, "phi": 0.3, "theta": 0.3, "psi": 0.3, "h": 5.0},
+    "max_rms": {"v_tas": 1.0, "alpha": 0.3, "beta": 0.3, "phi": 0.3, "theta": 0.3, "psi": 0.3, "h": 5.0,
+                "v_north": 1.0, "v_east": 1.0, "v_down": 1.0},
     "figures": True,
     "gravity": "standard",
     "earth_rotation": False,
+    "wind": "none",
+    "wind_knot_s": 2.0,
 }
-SENSOR_ROLES = ("alpha", "beta", "pitot", "accel")
+SENSOR_ROLES = ("alpha", "beta", "pitot", "accel", "ins")
 
 
 COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals per flight, figures", {
@@ -94,6 +100,13 @@ def _rules(cfg: dict[str, Any], where: str, base: Path | None) -> dict[str, Any]
         if not e.startswith(("bias_", "scale_")):
             raise TsidError(f"{where} 'per_segment': {e!r} cannot vary by segment (biases and scale factors can)")
     cfg["per_segment"] = list(dict.fromkeys(cfg["per_segment"]))
+    ground = [o for o in GROUND if o in cfg["outputs"]]
+    if cfg["wind"] == "none" and ground:
+        raise TsidError(f"{where} 'outputs': the ground velocities ({', '.join(ground)}) need a wind model "
+                        "(wind = \"steady\" or \"varying\"): without one the velocity states are air-relative")
+    if cfg["wind"] != "none" and not {"v_north", "v_east"} <= set(ground):
+        raise TsidError(f"{where} 'wind': a wind model needs the ground velocities v_north and v_east (and "
+                        "v_down for the vertical wind) among 'outputs'")
     cfg["max_rms"] = {**DEFAULTS["max_rms"], **cfg["max_rms"]}
     return cfg
 
@@ -144,6 +157,11 @@ STAGE = Stage(
                         "(normal gravity of the flight's lat and h)"),
         "earth_rotation": _key("earth_rotation", kind="bool", doc="earth rate and transport rate in the kinematics "
                                "(needs lat)"),
+        "wind": _key("wind", kind="choice", choices=WIND, doc="none (air-relative velocity states: a steady wind "
+                     "drops out), steady (ground-velocity states, a constant wind per segment) or varying (a wind "
+                     "linear between knots wind_knot_s apart: turbulence slower than that); steady and varying "
+                     "need v_north, v_east (v_down) in outputs"),
+        "wind_knot_s": _key("wind_knot_s", kind="number", gt=0, unit="s", doc="knot spacing of a varying wind"),
     },
     rules=_rules,
 )
@@ -448,7 +466,8 @@ def setup_for(name: str, cols: dict, located: dict[str, tuple], cfg: dict, ctx: 
         looked = [cfg["channels"][o]] if o in cfg["channels"] else ([f"{o}_vane", o] if o in ("alpha", "beta") else [o])
         ch = next((c for c in looked if c in cols), None)
         if ch is None:
-            what = "air-data" if o in ("v_tas", "alpha", "beta", "h") else "attitude"
+            what = ("air-data" if o in ("v_tas", "alpha", "beta", "h") else "ground-velocity" if o in GROUND
+                    else "attitude")
             raise TsidError(f"flight {name}: {what} channel '{o}' is missing (looked for "
                             f"{' and '.join(repr(c) for c in looked)}); the flight-path reconstruction needs it "
                             f"(drop '{o}' from [calibrate] outputs to calibrate without it)")
@@ -459,7 +478,7 @@ def setup_for(name: str, cols: dict, located: dict[str, tuple], cfg: dict, ctx: 
                             "driven by ax ay az p q r")
     pos = {}
     for role, ch in (("alpha", chans.get("alpha")), ("beta", chans.get("beta")), ("pitot", chans.get("v_tas")),
-                     ("accel", "ax")):
+                     ("accel", "ax"), ("ins", chans.get("v_north"))):
         if role in cfg["sensors"]:
             pos[role] = tuple(cfg["sensors"][role])
         elif ch in located:
@@ -506,7 +525,8 @@ def fpr_data(name: str, cols: dict, setup, cfg: dict):
     env = environment(used, cfg["gravity"], cfg["earth_rotation"], name)
     try:
         return make(used, setup, cfg["segment_s"], breaks=windows, earth=env,
-                    terms=variants(used, cfg["gravity"], cfg["earth_rotation"]))
+                    terms=variants(used, cfg["gravity"], cfg["earth_rotation"]),
+                    wind=None if cfg["wind"] == "none" else (cfg["wind_knot_s"] if cfg["wind"] == "varying" else 0.0))
     except TsidError as err:
         raise TsidError(f"flight {name}: {err}") from None
 
