@@ -220,3 +220,18 @@ def test_whole_sample_campaign_as_the_pipeline_runs_it(tmp_path):
         "geardn_h16_v140_f00", "gearup_h16_v140_f00", "ramp_h08_v130_f00", "rampclosed_h08_v130_f00",
         "sysid_h08_v117_f60_cg28", "sysid_h08_v190_f00_cg28", "turn_h08_v190_f00"]
     assert all(f["pass"] for f in report["flights"].values())
+
+
+
+def test_wind_model_on_a_flight_in_a_steady_wind(one_flight):
+    """With `wind = "varying"` the INS velocities join the outputs (fitted at their noise level)
+    and the report carries the fitted wind, which in the campaign's steady wind varies by far
+    less than the turbulence warning's limit.
+    (How well the wind itself comes out is tested on an analytic flight, test_calibrate_wind.py:
+    on this unexcited flight the vertical and cross-track wind trade with the vane biases.)"""
+    outcome = calibrate(one_flight, {"wind": "varying", "outputs": [*cal.OUTPUTS], "decimate": 2})
+    report = json.loads((one_flight.stage_dir("calibrate") / "compatibility.json").read_text())
+    flight = report["flights"]["sb040_h16_v195_f00"]
+    assert flight["pass"] and all(flight["residual_rms"][c] < 0.1 for c in ("v_north", "v_east", "v_down"))
+    assert len(flight["wind"]["mean"]) == 3 and max(flight["wind"]["variation_rms"]) < cal.TURBULENT_M_S
+    assert not any("turbulence" in w for w in outcome.warnings)

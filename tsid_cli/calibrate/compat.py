@@ -11,7 +11,7 @@ measured air data and attitudes, in modules by concept:
 """
 
 from ..common.signals import shift
-from .fitting import Compatibility, current_keys, fit, sensitivities
+from .fitting import Compatibility, current_keys, fit, sensitivities, wind_history, wind_summary
 from .noise import input_noise, input_noise_info
 from .reconstruction import (
     AIR,
@@ -33,5 +33,5 @@ __all__ = [
     "AIR", "BOUNDS", "DEFAULT_FREE", "GROUND", "INPUTS", "OUTPUTS", "STATES", "STATE_UNITS", "WEAK_RATIO",
     "Compatibility", "FprData", "Param", "Reconstruction", "catalog", "concat", "current_keys", "even_share", "fit",
     "initial_states", "input_noise", "input_noise_info", "kinematics", "segment_errors", "sensitivities", "shift",
-    "wind_basis",
+    "wind_basis", "wind_history", "wind_summary",
 ]

@@ -5,6 +5,7 @@
 every parameter with its Cramer-Rao, colored-residual and total (measured-input noise counted)
 sigma, the reconstructed outputs and residuals [S, N, ny] and the residual RMS per output
 channel (SI). `sensitivities` gives the output sensitivities the input-noise part needs.
+`wind_history` and `wind_summary` give the fitted wind of a reconstruction with a wind model.
 """
 
 from __future__ import annotations
@@ -78,6 +79,28 @@ class Compatibility:
         """Sensor errors of the whole fit by name (a per-segment error at its start value)."""
         return {p.name: float(self.value[i]) for i, p in enumerate(self.params) if p.kind != "initial"
                 and not p.segment}
+
+
+def wind_history(res: Compatibility, data: FprData) -> np.ndarray | None:
+    """The fitted wind [S, N, 3] (north, east, down; m/s) of a fit with a wind model, else None."""
+    if data.wind is None:
+        return None
+    at = {p.name: i for i, p in enumerate(res.params)}
+    seg = data.names or [str(s) for s in range(data.segments)]
+    K = data.knots
+    values = np.array([[res.value[at[f"wind_{c}{k}_{n}"]] for c in "ned" for k in range(K)] for n in seg])
+    return np.einsum("snk,sck->snc", data.wind, values.reshape(data.segments, 3, K))
+
+
+def wind_summary(wind: np.ndarray, mask: np.ndarray) -> dict[str, list[float]]:
+    """Mean wind over the valid samples and the RMS of its variation about each segment's mean
+    (north, east, down; m/s) of a fitted wind [S, N, 3] with mask [S, N]."""
+    m = mask[..., None]
+    n = np.maximum(mask.sum(axis=1), 1)[:, None]
+    seg_mean = np.where(m, wind, 0.0).sum(axis=1) / n                                # [S, 3]
+    var = (np.where(m, wind - seg_mean[:, None], 0.0) ** 2).sum(axis=(0, 1)) / max(int(mask.sum()), 1)
+    mean = np.where(m, wind, 0.0).sum(axis=(0, 1)) / max(int(mask.sum()), 1)
+    return {"mean": [float(v) for v in mean], "variation_rms": [float(v) for v in np.sqrt(var)]}
 
 
 def number(x: float) -> float | None:

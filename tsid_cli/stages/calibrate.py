@@ -70,6 +70,7 @@ DEFAULTS: dict[str, Any] = {
     "wind_knot_s": 2.0,
 }
 SENSOR_ROLES = ("alpha", "beta", "pitot", "accel", "ins")
+TURBULENT_M_S = 0.5   # wind variation (RMS within segments) above half of light turbulence's 1 m/s: a warning
 
 
 COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals per flight, figures", {
@@ -215,12 +216,12 @@ def run(ctx: StageContext) -> None:
     entries: dict[str, list[dict]] = {}
     segs: dict[str, dict[str, dict]] = {}
     even = None
-    pooled_res = None
+    pooled_res = pooled_data = None
     if cfg["pool"]:
         chosen = fit_flights(flights, cfg)
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
         parts = [datas[n] for n in chosen]
-        pooled = compat.concat(parts, chosen)
+        pooled = pooled_data = compat.concat(parts, chosen)
         ctx.progress.task(f"pooled fit of {len(chosen)} flights")
         with progress.naming("pooled"):
             res = pooled_res = compat.fit(pooled, shared, per_segment=per)
@@ -265,6 +266,13 @@ def run(ctx: StageContext) -> None:
     for name in segs:
         for w in segment_warnings(segs[name]):
             ctx.warn(f"flight {name}: {w}")
+    winds = flight_winds(fits, datas, pooled_res, pooled_data, report.get("fit_flights") or [])
+    for name, w in winds.items():
+        rough = max(w["variation_rms"])
+        if rough > TURBULENT_M_S and (not cfg["pool"] or name in report.get("fit_flights", [])):
+            ctx.warn(f"flight {name}: the fitted wind varies by {rough:.2g} m/s RMS within its segments "
+                     "(turbulence): the air-data sensor errors estimated from it are biased by the gusts; estimate "
+                     "them from a smooth-air flight (pool, fit_flights) and check this one against them")
     hints = model_error_hints(flights, fits, entries, cfg, report.get("fit_flights"), pooled_res)
     for w in hints:
         ctx.warn(w)
@@ -286,6 +294,8 @@ def run(ctx: StageContext) -> None:
                          for s in range(data.segments)],
             "iterations": res.iterations, "converged": res.converged, "input_noise": res.input_noise,
         }
+        if name in winds:
+            report["flights"][name]["wind"] = winds[name]
         if not cfg["pool"]:
             report["flights"][name]["covariance"] = res.covariance()
         if per:
@@ -366,6 +376,26 @@ def model_error_hints(flights: list, fits: dict, entries: dict[str, list[dict]],
         if shifts:
             out += [f"flight {name}: {w}" for w in earth.hints(entries[name], shifts, *place([name]), cfg["gravity"],
                                                               cfg["earth_rotation"])]
+    return out
+
+
+def flight_winds(fits: dict, datas: dict, pooled, pooled_data, chosen: list[str]) -> dict[str, dict]:
+    """Per flight with a wind model, its fitted wind's mean and variation (fitting.wind_summary;
+    m/s, north, east, down): from the pooled fit (over pooled_data, the chosen flights') for its
+    flights, else from the flight's own."""
+    from ..calibrate.compat import wind_history, wind_summary
+
+    out, s0 = {}, 0
+    if pooled is not None:
+        hist = wind_history(pooled, pooled_data)
+        for name in chosen:
+            d = datas[name]
+            if hist is not None:
+                out[name] = wind_summary(hist[s0: s0 + d.segments, : d.t.shape[1]], d.mask)
+            s0 += d.segments
+    for name, res in fits.items():
+        if name not in out and datas[name].wind is not None and hasattr(res, "params"):
+            out[name] = wind_summary(wind_history(res, datas[name]), datas[name].mask)
     return out
 
 
