@@ -225,8 +225,8 @@ def test_whole_sample_campaign_as_the_pipeline_runs_it(tmp_path):
 
 def test_wind_model_on_a_flight_in_a_steady_wind(one_flight):
     """With `wind = "varying"` the INS velocities join the outputs (fitted at their noise level)
-    and the report carries the fitted wind, which in the campaign's steady wind varies by far
-    less than the turbulence warning's limit.
+    and compatibility.json and the report page carry the fitted wind, which in the campaign's
+    steady wind varies by far less than the turbulence warning's limit.
     (How well the wind itself comes out is tested on an analytic flight, test_calibrate_wind.py:
     on this unexcited flight the vertical and cross-track wind trade with the vane biases.)"""
     outcome = calibrate(one_flight, {"wind": "varying", "outputs": [*cal.OUTPUTS], "decimate": 2})
@@ -235,3 +235,6 @@ def test_wind_model_on_a_flight_in_a_steady_wind(one_flight):
     assert flight["pass"] and all(flight["residual_rms"][c] < 0.1 for c in ("v_north", "v_east", "v_down"))
     assert len(flight["wind"]["mean"]) == 3 and max(flight["wind"]["variation_rms"]) < cal.TURBULENT_M_S
     assert not any("turbulence" in w for w in outcome.warnings)
+    from tsid_cli.report.page import page
+
+    assert "fitted wind per flight" in page(one_flight)

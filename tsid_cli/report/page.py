@@ -265,6 +265,12 @@ def section_calibrate(ws) -> str:
                 "{:.3g}") for n in names]] for flight, f in flights.items()]
     out.append(table([("flight", ""), ("errors", ""), ("result", ""), *[(f"rms {n}", shown[n][1]) for n in names]],
                      rows, "compatibility per flight: residual RMS of the reconstruction"))
+    winds = [[flight, *((v, "{:.2f}") for v in f["wind"]["mean"]), *((v, "{:.2f}") for v in f["wind"]["variation_rms"])]
+             for flight, f in flights.items() if f.get("wind")]
+    if winds:
+        out.append(table([("flight", ""), *((f"wind {c}", "m/s") for c in ("north", "east", "down")),
+                          *((f"variation {c}", "m/s") for c in ("north", "east", "down"))], winds,
+                         "fitted wind per flight: mean, and RMS of its variation within the segments (turbulence)"))
     shown = figures_of(ws, "calibrate")
     out.append(_figures(shown, "measured against reconstructed, per flight", folded=len(shown) > 6))
     return "".join(out)
