@@ -9,8 +9,10 @@ Cases (`--cases`, comma separated):
   trim and point-identify; each seed (`tsid simulate --seed`) changes the sensor noise and the
   pilot's scatter, not the truth. Truth: the sidecars' local derivatives (as the truth tests
   compare them: tests/test_point_identify_truth.py, test_point_identify_lateral_truth.py).
-- `turbulence`: the same with Dryden turbulence (`--turbulence`: a sigma in m/s or a name, default 0.5
-  m/s: with "light", 1 m/s, the vanes' gusts fail calibrate's 0.3 deg compatibility check).
+- `turbulence`: the same flights in Dryden turbulence (`--turbulence`: a sigma in m/s or a name,
+  default 0.5 m/s), with the air-data sensor errors from the identification sequence flown in
+  smooth air (as in practice: docs/calibrate.md, "Wind and turbulence") and the turbulent flights
+  checked and corrected with calibrate's varying wind (`wind = "varying"`, the INS velocities).
 - `linear`: ATTAS test case 3 (pipelines/attas-tc3/model.toml) simulated with its published
   parameters on the recorded inputs, plus white and first-order colored noise on p and r, fitted
   with estimated initial states: the truth is exact.
@@ -85,8 +87,23 @@ def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.
         simulate_campaign(_campaign(folder, turbulence), logs, seed=seed, only=[FLIGHT, TURNS])
     cfg = load_pipeline(PIPE).config
     work = Workspace(folder / "work")
-    _stage(work, ingest, {**cfg["ingest"], "logs": [str(logs / f"{FLIGHT}.csv"), str(logs / f"{TURNS}.csv")]})
-    _stage(work, calibrate, {**cfg["calibrate"], "figures": False})
+    flights = [str(logs / f"{FLIGHT}.csv"), str(logs / f"{TURNS}.csv")]
+    cal_cfg = {**cfg["calibrate"], "figures": False}
+    if turbulence is not None:
+        # as in practice, the air-data errors come from the identification sequence flown in smooth
+        # air (the same seed); the turbulent flights are checked and corrected with a varying wind
+        calm = folder / "calm"
+        if not (calm / "campaign.json").is_file():
+            simulate_campaign(_campaign(folder, None), calm, seed=seed, only=[FLIGHT])
+        shutil.copy(calm / f"{FLIGHT}.csv", logs / f"calm_{FLIGHT}.csv")
+        flights.append(str(logs / f"calm_{FLIGHT}.csv"))
+        ground = ["v_north", "v_east", "v_down"]
+        cal_cfg.update(fit_flights=[f"calm_{FLIGHT}"], wind="varying",
+                       outputs=[*cal_cfg.get("outputs", calibrate.DEFAULTS["outputs"]), *ground],
+                       skews=[*cal_cfg["skews"], *ground],
+                       estimate=[*cal_cfg["estimate"], *(f"skew_{c}" for c in ground)])
+    _stage(work, ingest, {**cfg["ingest"], "logs": flights})
+    _stage(work, calibrate, cal_cfg)
     _stage(work, trim, cfg["trim"])
     fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]]
     _stage(work, point_identify, {**cfg["point-identify"], "fits": fits, "figures": False, "workers": 1})
