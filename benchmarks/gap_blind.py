@@ -145,6 +145,8 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
         flown.append((None, [CALIBRATION], "none"))     # the air-data calibration flight: in smooth air, as in practice
     for withhold, names, turbulence in flown:
         where = folder / (withhold or "full") / ("" if turbulence == turb else "calm")
+        if all((logs / f"{n if withhold is None else twin_name(n, withhold)}.csv").is_file() for n in names):
+            continue                                   # flown by an earlier run that stopped later
         say(f"simulating {', '.join(names)} (seed {seed}, turbulence {turbulence}, withheld {withhold or 'nothing'})")
         simulate_campaign(campaign_file(out, turbulence), where, seed=seed, only=names,
                           withhold=[withhold] if withhold else None)
@@ -158,7 +160,8 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
     base = tomllib.loads(PIPELINE.read_text(encoding="utf-8"))
     rough = {"wind": "varying", "outputs": [*base["calibrate"].get("outputs", OUTPUTS), *GROUND],
              "skews": [*base["calibrate"]["skews"], *GROUND],
-             "estimate": [*base["calibrate"]["estimate"], *(f"skew_{c}" for c in GROUND)]}
+             "estimate": [*base["calibrate"]["estimate"], *(f"skew_{c}" for c in GROUND)],
+             "max_rms": {"alpha": 0.6, "beta": 0.6}}    # the gusts faster than the wind's knots stay in them
     names = sorted(p.stem for p in logs.glob("*.csv"))
     cal = dict(base["calibrate"])
     cal["fit_flights"] = [CALIBRATION]
