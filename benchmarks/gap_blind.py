@@ -116,6 +116,15 @@ def campaign_file(out: Path, turbulence: str) -> Path:
     return path
 
 
+def toml_value(v) -> str:
+    """A TOML value of a number, string, bool, list or table (inline)."""
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return json.dumps(v)
+
+
 def twin_name(test: str, effect: str) -> str:
     return f"{test}__no_{effect}"
 
@@ -171,7 +180,7 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
     lines = [f'name = "blind-g{group}"', 'stages = ["ingest", "calibrate", "trim"]',
              "logs = [" + ", ".join(f'"logs/{n}.csv"' for n in names) + "]", "",
              "[ingest]", f'channels = "{(PIPELINE.parent / "channels.toml").as_posix()}"', "", "[calibrate]"]
-    lines += [f"{k} = {json.dumps(v)}" for k, v in cal.items()]
+    lines += [f"{k} = {toml_value(v)}" for k, v in cal.items()]
     lines += ["", "[trim]", f"detents_deg = {json.dumps(base['trim']['detents_deg'])}",
               f"geometry = {{ x_mac_le = {geo['x_mac_le']}, c = {geo['c']} }}"]
     (folder / "pipeline.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
