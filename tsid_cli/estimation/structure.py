@@ -1,4 +1,4 @@
-"""Structure bias made visible: do the fit's windows agree on the estimates?
+"""Structure bias made visible: do the fit's windows agree on the estimates beyond their noise?
 
 A model that carries everything in the data gives the same parameters on every part of it, up to
 noise. Structure it cannot carry (an effect of alpha or speed over the manoeuvres' range, a
@@ -6,13 +6,28 @@ missing term) pulls each part its own way, and no sigma computed from the residu
 check: each window w (every segment of a fit with several, else the two halves of its one
 segment) takes one Gauss-Newton step from the whole fit's estimate on its own samples,
 
-    theta_w - theta = M_w^+ sum_w S^T R^-1 e,
+    d_w = theta_w - theta = M_w^+ sum_w S^T R^-1 e,
 
-and a free parameter is flagged `structure` when some window moves it by more than Z_LIMIT sigmas
-of that difference (Var(theta_w - theta) = C_w - C, C the colored-residual covariances of the
-window's and the whole fit's estimates) and the move changes some output by more than REL_FLOOR
-of its variation over the window (rms of S_j move_j against the rms of the output about its
-mean): a parameter near zero, e.g. a skew, is not flagged for a move that changes nothing.
+and a free model parameter is flagged `structure` when some window moves it by more than Z_LIMIT
+sigmas of the move's noise part and the move changes some output by more than REL_FLOOR of its
+variation over the window (rms of S_j d_j against the rms of the output about its mean: a
+parameter near zero, a skew, is not flagged for a move that changes nothing).
+
+The yardstick. Linearised, the noise v in the outputs moves the window by d_w = sum_t B_t v_t,
+B_t = M_w^+ S_t^T R^-1 [t in w] - M^-1 S_t^T R^-1 (its own estimate less the whole fit's), so
+Var(d_w) = 1/N sum_f B(f)^H Phi(f) B(f) for noise of spectral matrix Phi(f). Phi must be the
+noise's, not the residual's: a residual that holds structure is coherent with the sensitivities
+(it is the response to a term the model lacks, through the same dynamics), and a colored-residual
+covariance built from it grows with the very structure it should reveal (on a noise-free fit of
+an incomplete model its z stays near 1). Noise, white or colored, is incoherent with them. So
+Phi is the residual's spectrum less what the sensitivities carry (`noise_spectrum`): in each band
+of frequency bins, per output, the residual's Fourier coefficients are fitted by least squares on
+that output's sensitivities with coefficients free per band, and the band's periodogram of what
+is left, with the degrees of freedom of that fit given back, is Phi there. Colored noise keeps
+its color (a sensor's or a gust's spectrum is not fitted away), white noise its level, while the
+response to a missing term, a smooth function of frequency times the same inputs, is taken out.
+What this cannot tell apart is a disturbance coherent with the sensitivities (a gust that is
+itself a function of the manoeuvre) from structure.
 
 Input: the model, its prepared data and the `problem.Fit`. Output: `Structure` with the windows,
 the moves [W, P] (parameter units), their z values and the flagged parameter names.
@@ -24,17 +39,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import stats
-
-Z_LIMIT = 4.0        # sigmas of the window-minus-whole difference (a white-noise fit: 6e-5 per test)
+Z_LIMIT = 4.0        # sigmas of the move's noise part (a normal move exceeds it with probability 6e-5)
 REL_FLOOR = 1e-3     # and a move that changes an output by 0.1 % of its variation: below it nothing matters
+BAND_PER_PAR = 3     # a band of the noise spectrum spans 3 frequency bins per sensitivity fitted in it,
+MIN_BAND = 12        # and at least 12 bins
 
 
 @dataclass
 class Structure:
     windows: list[str]
     move: np.ndarray             # [W, P] theta_w - theta
-    z: np.ndarray                # [W, P] move / its sigma (NaN: not resolved in the window)
+    z: np.ndarray                # [W, P] move / its noise sigma (NaN: not resolved in the window)
     flagged: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
@@ -60,6 +75,50 @@ def windows_of(data) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+def noise_spectrum(e: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
+    """Spectral matrix Phi [nf, ny, ny] (output unit^2, on the rfft bins of length N) of the part of
+    one segment's residuals e [N, ny] (zero where masked) that its sensitivities x [N, ny, F]
+    cannot carry: per band of max(BAND_PER_PAR * F, MIN_BAND) bins and per output, the residual's
+    Fourier coefficients less their least-squares fit on that output's sensitivities, as a band
+    average of the periodogram (1/m, m valid samples) over nb - rank degrees of freedom (cross
+    terms: the geometric mean of the two outputs')."""
+    ny = e.shape[1]
+    ef = np.fft.rfft(e, axis=0)
+    xf = np.fft.rfft(x, axis=0)
+    nf = ef.shape[0]
+    cols = [np.flatnonzero(np.any(x[:, y] != 0.0, axis=0)) for y in range(ny)]
+    nb = max(BAND_PER_PAR * max(len(c) for c in cols), MIN_BAND)
+    edges = list(range(0, nf, nb))
+    if len(edges) > 1 and nf - edges[-1] < nb:
+        edges.pop()
+    edges.append(nf)
+    phi = np.zeros((nf, ny, ny))
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        res = ef[lo:hi].copy()
+        dof = np.full(ny, float(hi - lo))
+        for y in range(ny):
+            if len(cols[y]) and hi - lo > len(cols[y]):
+                a = xf[lo:hi, y][:, cols[y]]
+                c, _, rank, _ = np.linalg.lstsq(a, res[:, y], rcond=None)
+                res[:, y] -= a @ c
+                dof[y] -= rank
+        phi[lo:hi] = (res.T @ np.conj(res)).real / m / np.sqrt(np.outer(dof, dof))
+    return phi
+
+
+def move_variance(b: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Variance [n] of sum_t b_t^T v_t over one segment, b [N, ny, n] the gains, v noise of
+    spectral matrix phi [nf, ny, ny] on the rfft bins of length N (Parseval: 1/N sum over both
+    signs of the frequency)."""
+    n = b.shape[0]
+    bf = np.fft.rfft(b, axis=0)
+    w = np.full(bf.shape[0], 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    return np.einsum("f,fyi,fyz,fzi->i", w, np.conj(bf), phi, bf).real / n
+
+
 def structure_check(model, data, fit) -> Structure:
     """Window-by-window moves of the estimate and the parameters they flag (module doc)."""
     from .inputnoise import fit_sensitivities
@@ -77,22 +136,21 @@ def structure_check(model, data, fit) -> Structure:
     if sens is None:
         return Structure([w for w, _ in wins], move, z, warnings=["structure check: a parameter perturbation "
                                                                   "diverges at the estimate; not done"])
-    e = np.where(np.asarray(data.mask)[..., None], r.residuals, 0.0)
-    c_all = r.cov_corrected[np.ix_(idx, idx)] if r.cov_corrected is not None else r.cov[np.ix_(idx, idx)]
-    var_all = np.diag(np.nan_to_num(c_all))
+    mask = np.asarray(data.mask, bool)
+    e = np.where(mask[..., None], r.residuals, 0.0)
+    phi = [noise_spectrum(e[s], sens[s], max(int(mask[s].sum()), 1)) for s in range(mask.shape[0])]
+    w_all = sens * (mask[..., None] / r.r)[..., None]                                       # S^T R^-1 per sample
+    gain_all = w_all @ np.linalg.pinv(np.einsum("snyi,snyj->ij", w_all, sens), rcond=1e-12, hermitian=True)
     for k, (_, m) in enumerate(wins):
-        wk = sens * (m[..., None] / r.r)[..., None]
+        wk = w_all * m[..., None, None]
         info = np.einsum("snyi,snyj->ij", wk, sens)
         seen = np.abs(info).sum(axis=1) > 0
         if not seen.any():
             continue
-        sub = info[np.ix_(seen, seen)]
-        inv = np.linalg.pinv(sub, rcond=1e-12, hermitian=True)
-        g = np.einsum("snyi,sny->i", wk, e)[seen]
-        d = inv @ g
-        q = stats.colored_info(wk[..., seen], np.where(m[..., None], e, 0.0), m, colored=r.colored)
-        c_w = inv @ q @ inv
-        var_d = np.diag(c_w) - var_all[seen]
+        inv = np.linalg.pinv(info[np.ix_(seen, seen)], rcond=1e-12, hermitian=True)
+        d = inv @ np.einsum("snyi,sny->i", wk[..., seen], e)
+        b = wk[..., seen] @ inv - gain_all[..., seen]
+        var_d = sum(move_variance(b[s], phi[s]) for s in range(mask.shape[0]))
         cols = idx[seen]
         move[k, cols] = d
         zk = np.where(m[..., None], np.nan_to_num(data.z), np.nan)
@@ -101,8 +159,8 @@ def structure_check(model, data, fit) -> Structure:
                         / max(int(m.sum()), 1)) * np.abs(d)[None]                            # [ny, n]
         with np.errstate(invalid="ignore", divide="ignore"):
             effect[k, cols] = np.nanmax(shift / spread[:, None], axis=0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z[k, cols] = np.where(var_d > 0, np.abs(d) / np.sqrt(np.where(var_d > 0, var_d, 1.0)), np.nan)
+            z[k, cols] = np.where(var_d > 0, np.abs(d) / np.sqrt(np.where(var_d > 0, var_d, 1.0)),
+                                  np.where(d != 0, np.inf, np.nan))
     with np.errstate(invalid="ignore"):
         big = (z > Z_LIMIT) & (effect > REL_FLOOR)
     kinds = np.array(fit.kinds)
@@ -112,6 +170,6 @@ def structure_check(model, data, fit) -> Structure:
         if r.names[j] in flagged:
             k = int(np.nanargmax(np.where(big[:, j], z[:, j], -np.inf)))
             warnings.append(f"parameter {r.names[j]}: window {wins[k][0]} moves it by {move[k, j]:+.4g} "
-                            f"({z[k, j]:.1f} sigma): structure the model does not carry biases it (flag "
-                            "'structure'; its sigmas do not cover that)")
+                            f"({z[k, j]:.1f} sigma of the noise): structure the model does not carry biases it "
+                            "(flag 'structure'; its sigmas do not cover that)")
     return Structure([w for w, _ in wins], move, z, flagged, warnings)
