@@ -194,10 +194,10 @@ def test_ignoring_the_control_skew_biases_the_roll_derivatives(one_flight):
     assert all(0.02 < est.value[n] / truth[n] - 1 < 0.05 for n in ["Cl_p", "Cl_da", "Cl_sp_l", "Cl_sp_r"])
 
 
-def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
-    """The same segments of the truth's own trajectory (no sensor errors, no noise), each with its
-    trim-table row: every derivative, the dihedral's alpha slope and the sensor residuals come out
-    exactly."""
+def truth_fit(one_flight, fix: list[str] | None = None):
+    """The lateral model fitted to the same segments of the truth's own trajectory (no sensor
+    errors, no noise), each with its trim-table row; `fix` holds parameters at their start values
+    (a term taken out of the model). Returns the model, its prepared data and the fit."""
     from tsid_cli.estimation.problem import fit_options, run_fit
     from tsid_cli.model import TRIM_ROW, load_model
 
@@ -208,17 +208,39 @@ def test_model_structure_is_exact_on_the_noise_free_truth(one_flight):
                  TRIM_ROW: row._asdict()} for row in seg.itertuples(index=False)]
     names = [str(s) for s in seg.segment]
     model = load_model(PIPE / MODEL)
-    fit = run_fit(model, model.prepare(segments, names=names), fit_options({}, "noise-free truth"), names,
-                  segments=segments)
+    data = model.prepare(segments, names=names)
+    fit = run_fit(model, data, fit_options({"fix": fix or []}, "noise-free truth"), names, segments=segments)
+    return model, data, fit
+
+
+@pytest.fixture(scope="module")
+def exact_fit(one_flight):
+    return truth_fit(one_flight)
+
+
+def test_model_structure_is_exact_on_the_noise_free_truth(one_flight, exact_fit):
+    """On the noise-free truth every derivative, the dihedral's alpha slope and the sensor
+    residuals come out exactly."""
+    _, _, fit = exact_fit
     value = dict(zip(fit.result.names, fit.result.value, strict=True))
-    truth = sidecar_local(alpha_ref(seg))
+    truth = sidecar_local(alpha_ref(one_flight["segments"]))
     worst = max(abs(value[n] / truth[n] - 1) for n in [*DERIVATIVES, "Cl_beta_alpha"])
     assert worst < 2e-4
     assert abs(value["tau_u"]) < 1e-5 and abs(value["k_beta"] - 1) < 1e-5 and abs(value["d_alpha"]) < 1e-6
-    # the complete model: every manoeuvre agrees on every parameter, nothing flagged 'structure'
+
+
+def test_structure_flag_is_right_on_the_noise_free_truth(one_flight, exact_fit):
+    """The structure check (estimation/structure.py) on the noise-free truth: the complete model's
+    manoeuvres agree on every parameter (nothing flagged); without the dihedral's alpha slope the
+    roll derivatives it biases (Cl_p, Cl_da: 0.55-0.6 %, module doc) are flagged, and the
+    manoeuvres move them by more than their residual-based sigmas cover."""
     from tsid_cli.estimation.structure import structure_check
 
-    assert structure_check(model, model.prepare(segments, names=names), fit).flagged == []
+    model, data, fit = exact_fit
+    assert structure_check(model, data, fit).flagged == []
+    model, data, fit = truth_fit(one_flight, fix=["Cl_beta_alpha"])
+    flagged = structure_check(model, data, fit).flagged
+    assert {"Cl_p", "Cl_da"} <= set(flagged), flagged
 
 
 def test_dihedral_alpha_slope_is_within_three_sigma_once_input_noise_counts(one_flight):

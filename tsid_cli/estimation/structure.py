@@ -42,7 +42,8 @@ import numpy as np
 Z_LIMIT = 4.0        # sigmas of the move's noise part (a normal move exceeds it with probability 6e-5)
 REL_FLOOR = 1e-3     # and a move that changes an output by 0.1 % of its variation: below it nothing matters
 BAND_PER_PAR = 3     # a band of the noise spectrum spans 3 frequency bins per sensitivity fitted in it,
-MIN_BAND = 12        # and at least 12 bins
+MIN_BAND = 12        # and at least 12 bins; the spectrum of what is left is smoothed over
+SMOOTH = 4           # 4 bins either side
 
 
 @dataclass
@@ -78,10 +79,12 @@ def windows_of(data) -> list[tuple[str, np.ndarray]]:
 def noise_spectrum(e: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
     """Spectral matrix Phi [nf, ny, ny] (output unit^2, on the rfft bins of length N) of the part of
     one segment's residuals e [N, ny] (zero where masked) that its sensitivities x [N, ny, F]
-    cannot carry: per band of max(BAND_PER_PAR * F, MIN_BAND) bins and per output, the residual's
-    Fourier coefficients less their least-squares fit on that output's sensitivities, as a band
-    average of the periodogram (1/m, m valid samples) over nb - rank degrees of freedom (cross
-    terms: the geometric mean of the two outputs')."""
+    cannot carry. Per band of max(BAND_PER_PAR * F, MIN_BAND) bins and per output, the residual's
+    Fourier coefficients less their least-squares fit on that output's sensitivities; then at each
+    bin the periodogram (1/m, m valid samples) of what is left, summed over the narrowest span of
+    bins about it whose 1 - h (h the fit's leverage of a bin: the share of the noise there it
+    took) sums to 2 SMOOTH + 1, and divided by that sum; cross terms over the geometric mean of
+    the two outputs' sums."""
     ny = e.shape[1]
     ef = np.fft.rfft(e, axis=0)
     xf = np.fft.rfft(x, axis=0)
@@ -92,18 +95,37 @@ def noise_spectrum(e: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
     if len(edges) > 1 and nf - edges[-1] < nb:
         edges.pop()
     edges.append(nf)
-    phi = np.zeros((nf, ny, ny))
+    res = ef.copy()
+    keep = np.ones((nf, ny))
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        res = ef[lo:hi].copy()
-        dof = np.full(ny, float(hi - lo))
         for y in range(ny):
             if len(cols[y]) and hi - lo > len(cols[y]):
-                a = xf[lo:hi, y][:, cols[y]]
-                c, _, rank, _ = np.linalg.lstsq(a, res[:, y], rcond=None)
-                res[:, y] -= a @ c
-                dof[y] -= rank
-        phi[lo:hi] = (res.T @ np.conj(res)).real / m / np.sqrt(np.outer(dof, dof))
-    return phi
+                u, sv, _ = np.linalg.svd(xf[lo:hi, y][:, cols[y]], full_matrices=False)
+                u = u[:, sv > sv[0] * 1e-10] if sv[0] > 0 else u[:, :0]
+                res[lo:hi, y] -= u @ (np.conj(u).T @ res[lo:hi, y])
+                keep[lo:hi, y] -= (np.abs(u) ** 2).sum(axis=1)
+    power = np.einsum("fa,fb->fab", res, np.conj(res)).real.reshape(nf, -1)
+    keep = np.clip(keep, 0.0, 1.0)
+    lo, hi = smoothing_span(keep.min(axis=1), 2 * SMOOTH + 1)
+    c_pow = np.concatenate([np.zeros((1, power.shape[1])), np.cumsum(power, axis=0)])
+    c_keep = np.concatenate([np.zeros((1, ny)), np.cumsum(keep, axis=0)])
+    num = (c_pow[hi] - c_pow[lo]).reshape(nf, ny, ny)
+    den = c_keep[hi] - c_keep[lo]
+    return num / m / np.sqrt(np.maximum(den[:, :, None] * den[:, None, :], 1e-300))
+
+
+def smoothing_span(keep: np.ndarray, dof: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per bin f of keep [nf] (degrees of freedom left in each bin), the bins [lo, hi) of the
+    narrowest span centred on f (truncated at the ends) whose keep sums to `dof`, all bins at most."""
+    nf = len(keep)
+    c = np.concatenate([[0.0], np.cumsum(keep)])
+    f = np.arange(nf)[None]
+    k = np.arange(nf)[:, None]
+    lo = np.maximum(f - k, 0)
+    hi = np.minimum(f + k + 1, nf)
+    ok = (c[hi] - c[lo]) >= dof - 1e-9
+    first = np.where(ok.any(axis=0), ok.argmax(axis=0), nf - 1)
+    return lo[first, np.arange(nf)], hi[first, np.arange(nf)]
 
 
 def move_variance(b: np.ndarray, phi: np.ndarray) -> np.ndarray:

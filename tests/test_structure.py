@@ -1,0 +1,158 @@
+"""The structure flag (tsid_cli/estimation/structure.py) on a linear case with an exact truth: the
+ATTAS TC3 model (p, r from da, dr, beta) simulated at the published values on the records'
+inputs (benchmarks/sigma_mc.py's linear case), fitted with estimated initial states; windows
+are the two records.
+
+- Noise-free, with a term the model lacks (the rudder's roll moment Ldr dr, or a dihedral
+  quadratic in sideslip Lbb beta |beta| that adds 14 % to Lbeta beta at 4 deg): the parameters
+  the missing term biases and the windows disagree on are flagged, and each flagged one is biased.
+- Noise-free, complete model: nothing flagged.
+- Complete model, white plus AR(1) noise (sigma_mc's linear case, 12 seeds): no flag, and the
+  moves' z values have unit variance (each parameter's mean z^2 inside its chi-square interval,
+  Bonferroni over the parameters), so the yardstick is the noise's and Z_LIMIT's rate holds.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from scipy import stats
+
+from tsid_cli.estimation import structure
+from tsid_cli.estimation.problem import fit_options, run_fit
+from tsid_cli.model import load_model
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import sigma_mc  # noqa: E402
+
+SEEDS = 12
+ALPHA = 1e-3
+
+
+@pytest.fixture(scope="module")
+def tc3():
+    return sigma_mc._tc3()
+
+
+def variant(tmp_path, tc3, old: str, new: str, extra: str = "") -> object:
+    """The TC3 model with `old` replaced by `new` in its text (and `extra` parameter lines)."""
+    text = (tc3["pipe"] / "model.toml").read_text()
+    assert old in text
+    path = tmp_path / "variant.toml"
+    path.write_text(text.replace(old, new).replace("[parameters]\n", "[parameters]\n" + extra))
+    return load_model(path)
+
+
+def simulate(tc3, model, values: dict[str, float] | None = None) -> np.ndarray:
+    """Outputs [S, N, 2] of `model` at the published values (and `values`) from the records'
+    inputs and first samples."""
+    data = model.prepare(tc3["segments"], names=tc3["names"], dt=0.04)
+    truth = {**tc3["truth"], **(values or {})}
+    theta = np.array([truth.get(p.name, p.value) for p in model.parameters])
+    x0 = np.stack([data.first[s] for s in ("p", "r")], axis=-1)[None]
+    return np.asarray(model.simulate(theta[None], data, x0=x0, detail=False).y)[0]
+
+
+def records(tc3, y: np.ndarray, seed: int | None = None, white: float = 0.002, colored: float = 0.004,
+            a: float = 0.95) -> list[dict]:
+    """The records with p, r replaced by y, plus white (std `white`, rad/s) and AR(1) noise
+    (stationary std `colored`, pole `a` per sample) unless seed is None."""
+    rng = None if seed is None else np.random.default_rng(seed)
+    out = []
+    for s, seg in enumerate(tc3["segments"]):
+        n = len(seg["p"])
+        yy = y[s, :n].copy()
+        if rng is not None:
+            e = rng.standard_normal((n, 2))
+            ar = np.zeros((n, 2))
+            ar[0] = e[0]
+            for k in range(1, n):
+                ar[k] = a * ar[k - 1] + np.sqrt(1 - a * a) * e[k]
+            yy += white * rng.standard_normal((n, 2)) + colored * ar
+        out.append({**seg, "p": yy[:, 0], "r": yy[:, 1]})
+    return out
+
+
+def check(tc3, model, segs):
+    data = model.prepare(segs, names=tc3["names"], dt=0.04)
+    opt = fit_options({"initial_state": "estimated", "input_noise": False, "tol_sigma": 1e-3}, "structure")
+    fit = run_fit(model, data, opt, tc3["names"])
+    return fit, structure.structure_check(model, data, fit)
+
+
+def biased(fit, truth: dict[str, float], rel: float = 1e-3) -> set[str]:
+    r = fit.result
+    return {n for n, v, k in zip(r.names, r.value, fit.kinds, strict=True)
+            if k == "model" and n in truth and abs(v / truth[n] - 1) > rel}
+
+
+def test_complete_model_on_noise_free_data_is_not_flagged(tc3):
+    model = load_model(tc3["pipe"] / "model.toml")
+    fit, st = check(tc3, model, records(tc3, simulate(tc3, model)))
+    assert biased(fit, tc3["truth"], 1e-6) == set()
+    assert st.flagged == [] and st.warnings == []
+
+
+def test_missing_control_term_is_flagged(tc3, tmp_path):
+    """Ldr dr left out of the roll equation: Lp, Lr, Lbeta take it up differently in the two
+    records (Lbeta -14 %, Lr -10 %, Lp +3 %) and are flagged; so is what the yaw equation absorbs
+    through p and r. The offsets take it up alike in both records: L0 is biased, not flagged."""
+    full = load_model(tc3["pipe"] / "model.toml")
+    model = variant(tmp_path, tc3, "Ldr*dr + ", "")
+    fit, st = check(tc3, model, records(tc3, simulate(tc3, full)))
+    assert {"Lp", "Lr", "Lbeta"} <= set(st.flagged), st.flagged
+    assert set(st.flagged) <= biased(fit, tc3["truth"]), st.flagged
+    assert all("structure" in w for w in st.warnings) and len(st.warnings) == len(st.flagged)
+
+
+def test_missing_nonlinear_term_is_flagged(tc3, tmp_path):
+    """A truth with the dihedral quadratic in sideslip, Lbb beta |beta|, Lbb = 2 Lbeta (+14 % of
+    the linear term at 4 deg, 26 % at the second record's 7.4 deg), fitted by the linear model:
+    Lbeta (+14 %), Lp and Lda (-1 %) are flagged."""
+    truth = variant(tmp_path, tc3, "Lbeta*beta + L0", "Lbeta*beta + Lbb*beta*abs(beta) + L0",
+                    'Lbb = { value = 0.0, unit = "1/s^2" }\n')
+    y = simulate(tc3, truth, {"Lbb": 2.0 * tc3["truth"]["Lbeta"]})
+    fit, st = check(tc3, load_model(tc3["pipe"] / "model.toml"), records(tc3, y))
+    assert {"Lbeta", "Lp", "Lda"} <= set(st.flagged), st.flagged
+    assert set(st.flagged) <= biased(fit, tc3["truth"]), st.flagged
+
+
+def test_no_false_flag_and_unit_z_under_colored_noise(tc3):
+    model = load_model(tc3["pipe"] / "model.toml")
+    y = simulate(tc3, model)
+    z2, flagged = [], []
+    for seed in range(1, SEEDS + 1):
+        fit, st = check(tc3, model, records(tc3, y, seed))
+        free = [j for j, k in enumerate(fit.kinds) if k == "model" and fit.result.free[j]]
+        z2.append(st.z[0, free] ** 2)
+        flagged += st.flagged
+    assert flagged == []
+    mean = np.mean(z2, axis=0)
+    lo, hi = stats.chi2.ppf([ALPHA / len(mean) / 2, 1 - ALPHA / len(mean) / 2], SEEDS) / SEEDS
+    assert np.all((mean > lo) & (mean < hi)), mean
+
+
+def test_noise_spectrum_keeps_white_noise_and_drops_what_the_sensitivities_carry():
+    """Analytic: white noise of variance 4 plus a response exactly in the sensitivities' span
+    (a constant times each of two regressors per output): the spectrum is the noise's, flat at
+    4 (within its sampling error), whatever the response's size."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    x = np.zeros((n, 2, 3))
+    x[:, 0, 0] = np.sin(np.arange(n) * 0.05)
+    x[:, 0, 1] = np.cumsum(rng.standard_normal(n)) * 0.1
+    x[:, 1, 2] = np.cos(np.arange(n) * 0.02) * np.linspace(0, 1, n)
+    noise = 2.0 * rng.standard_normal((n, 2))
+    for size in (0.0, 1e3):
+        e = noise + size * np.stack([x[:, 0, 0] + 2 * x[:, 0, 1], x[:, 1, 2]], axis=1)
+        phi = structure.noise_spectrum(e, x, n)
+        assert phi.shape == (n // 2 + 1, 2, 2)
+        assert abs(phi[:, 0, 0].mean() / 4 - 1) < 0.05 and abs(phi[:, 1, 1].mean() / 4 - 1) < 0.05
+        assert abs(phi[:, 0, 1].mean()) < 0.2
+        # the variance of a gain's sum over the noise: Parseval against the white closed form
+        b = rng.standard_normal((n, 2, 1))
+        assert abs(structure.move_variance(b, np.broadcast_to(4 * np.eye(2), phi.shape))[0]
+                   / (4 * (b ** 2).sum()) - 1) < 1e-9
