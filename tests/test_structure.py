@@ -41,7 +41,7 @@ def variant(tmp_path, tc3, old: str, new: str, extra: str = "") -> object:
     """The TC3 model with `old` replaced by `new` in its text (and `extra` parameter lines)."""
     text = (tc3["pipe"] / "model.toml").read_text()
     assert old in text
-    path = tmp_path / "variant.toml"
+    path = tmp_path / f"variant{len(list(tmp_path.glob('*.toml')))}.toml"
     path.write_text(text.replace(old, new).replace("[parameters]\n", "[parameters]\n" + extra))
     return load_model(path)
 
@@ -156,3 +156,21 @@ def test_noise_spectrum_keeps_white_noise_and_drops_what_the_sensitivities_carry
         b = rng.standard_normal((n, 2, 1))
         assert abs(structure.move_variance(b, np.broadcast_to(4 * np.eye(2), phi.shape))[0]
                    / (4 * (b ** 2).sum()) - 1) < 1e-9
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_missing_terms_are_flagged_under_white_noise(tc3, tmp_path, seed):
+    """The two incomplete cases with white noise of 0.002 rad/s on p and r (sigma_mc's white
+    part): the largest biases still stand out of the windows' noise (Lbeta and Lr without Ldr;
+    Lbeta, Lp, Lda without the quadratic dihedral). Under the AR(1) part as well (0.004 rad/s,
+    correlation time 0.8 s) they do not: that noise moves the windows as much as the missing
+    terms do (docs/estimation.md)."""
+    full = load_model(tc3["pipe"] / "model.toml")
+    nodr = variant(tmp_path, tc3, "Ldr*dr + ", "")
+    _, st = check(tc3, nodr, records(tc3, simulate(tc3, full), seed, colored=0.0))
+    assert {"Lr", "Lbeta"} <= set(st.flagged), st.flagged
+    truth = variant(tmp_path, tc3, "Lbeta*beta + L0", "Lbeta*beta + Lbb*beta*abs(beta) + L0",
+                    'Lbb = { value = 0.0, unit = "1/s^2" }\n')
+    y = simulate(tc3, truth, {"Lbb": 2.0 * tc3["truth"]["Lbeta"]})
+    _, st = check(tc3, full, records(tc3, y, seed, colored=0.0))
+    assert {"Lbeta", "Lp", "Lda"} <= set(st.flagged), st.flagged
