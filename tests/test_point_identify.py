@@ -77,6 +77,26 @@ def test_tc3_estimates_stand_beside_the_published_values(tc3):
     assert "1.1452" in row and "1/s^2" in row
 
 
+def test_tc3_structure_flag_is_where_the_user_reads(tc3):
+    """The structure check (estimation/structure.py) on the published records: the two records
+    disagree on the roll damping and aileron effectiveness beyond their noise (Lp, Lda flagged by
+    the residual-based and the noise-spectrum yardstick alike, docs/estimation.md). The flag is in
+    estimates.parquet's flags, in summary.json with each parameter's z per record, and a warning
+    per flagged parameter."""
+    from tsid_cli.estimation.structure import Z_LIMIT
+
+    est = pd.read_parquet(tc3 / "point-identify" / "estimates.parquet").set_index("parameter")
+    fit = json.loads((tc3 / "point-identify" / "summary.json").read_text())["fits"][0]
+    st = fit["structure"]
+    assert st["windows"] == ["fAttasAilRud1", "fAttasAilRud2"]
+    assert {"Lp", "Lda"} <= set(st["flagged"])
+    assert sorted(st["flagged"]) == sorted(est.index[est["flags"].str.contains("structure")])
+    assert set(st["z"]) == set(TC3)
+    assert all(max(st["z"][n]) > Z_LIMIT for n in st["flagged"])
+    assert all(any(w.startswith(f"parameter {n}: window") and "structure" in w for w in fit["warnings"])
+               for n in st["flagged"])
+
+
 def test_tc3_stage_outputs_figures_and_rerun(tc3):
     stage = tc3 / "point-identify"
     fits = pd.read_parquet(stage / "fits.parquet")

@@ -29,9 +29,10 @@ estimated noise variance, R's diagonal, output unit^2; per output and segment, p
 `correlation.parquet` (fit, parameter, other, corr), `segments.parquet` (the segments used, with
 the trim table's units), `summary.json` (per fit: model file as the manifest names it,
 convergence, iterations, det R, colored, history, warnings, input-noise std per channel, the
-reference's source and largest deviations), `figures/<fit>_<segment>.png` (-2, -3, ... when
-split) and `models/<fit>.toml` (the fit's model file with the estimates filled in as values,
-their DEFAULT_SIGMA column as `std` and an [identified] table;
+structure check's windows, flagged parameters and per-window z, the reference's source and
+largest deviations), `figures/<fit>_<segment>.png` (-2, -3, ... when split) and
+`models/<fit>.toml` (the fit's model file with the estimates filled in as values, their
+DEFAULT_SIGMA column as `std` and an [identified] table;
 `tsid diagnose --model` takes it).
 """
 
@@ -392,6 +393,15 @@ def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarra
     return errors, cov_e, out
 
 
+def _structure_summary(fit) -> dict:
+    """summary.json's `structure`: the windows, the flagged parameters and each free model
+    parameter's move z per window (null where a window does not resolve it)."""
+    st, r = fit.structure, fit.result
+    z = {r.names[j]: [float(v) if np.isfinite(v) else None for v in st.z[:, j]]
+         for j in np.flatnonzero(r.free) if fit.kinds[j] == "model"}
+    return {"windows": st.windows, "flagged": st.flagged, "z": z}
+
+
 def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str,
              calibration: tuple | None = None):
     """One independent fit (a work unit for a worker process): load, prepare, estimate, the
@@ -563,8 +573,7 @@ def run(ctx: StageContext) -> None:
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
             **_noise_summary(noise), **_calibration_summary(calib, r.names),
-            **({"structure": {"windows": fit.structure.windows, "flagged": fit.structure.flagged}}
-               if getattr(fit, "structure", None) is not None else {}),
+            **({"structure": _structure_summary(fit)} if getattr(fit, "structure", None) is not None else {}),
             **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),
         })
