@@ -174,3 +174,15 @@ def test_missing_terms_are_flagged_under_white_noise(tc3, tmp_path, seed):
     y = simulate(tc3, truth, {"Lbb": 2.0 * tc3["truth"]["Lbeta"]})
     _, st = check(tc3, full, records(tc3, y, seed, colored=0.0))
     assert {"Lbeta", "Lp", "Lda"} <= set(st.flagged), st.flagged
+
+
+def test_smoothing_span_is_the_narrowest_with_enough_degrees_of_freedom():
+    rng = np.random.default_rng(1)
+    for nf in (1, 5, 50, 301):
+        keep = rng.uniform(0.0, 1.0, nf)
+        keep[:3] = 0.05                       # bins a fit took nearly all of
+        lo, hi = structure.smoothing_span(keep, 9.0)
+        c = np.concatenate([[0.0], np.cumsum(keep)])
+        for f in range(nf):
+            k = next((k for k in range(nf) if c[min(f + k + 1, nf)] - c[max(f - k, 0)] >= 9.0 - 1e-9), nf - 1)
+            assert (lo[f], hi[f]) == (max(f - k, 0), min(f + k + 1, nf))

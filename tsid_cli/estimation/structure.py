@@ -116,16 +116,22 @@ def noise_spectrum(e: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
 
 def smoothing_span(keep: np.ndarray, dof: float) -> tuple[np.ndarray, np.ndarray]:
     """Per bin f of keep [nf] (degrees of freedom left in each bin), the bins [lo, hi) of the
-    narrowest span centred on f (truncated at the ends) whose keep sums to `dof`, all bins at most."""
+    narrowest span centred on f (truncated at the ends) whose keep sums to `dof`, all bins at most
+    (a bisection on the half-width, the sum growing with it)."""
     nf = len(keep)
     c = np.concatenate([[0.0], np.cumsum(keep)])
-    f = np.arange(nf)[None]
-    k = np.arange(nf)[:, None]
-    lo = np.maximum(f - k, 0)
-    hi = np.minimum(f + k + 1, nf)
-    ok = (c[hi] - c[lo]) >= dof - 1e-9
-    first = np.where(ok.any(axis=0), ok.argmax(axis=0), nf - 1)
-    return lo[first, np.arange(nf)], hi[first, np.arange(nf)]
+    f = np.arange(nf)
+
+    def total(k):
+        return c[np.minimum(f + k + 1, nf)] - c[np.maximum(f - k, 0)]
+
+    a, b = np.zeros(nf, int), np.full(nf, nf - 1)               # total(b) >= dof or b = nf - 1
+    while np.any(a < b):
+        mid = (a + b) // 2
+        ok = total(mid) >= dof - 1e-9
+        b = np.where(ok, mid, b)
+        a = np.where(ok, a, np.minimum(mid + 1, b))
+    return np.maximum(f - b, 0), np.minimum(f + b + 1, nf)
 
 
 def move_variance(b: np.ndarray, phi: np.ndarray) -> np.ndarray:
