@@ -186,3 +186,23 @@ def test_smoothing_span_is_the_narrowest_with_enough_degrees_of_freedom():
         for f in range(nf):
             k = next((k for k in range(nf) if c[min(f + k + 1, nf)] - c[max(f - k, 0)] >= 9.0 - 1e-9), nf - 1)
             assert (lo[f], hi[f]) == (max(f - k, 0), min(f + k + 1, nf))
+
+
+def test_input_variance_is_the_members_mean_square_move():
+    """input_variance on the members' mean cross-periodogram (as inputnoise._Sums keeps it) of
+    stationary, colored and cross-correlated output changes (AR(1), pole 0.9) is the members'
+    mean of (sum_t b_t^T dy_t)^2, within the Monte-Carlo error of 4000 members (2 %) and the
+    biased correlation's taper at long lags (a few %)."""
+    rng = np.random.default_rng(2)
+    n, ny, k, n_fft = 400, 2, 4000, 1024
+    e = rng.standard_normal((k, n + 200, ny))
+    dy = np.zeros_like(e)
+    for t in range(1, n + 200):
+        dy[:, t] = 0.9 * dy[:, t - 1] + e[:, t]
+    dy = dy[:, 200:]
+    dy[:, :, 1] += 0.5 * dy[:, :, 0]
+    f = np.fft.rfft(dy, n=n_fft, axis=1).transpose(1, 2, 0)            # [nf, ny, K]
+    pbar = f @ np.conj(f).transpose(0, 2, 1) / k
+    b = rng.standard_normal((n, ny, 3)) + np.sin(np.arange(n) / 20.0)[:, None, None]
+    moves = np.einsum("nyi,kny->ki", b, dy)
+    assert np.allclose(structure.input_variance(b, n_fft, pbar, n), (moves ** 2).mean(axis=0), rtol=0.08)

@@ -71,6 +71,7 @@ class InputNoise:
     members: int
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    spectra: list = field(default_factory=list)  # (segment, n_fft, E[dY dY^H] [n_fft // 2 + 1, ny, ny]) of the members
 
     def total(self, std_corrected: np.ndarray) -> np.ndarray:
         """Standard deviation from measurement and input noise together: the colored-residual
@@ -280,7 +281,9 @@ def propagate(model, data, fit, segments: list[dict] | None = None, *, given: di
         if sums.count >= MIN_MEMBERS and sums.error_of_total(r.std_corrected[idx]) <= TARGET:
             break
     cov_f, err, seen = sums.finish()
-    return done(cov_f, err, seen, sums.count)
+    out = done(cov_f, err, seen, sums.count)
+    out.spectra = sums.spectra()
+    return out
 
 
 def _channels(model, data, segments: list[dict] | None, where: str) -> tuple[list[str], np.ndarray]:
@@ -366,6 +369,11 @@ class _Sums:
             q += (lhs @ np.matmul(spec, wf).reshape(-1, nf)).real / n_fft
         seen = np.diag(self.cov_f @ q @ self.cov_f)
         return cov, np.where(var > 0, err, 0.0), seen
+
+    def spectra(self) -> list:
+        """(segment, n_fft, mean cross-periodogram E[dY dY^H] [n_fft // 2 + 1, ny, ny]) per segment."""
+        k = max(self.count, 1)
+        return [(s, n_fft, pbar / k) for s, _, _, n_fft, _, _, pbar in self.windows]
 
     def error_of_total(self, std_corrected: np.ndarray) -> float:
         """Largest relative Monte-Carlo error of sqrt(std_corrected^2 - seen + std_input^2)."""

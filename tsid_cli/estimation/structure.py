@@ -29,6 +29,13 @@ response to a missing term, a smooth function of frequency times the same inputs
 What this cannot tell apart is a disturbance coherent with the sensitivities (a gust that is
 itself a function of the manoeuvre) from structure.
 
+Noise on the recorded inputs (control positions) reaches the residual through the sensitivities,
+which are computed from the same noisy inputs, so part of it is taken out of Phi with the
+structure. When the fit carries its input-noise members (`inputnoise.propagate`, run first by
+point-identify), their mean cross-periodogram of the output changes dy gives that share of
+Var(d_w) directly (`input_variance`) and is added; the part of it Phi kept is then counted
+twice (the yardstick errs large there).
+
 Input: the model, its prepared data and the `problem.Fit`. Output: `Structure` with the windows,
 the moves [W, P] (parameter units), their z values and the flagged parameter names.
 """
@@ -147,8 +154,23 @@ def move_variance(b: np.ndarray, phi: np.ndarray) -> np.ndarray:
     return np.einsum("f,fyi,fyz,fzi->i", w, np.conj(bf), phi, bf).real / n
 
 
+def input_variance(b: np.ndarray, n_fft: int, pbar: np.ndarray, m: int) -> np.ndarray:
+    """Variance [n] of sum_t b_t^T dy_t over one segment, b [N, ny, n], for stationary output
+    changes dy of mean cross-periodogram pbar [n_fft // 2 + 1, ny, ny] (the members' mean of
+    dY dY^H, rfft of length n_fft >= 2 N over m valid samples: `InputNoise.spectra`), through
+    their correlation R(k) = lag products / m as the colored-residual covariance takes it."""
+    bf = np.fft.rfft(b, n=n_fft, axis=0)
+    w = np.full(bf.shape[0], 2.0)
+    w[0] = 1.0
+    if n_fft % 2 == 0:
+        w[-1] = 1.0
+    return np.einsum("f,fyi,fyz,fzi->i", w, np.conj(bf), pbar, bf).real / n_fft / max(m, 1)
+
+
 def structure_check(model, data, fit) -> Structure:
-    """Window-by-window moves of the estimate and the parameters they flag (module doc)."""
+    """Window-by-window moves of the estimate and the parameters they flag (module doc). With
+    the fit's input-noise members (`fit.input_noise.spectra`) their share of each move's variance
+    is added to the measurement noise's."""
     from .inputnoise import fit_sensitivities
 
     r = fit.result
@@ -166,6 +188,7 @@ def structure_check(model, data, fit) -> Structure:
                                                                   "diverges at the estimate; not done"])
     mask = np.asarray(data.mask, bool)
     e = np.where(mask[..., None], r.residuals, 0.0)
+    spectra = getattr(getattr(fit, "input_noise", None), "spectra", None) or []
     phi = [noise_spectrum(e[s], sens[s], max(int(mask[s].sum()), 1)) for s in range(mask.shape[0])]
     w_all = sens * (mask[..., None] / r.r)[..., None]                                       # S^T R^-1 per sample
     gain_all = w_all @ np.linalg.pinv(np.einsum("snyi,snyj->ij", w_all, sens), rcond=1e-12, hermitian=True)
@@ -179,6 +202,8 @@ def structure_check(model, data, fit) -> Structure:
         d = inv @ np.einsum("snyi,sny->i", wk[..., seen], e)
         b = wk[..., seen] @ inv - gain_all[..., seen]
         var_d = sum(move_variance(b[s], phi[s]) for s in range(mask.shape[0]))
+        for s, n_fft, pbar in spectra:
+            var_d = var_d + input_variance(b[s], n_fft, pbar, int(mask[s].sum()))
         cols = idx[seen]
         move[k, cols] = d
         zk = np.where(m[..., None], np.nan_to_num(data.z), np.nan)

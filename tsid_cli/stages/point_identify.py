@@ -427,12 +427,6 @@ def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float
 
         return regression.run(model, data, segments, options, names, where=f"fit '{label}'")
     fit = run_fit(model, data, options, names, where=f"fit '{label}'", segments=segments)
-    from ..estimation.structure import structure_check
-
-    fit.structure = structure_check(model, data, fit)
-    for n in fit.structure.flagged:
-        fit.result.flags[fit.result.names.index(n)].append("structure")
-    fit.warnings += fit.structure.warnings
     if options.input_noise is not False:
         from ..estimation.inputnoise import propagate
 
@@ -440,6 +434,12 @@ def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float
         fit.input_noise = propagate(model, data, fit, segments, given=given, members=options.input_noise_members,
                                     where=f"fit '{label}'")
         fit.warnings += fit.input_noise.warnings
+    from ..estimation.structure import structure_check
+
+    fit.structure = structure_check(model, data, fit)       # after the input noise: its members count
+    for n in fit.structure.flagged:
+        fit.result.flags[fit.result.names.index(n)].append("structure")
+    fit.warnings += fit.structure.warnings
     if calibration is not None:
         from ..estimation.calibration import propagate_calibration
 
