@@ -22,8 +22,9 @@ covariance built from it grows with the very structure it should reveal (on a no
 an incomplete model its z stays near 1). Noise, white or colored, is incoherent with them. So
 Phi is the residual's spectrum less what the sensitivities carry (`noise_spectrum`): in each band
 of frequency bins, per output, the residual's Fourier coefficients are fitted by least squares on
-that output's sensitivities with coefficients free per band, and the band's periodogram of what
-is left, with the degrees of freedom of that fit given back, is Phi there. Colored noise keeps
+that output's sensitivities with coefficients free per band; at each bin the periodogram of what
+is left, averaged over the narrowest span of bins about it that holds 2 SMOOTH + 1 degrees of
+freedom (1 - the fit's leverage of each bin, summed), is Phi there. Colored noise keeps
 its color (a sensor's or a gust's spectrum is not fitted away), white noise its level, while the
 response to a missing term, a smooth function of frequency times the same inputs, is taken out.
 What this cannot tell apart is a disturbance coherent with the sensitivities (a gust that is
@@ -49,8 +50,8 @@ import numpy as np
 Z_LIMIT = 4.0        # sigmas of the move's noise part (a normal move exceeds it with probability 6e-5)
 REL_FLOOR = 1e-3     # and a move that changes an output by 0.1 % of its variation: below it nothing matters
 BAND_PER_PAR = 3     # a band of the noise spectrum spans 3 frequency bins per sensitivity fitted in it,
-MIN_BAND = 12        # and at least 12 bins; the spectrum of what is left is smoothed over
-SMOOTH = 4           # 4 bins either side
+MIN_BAND = 12        # and at least 12 bins; what is left is averaged over spans holding
+SMOOTH = 4           # 2 SMOOTH + 1 = 9 bins' worth of degrees of freedom
 
 
 @dataclass
