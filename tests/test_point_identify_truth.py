@@ -79,6 +79,7 @@ def identify(work: Workspace, logs: list[str]) -> dict[str, pd.DataFrame]:
     out = {name: est[est.fit == name].set_index("parameter") for name in (FIT, "3211-only", "no-lag")}
     summary = json.loads((work.stage_dir("point-identify") / "summary.json").read_text())
     out["segments"] = {f["fit"]: f["segments"] for f in summary["fits"]}
+    out["table"] = pd.read_parquet(work.stage_dir("point-identify") / "segments.parquet")
     return out
 
 
@@ -152,3 +153,34 @@ def test_whole_campaign_pipeline_recovers_the_local_derivatives(tmp_path):
     est = identify(Workspace(tmp_path), logs)[FIT]
     assert well_excited(est) == {"CN_alpha", "Cm_alpha", "Cm_dw", "Cm_q", "Cm_de"}
     assert misses(est, truth(), COMPARED) == []
+
+
+def test_structure_flag_on_the_noise_free_truth(fits):
+    """The acceptance test of the structure check (estimation/structure.py): the pipeline's model
+    fitted to the truth's own trajectory over the same three segments (no sensor errors, no noise,
+    each with its trim-table row). The local model lacks the truth's change of downwash and
+    slipstream over the turns' alpha and speed range, so the five derivatives the sigma study
+    found at one offset in every seed come out biased here too (CN_alpha -2 %, Cm_alpha +5 %,
+    Cm_dw +18 %, Cm_q -5 %, Cm_dd +14 %) and the windows disagree on them beyond their noise:
+    all five are flagged, and every flagged derivative is biased."""
+    from tsid_cli.estimation.problem import fit_options, run_fit
+    from tsid_cli.estimation.structure import structure_check
+    from tsid_cli.model import TRIM_ROW, load_model
+
+    entry = pipeline_fit()
+    names = fits["segments"][FIT]
+    table = fits["table"].set_index("segment").loc[names].reset_index()
+    segments = []
+    for row in table.itertuples(index=False):
+        tr = pd.read_parquet(LOGS / "truth" / f"{row.flight}.parquet").astype(float)
+        t = tr.t.to_numpy()
+        keep = (t >= row.t0 - 1e-9) & (t <= row.t1 + 1e-9)
+        segments.append({**{c: tr[c].to_numpy()[keep] for c in tr.columns}, TRIM_ROW: row._asdict()})
+    model = load_model(PIPE / entry["model"])
+    data = model.prepare(segments, names=names)
+    options = fit_options({k: v for k, v in entry.items() if k not in ("name", "model", "where")}, "truth")
+    fit = run_fit(model, data, options, names, segments=segments)
+    flagged = set(structure_check(model, data, fit).flagged)
+    assert {"CN_alpha", "Cm_alpha", "Cm_dw", "Cm_q", "Cm_dd"} <= flagged, flagged
+    value, ref = dict(zip(fit.result.names, fit.result.value, strict=True)), truth()
+    assert all(abs(value[n] / ref[n] - 1) > 5e-3 for n in flagged & set(COMPARED) - {"tau_u"}), flagged
