@@ -127,3 +127,21 @@ def test_ground_velocity_errors_are_known_with_a_wind_model():
                                                        *compat.GROUND],
                          "skews": ["v_north"], "estimate": ["bias_alpha", "bias_v_north", "skew_v_north"]})
     assert cfg["wind"] == "steady" and "v_down" in cfg["outputs"]
+
+
+def test_wind_model_without_the_vertical_ground_velocity():
+    """v_north and v_east alone (h ties the vertical velocity): the start values take the air
+    data's vertical velocity, and the fit still recovers the sensor errors and the steady wind."""
+    t, u, xs = flight()
+    wind = wind_ned(t, False)
+    full = measure(t, u, xs, wind, knot_s=None)
+    keep = [j for j, o in enumerate(full.outputs) if o != "v_down"]
+    outs = tuple(full.outputs[j] for j in keep)
+    data = compat.FprData(t=full.t, u=full.u, z=full.z[..., keep], mask=full.mask, dt=full.dt, outputs=outs,
+                          arms=full.arms, names=full.names, wind=full.wind)
+    res = compat.fit(data, compat.catalog(outs, set(TRUTH)))
+    est = {e["name"]: e for e in res.errors() if e["estimated"]}
+    dev = {k: (est[k]["value"] - v) / est[k]["std_total"] for k, v in TRUTH.items()}
+    assert all(abs(d) < 3.0 for d in dev.values()), {k: round(d, 2) for k, d in dev.items()}
+    err = np.abs(fitted_wind(res, data)[..., :2].mean(axis=(0, 1)) - wind[0, :2])
+    assert np.all(err < 0.25), err

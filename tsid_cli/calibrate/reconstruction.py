@@ -96,18 +96,21 @@ class FprData:
 
 def initial_states(data: FprData, shared: list[Param], theta: np.ndarray) -> np.ndarray:
     """Start values of every segment's state [S, 7] from its first valid samples, with the
-    sensor errors in theta removed."""
+    sensor errors in theta removed (with a wind model, the ground velocities measured, the air
+    velocity where one is not)."""
     x0 = np.zeros((data.segments, len(STATES)))
     z = corrected(data, shared, theta)
     for s in range(data.segments):
         k = int(np.flatnonzero(data.mask[s])[0])
         at = {ch: z[ch][s, k] for ch in z}
         x0[s, 3:] = [at.get("phi", 0.0), at.get("theta", 0.0), at.get("psi", 0.0), at.get("h", 0.0)]
-        if data.wind is not None and all(c in at for c in GROUND):
-            x0[s, :3] = ned_to_body(np.array([at[c] for c in GROUND]), *x0[s, 3:6])
-        else:
-            x0[s, :3] = levers.body_velocity(np.float64(at.get("v_tas", 100.0)), np.float64(at.get("alpha", 0.0)),
-                                             np.float64(at.get("beta", 0.0)))
+        x0[s, :3] = levers.body_velocity(np.float64(at.get("v_tas", 100.0)), np.float64(at.get("alpha", 0.0)),
+                                         np.float64(at.get("beta", 0.0)))
+        if data.wind is not None:
+            ned = body_to_ned(x0[s, :3], *x0[s, 3:6])
+            for c, ch in enumerate(GROUND):
+                ned[c] = at.get(ch, ned[c])
+            x0[s, :3] = ned_to_body(ned, *x0[s, 3:6])
     return x0
 
 
