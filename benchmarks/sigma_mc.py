@@ -48,6 +48,7 @@ FLIGHT = "sysid_h08_v190_f00_cg28"
 TURNS = "turn_h08_v190_f00"
 SIGMAS = ["std", "std_corrected", "std_input", "std_calibration", "std_total", "std_total_cal"]
 COLORED = ("bartlett", "all-lags")
+TRUTH_OF = ("short-period", "lateral")    # the pipeline's fits of these two flights, with their truths below
 
 
 # --- transall and turbulence -------------------------------------------------------------------
@@ -105,7 +106,8 @@ def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.
     _stage(work, ingest, {**cfg["ingest"], "logs": flights})
     _stage(work, calibrate, cal_cfg)
     _stage(work, trim, cfg["trim"])
-    fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]]
+    fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]
+            if f["name"] in TRUTH_OF]
     _stage(work, point_identify, {**cfg["point-identify"], "fits": fits, "figures": False, "workers": 1})
     out = work.stage_dir("point-identify")
     est = pd.read_parquet(out / "estimates.parquet")
