@@ -10,6 +10,7 @@ unit) and the labels needed to write tables and figures.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,7 @@ from ..errors import TsidError
 from . import stats
 from .oem import OemResult, Rows, estimate
 
+CALL_MEMBERS = 256  # members whose simulation costs about one numpy-engine call's per-step overhead
 MIN_SAMPLES_PER_PARAMETER = 5  # samples of each output per free parameter (docs/estimation.md)
 INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
 START_MODES = ("given", "equation-error")
@@ -383,14 +385,14 @@ def exact_jacobian(model, data, theta: np.ndarray, cols: np.ndarray, x0_fixed: n
 
 def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
     """Outputs of members b = 0..B-1 (model parameters theta [B, P], initial states x0 [B, S, nx])
-    on every segment, simulating each distinct history once: the distinct parameter vectors
-    times the segments repeated once per distinct initial state they are started from, in one
-    batched call. With estimated initial states most members of a sensitivity batch differ from
-    the nominal one in a single segment, so (1 + n_model) S + n_x0 histories replace
-    (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those of the
-    dense batch (every history is the same computation)."""
-    import dataclasses
-
+    on every segment, simulating each distinct history once: each distinct parameter vector
+    only on the distinct (segment, initial state) starts its members use, those with the same
+    starts in one batched call. With estimated initial states most members of a sensitivity
+    batch differ from the nominal one in a single segment, so (1 + n_model) S + n_x0 histories
+    replace (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those
+    of the dense batch (every history is the same computation). On the numpy engine, whose
+    every call costs the per-step interpreter overhead, the starts are split by parameter vector
+    only when that saves more than CALL_MEMBERS histories per extra call."""
     b, s_count, nx = x0.shape
     thetas, t_inv = np.unique(theta, axis=0, return_inverse=True)
     t_inv = np.asarray(t_inv).reshape(-1)
@@ -402,22 +404,43 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
         seg_of += [s] * len(xs)
         starts.append(xs)
     stacked_count = len(seg_of)
-    if len(thetas) * stacked_count >= b * s_count:
+    used = np.zeros((len(thetas), stacked_count), bool)
+    used[np.repeat(t_inv, s_count), at.reshape(-1)] = True
+    groups: dict[bytes, list[int]] = {}
+    for u in range(len(thetas)):
+        groups.setdefault(np.packbits(used[u]).tobytes(), []).append(u)
+    needed = sum(len(us) * int(used[us[0]].sum()) for us in groups.values())
+    if needed >= b * s_count:
         with np.errstate(all="ignore"):
             res = model.simulate(theta, data, x0=x0, detail=False)
         return res.y, res.diverged
-    idx = np.array(seg_of)
-    stacked = dataclasses.replace(
-        data, t=data.t[idx], u=data.u[idx], z=data.z[idx], mask=data.mask[idx], n=data.n[idx], E=data.E[idx],
-        names=[data.names[i] for i in idx], first={k: v[idx] for k, v in data.first.items()},
-        has_z=None if data.has_z is None else data.has_z[idx],
-    )
-    x0s = np.broadcast_to(np.concatenate(starts)[None], (len(thetas), stacked_count, nx)).copy()
-    with np.errstate(all="ignore"):
-        res = model.simulate(thetas, stacked, x0=x0s, detail=False)
-    rows = np.asarray(res.y).reshape(len(thetas) * stacked_count, *res.y.shape[2:])
-    index = t_inv[:, None] * stacked_count + at
-    return Rows(rows, index), np.asarray(res.diverged).reshape(-1)[index]
+    overhead = 0 if model.backend == "compiled" else CALL_MEMBERS
+    if len(thetas) * stacked_count - needed <= overhead * (len(groups) - 1):
+        groups = {b"": list(range(len(thetas)))}
+        used[:] = True
+    seg_of = np.array(seg_of)
+    x_all = np.concatenate(starts)
+    row_of = np.full((len(thetas), stacked_count), -1)
+    rows, bad, count = [], [], 0
+    for us in groups.values():
+        cols = np.flatnonzero(used[us[0]])
+        idx = seg_of[cols]
+        sub = dataclasses.replace(
+            data, t=data.t[idx], u=data.u[idx], z=data.z[idx], mask=data.mask[idx], n=data.n[idx], E=data.E[idx],
+            names=[data.names[i] for i in idx], first={k: v[idx] for k, v in data.first.items()},
+            has_z=None if data.has_z is None else data.has_z[idx],
+        )
+        x0s = np.broadcast_to(x_all[cols][None], (len(us), len(cols), nx)).copy()
+        with np.errstate(all="ignore"):
+            res = model.simulate(thetas[us], sub, x0=x0s, detail=False)
+        row_of[np.ix_(us, cols)] = count + np.arange(len(us) * len(cols)).reshape(len(us), len(cols))
+        count += len(us) * len(cols)
+        rows.append(np.asarray(res.y).reshape(len(us) * len(cols), *res.y.shape[2:]))
+        bad.append(np.asarray(res.diverged).reshape(-1))
+    index = row_of[t_inv[:, None], at]
+    return Rows(np.concatenate(rows), index), np.concatenate(bad)[index]
+
+
 def enough_samples(n: int, n_model: int, n_x0: int, n_bias: int, where: str) -> None:
     """Refuse a fit whose `n` samples of each output (all segments) are fewer than
     MIN_SAMPLES_PER_PARAMETER times its free parameters (model parameters, estimated initial
