@@ -9,6 +9,7 @@ M[P,P]. Units follow the signals (fit measures in output units; Theil coefficien
 from __future__ import annotations
 
 import numpy as np
+from scipy import fft as sfft
 
 CORR_LIMIT = 0.95
 REL_STD_LIMIT = 0.5
@@ -101,7 +102,8 @@ def colored_info(w, v: np.ndarray, mask: np.ndarray, lags: int | None = None, co
     estimate positive semi-definite and stops the noisy long lags from cancelling the
     low-frequency content); 'all-lags' every lag untapered with Rvv_s(|i-j|) for both signs,
     unbiased (output error) or biased (`unbiased=False`, regression). Evaluated in the frequency
-    domain: Q = 1/L sum_f W(f)^H S(f) W(f).
+    domain: Q = sum_t w(t)^T g(t) with g the circular convolution of Rvv_s and w (real FFTs of
+    a fast length L >= N + lags + 1, so no lag inside the window wraps).
     """
     q = np.zeros((w.p, w.p) if hasattr(w, "blocks") else (w.shape[-1],) * 2)
     for s in range(mask.shape[0]):
@@ -120,14 +122,13 @@ def colored_info(w, v: np.ndarray, mask: np.ndarray, lags: int | None = None, co
             half = n - 1
         else:
             half = residual_lags(vs, m) if lags is None else int(min(lags, m - 1))
-        length = 1 << int(np.ceil(np.log2(n + half + 1)))
-        vf = np.fft.fft(vs, n=length, axis=0)
-        raw = np.fft.ifft(np.einsum("fa,fb->fab", vf, np.conj(vf)), axis=0).real
-        spec = np.fft.fft(lag_correlation(raw, mask[s], colored, half, unbiased), axis=0)
-        wf = np.fft.fft(ws, n=length, axis=0)
-        sw = np.matmul(spec, wf)
+        length = sfft.next_fast_len(n + half + 1, real=True)
+        vf = sfft.rfft(vs, n=length, axis=0)
+        raw = sfft.irfft(vf[:, :, None] * np.conj(vf)[:, None, :], n=length, axis=0)
+        spec = sfft.rfft(lag_correlation(raw, mask[s], colored, half, unbiased), axis=0)
         pc = len(cols)
-        q[np.ix_(cols, cols)] += np.matmul(np.conj(wf).reshape(-1, pc).T, sw.reshape(-1, pc)).real / length
+        g = sfft.irfft(np.matmul(spec, sfft.rfft(ws, n=length, axis=0)), n=length, axis=0)[:n]
+        q[np.ix_(cols, cols)] += ws.reshape(-1, pc).T @ g.reshape(-1, pc)
     return q
 
 
