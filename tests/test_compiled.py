@@ -281,6 +281,28 @@ a = 1.0
     assert np.isnan(new.y[1, 1, 120:]).all() and not np.isnan(new.x[1, 1]).any()
 
 
+@pytest.mark.parametrize("lengths, batch", [((50, 80, 65, 70, 33), 3), ((90,), 13)], ids=["by-segment", "by-vector"])
+def test_threaded_runs_equal_one_serial_run(monkeypatch, lengths, batch):
+    """A kernel run split over threads (by segment, or by parameter vector for one segment)
+    gives every member the numbers of one serial run, delays and detail histories included."""
+    m = model_from_text(EVERY_OP.format(method="rk4", hold="linear"))
+    data = m.prepare(segments(m, lengths, 0.05, seed=4))
+    theta = np.array([p.value for p in m.parameters])[None] * np.linspace(0.95, 1.05, batch)[:, None]
+    m.system.linear_fast_path = False
+    m.system.kernel = compiled.Kernel(m.spec, m.system)
+    monkeypatch.setenv("TSID_THREADS", "1")
+    ref = m.simulate(theta, data)
+    monkeypatch.setenv("TSID_THREADS", "3")
+    assert compiled.threads() == 3
+    new = m.simulate(theta, data)
+    assert np.array_equal(ref.diverged, new.diverged)
+    for a, b in [(ref.y, new.y), (ref.x, new.x), *((ref.definitions[k], new.definitions[k]) for k in ref.definitions)]:
+        assert np.array_equal(a, b, equal_nan=True)
+    monkeypatch.setenv("TSID_THREADS", "two")
+    with pytest.raises(TsidError, match="TSID_THREADS"):
+        compiled.threads()
+
+
 # -- exact sensitivities ------------------------------------------------------------------------
 
 def central_differences(m, data, theta, cols, rel=1e-5):

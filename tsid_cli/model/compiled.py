@@ -32,6 +32,7 @@ import hashlib
 import importlib.util
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ from .spec import BACKENDS, Spec
 DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
 
 VERSION = "3"        # bump when the generated code changes meaning: new cache keys
+MIN_MEMBERS_PER_THREAD = 4   # a kernel run splits over threads only with this many members per thread
 
 # expression function -> numba-supported scalar function (the same numpy functions the numpy
 # runtime calls, so special values behave alike: sqrt(-1) -> nan, log(0) -> -inf; tables: np.interp's
@@ -498,7 +500,7 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, data: li
     stages = {"rk4": [("h2", 0.0), ("h2", 0.5), ("h", 0.5), (None, 1.0)],
               "rk2": [("h2", 0.0), (None, 0.5)], "euler": [(None, 0.0)]}[method]
     body = [
-        '@njit(cache=True, error_model="numpy")',
+        '@njit(cache=True, error_model="numpy", nogil=True)',
         "def run(theta, E, TN, t0, dt, x0, n, detail):",
         "    B = theta.shape[0]",
         "    S, N, nw = E.shape",
@@ -663,14 +665,57 @@ class Kernel:
         """X [M, N, nx] (NaN from a member's divergence on), Y [M, N, ny] and D [M, N, nd] (NaN
         also past its segment's n samples; nd the `detail_names`), first [M] sample of
         divergence (N: none). TN [M, n_delays]: each member's delay times in samples
-        (System._compiled computes them as the runtime does)."""
+        (System._compiled computes them as the runtime does). The members are integrated in
+        `threads()` parts at once (the kernel releases the GIL), split by segment (or, with
+        fewer segments than threads, by parameter vector); every member's numbers are those of
+        one serial run."""
         mod = self.module()
-        M = theta.shape[0] * E.shape[0]
+        B, S = theta.shape[0], E.shape[0]
+        M = B * S
         TN = np.zeros((M, 0)) if TN is None else np.ascontiguousarray(TN, dtype=float)
-        return mod.run(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float), TN,
-                       np.ascontiguousarray(t0, dtype=float), float(dt),
-                       np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(n, dtype=np.int64),
-                       bool(detail and self.detail_names))
+        theta = np.ascontiguousarray(theta, dtype=float)
+        E = np.ascontiguousarray(E, dtype=float)
+        t0 = np.ascontiguousarray(t0, dtype=float)
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        n = np.ascontiguousarray(n, dtype=np.int64)
+        detail = bool(detail and self.detail_names)
+        parts = min(threads(), S if S > 1 else B)
+        if parts < 2 or M < MIN_MEMBERS_PER_THREAD * parts:
+            return mod.run(theta, E, TN, t0, dt, x0, n, detail)
+        by_segment = S > 1
+        cuts = np.linspace(0, S if by_segment else B, parts + 1).round().astype(int)
+        x0b, TNb = x0.reshape(B, S, -1), TN.reshape(B, S, -1)
+
+        def part(i):
+            a, b = cuts[i], cuts[i + 1]
+            if by_segment:
+                return mod.run(theta, E[a:b], np.ascontiguousarray(TNb[:, a:b].reshape((b - a) * B, -1)), t0[a:b],
+                               dt, np.ascontiguousarray(x0b[:, a:b].reshape((b - a) * B, -1)), n[a:b], detail)
+            return mod.run(theta[a:b], E, TN[a * S:b * S], t0, dt, x0[a * S:b * S], n, detail)
+
+        with ThreadPoolExecutor(parts) as pool:
+            got = list(pool.map(part, range(parts)))
+        if not by_segment:
+            return tuple(np.concatenate(arrays) for arrays in zip(*got, strict=True))
+        out = []
+        for arrays in zip(*got, strict=True):
+            shaped = [a.reshape(B, a.shape[0] // B, *a.shape[1:]) for a in arrays]
+            out.append(np.concatenate(shaped, axis=1).reshape(M, *arrays[0].shape[1:]))
+        return tuple(out)
+
+
+def threads() -> int:
+    """Threads a kernel run uses: TSID_THREADS, else the cores this process may run on."""
+    raw = os.environ.get("TSID_THREADS", "")
+    if raw.strip():
+        try:
+            return max(1, int(raw))
+        except ValueError:
+            raise TsidError(f"TSID_THREADS must be a positive integer (got {raw!r})") from None
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
 
 
 # -- exact sensitivities: forward mode through the same Runge-Kutta step --------------------------
