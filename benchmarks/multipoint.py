@@ -8,20 +8,28 @@ test, cut by trim, their samples taken from the truth histories with white noise
 outputs (no calibrate: the benchmark times the estimator, not the sensor-error estimation);
 the model is pipelines/transall/simulator.toml (the truth's aerodynamics on the recorded
 thrust, mass and c.g.) with its basic aerodynamic parameters free and started 10 % off the
-truth, eight initial states per manoeuvre. Three fits in one process:
-the whole set; half the manoeuvres (samples halved); half the free parameters. Prints wall time
-to convergence, iterations and time per iteration, and the two scalings as ratios against the
-whole set measured in the same run. Target of issue [multipoint-increment]: < 60 s to
+truth, eight initial states per manoeuvre. For each backend (numpy, the reference, and the
+compiled kernel), in one process: three fits to convergence (the whole set; half the
+manoeuvres, so half the samples; half the model parameters) with wall time, iterations and
+s/iteration, the two scalings as ratios against the whole set; and "before/after": one
+iteration of the whole set on the reference numerics (`run_fit(reference=True)`: every
+parameter vector simulated on every start, one dense solve per step) against the same
+iteration on today's, as a ratio. Target of issue [multipoint-increment]: < 60 s to
 convergence on 2 cores.
 
-    python benchmarks/multipoint.py [--manoeuvres 75] [--out DIR] [--max-iter 30]
+    python benchmarks/multipoint.py [--manoeuvres 75] [--out DIR] [--max-iter 100]
+        [--backends numpy,compiled] [--no-before]
 
 The simulated logs and the workspace are cached in DIR (default /tmp/tsid-bench-multipoint).
+The compiled kernel's threads: TSID_THREADS (default: the usable cores); BLAS's: OPENBLAS_NUM_THREADS
+(on a machine shared with other jobs, threaded BLAS on these small products can cost more than
+it saves: compare with OPENBLAS_NUM_THREADS=1).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -94,7 +102,7 @@ def segments_of(out: Path, work, manoeuvres: int):
     return segs, list(table["segment"])
 
 
-def fit(model, segments, names, free: list[str], max_iter: int) -> dict:
+def fit(model, segments, names, free: list[str], max_iter: int, reference: bool = False) -> dict:
     from tsid_cli.estimation.problem import fit_options, run_fit
 
     truth = {p.name: p.value for p in model.spec.parameters}
@@ -105,31 +113,17 @@ def fit(model, segments, names, free: list[str], max_iter: int) -> dict:
     opt.fix = [n for n in model.param_names if n not in free]
     data = model.prepare(segments, names=names)
     t0 = time.perf_counter()
-    res = run_fit(model, data, opt, names).result
+    res = run_fit(model, data, opt, names, reference=reference).result
     wall = time.perf_counter() - t0
     samples = int(data.mask.sum())
     return {"manoeuvres": len(names), "samples": samples, "free": int(res.free.sum()), "model": len(free),
             "iterations": res.iterations, "converged": bool(res.converged), "wall": wall,
-            "per_iteration": wall / max(res.iterations, 1)}
+            "per_iteration": wall / max(res.iterations, 1), "value": res.value}
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--manoeuvres", type=int, default=75)
-    ap.add_argument("--out", type=Path, default=Path("/tmp/tsid-bench-multipoint"))
-    ap.add_argument("--max-iter", type=int, default=30)
-    a = ap.parse_args(argv)
-    from tsid_cli.model import load_model
-
-    work = workspace(a.out, a.manoeuvres)
-    segments, names = segments_of(a.out, work, a.manoeuvres)
-    model = load_model(PIPE / "simulator.toml")
-    free = [n for n in BASIC if n in model.param_names]
-    runs = [("whole set", fit(model, segments, names, free, a.max_iter))]
-    half = len(names) // 2
-    runs.append(("half the manoeuvres", fit(model, segments[:half], names[:half], free, a.max_iter)))
-    runs.append(("half the parameters", fit(model, segments, names, free[: len(free) // 2], a.max_iter)))
+def table(backend: str, runs: list[tuple[str, dict]]) -> None:
     base = runs[0][1]
+    print(f"\n{backend} backend")
     print(f"{'fit':22s} {'manoeuvres':>10s} {'samples':>8s} {'free':>5s} {'model':>5s} {'iter':>4s} {'conv':>5s} "
           f"{'wall s':>8s} {'s/iter':>7s} {'s/iter ratio':>12s}")
     for label, r in runs:
@@ -138,6 +132,41 @@ def main(argv: list[str] | None = None) -> None:
               f"{r['per_iteration'] / base['per_iteration']:12.2f}")
     print(f"target: < 60 s to convergence on 2 cores; whole set {base['wall']:.0f} s "
           f"({'met' if base['wall'] < 60 and base['converged'] else 'not met'})")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--manoeuvres", type=int, default=75)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/tsid-bench-multipoint"))
+    ap.add_argument("--max-iter", type=int, default=100)
+    ap.add_argument("--backends", default="numpy,compiled")
+    ap.add_argument("--no-before", action="store_true", help="skip the before/after iteration")
+    a = ap.parse_args(argv)
+    print(f"threads: kernel {os.environ.get('TSID_THREADS', 'all usable cores')}, "
+          f"BLAS {os.environ.get('OPENBLAS_NUM_THREADS', 'default')}")
+    from tsid_cli.model import load_model
+
+    work = workspace(a.out, a.manoeuvres)
+    segments, names = segments_of(a.out, work, a.manoeuvres)
+    half = len(names) // 2
+    for backend in a.backends.split(","):
+        model = load_model(PIPE / "simulator.toml").use_backend(backend)
+        free = [n for n in BASIC if n in model.param_names]
+        if backend == "compiled":
+            t0 = time.perf_counter()
+            fit(model, segments[:1], names[:1], free[:1], 1)
+            print(f"compiled kernel: loaded (compiled when not cached) and warmed in {time.perf_counter() - t0:.1f} s")
+        runs = [("whole set", fit(model, segments, names, free, a.max_iter))]
+        runs.append(("half the manoeuvres", fit(model, segments[:half], names[:half], free, a.max_iter)))
+        runs.append(("half the parameters", fit(model, segments, names, free[: len(free) // 2], a.max_iter)))
+        table(backend, runs)
+        if not a.no_before:
+            old = fit(model, segments, names, free, 1, reference=True)
+            new = fit(model, segments, names, free, 1)
+            rel = np.max(np.abs(new["value"] - old["value"]) / np.maximum(np.abs(old["value"]), 1e-300))
+            print(f"before/after (one iteration of the whole set, {backend}): reference numerics "
+                  f"{old['wall']:.1f} s, today's {new['wall']:.1f} s: {old['wall'] / new['wall']:.1f}x; "
+                  f"estimates agree to {rel:.1e} relative")
 
 
 if __name__ == "__main__":

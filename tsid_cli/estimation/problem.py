@@ -242,11 +242,13 @@ def _input_names(model) -> list[str]:
 
 
 def run_fit(model, data, options: FitOptions, segment_names: list[str], where: str = "fit",
-            segments: list[dict] | None = None) -> Fit:
+            segments: list[dict] | None = None, reference: bool = False) -> Fit:
     """Estimate the model's free parameters from the prepared segments under `options`.
 
     `segments` (the channel dicts `data` was prepared from) are needed for equation-error start
-    values, which regress on the measured states."""
+    values, which regress on the measured states. `reference`: the plain numerics the faster
+    ones are measured against (benchmarks/multipoint.py): every distinct parameter vector
+    simulated on every distinct start (`simulate_rows`) and one dense solve per step."""
     mopts = dict(getattr(model, "options", {}) or {})
     initial = options.initial_state or mopts.get("initial_state", "first-sample")
     bias_outputs = options.biases if options.biases is not None else list(mopts.get("biases", []) or [])
@@ -310,7 +312,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
                     si = np.array([s for s, _ in x0_idx])
                     ki = np.array([k for _, k in x0_idx])
                     x0[:, si, ki] = theta[:, p:]
-                    return simulate_rows(model, d, theta[:, :p], x0)
+                    return simulate_rows(model, d, theta[:, :p], x0, split=not reference)
             with np.errstate(all="ignore"):
                 res = model.simulate(theta[:, :p], d, x0=x0, detail=False)
             return res.y, res.diverged
@@ -329,7 +331,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
         bias_mask[:, outputs.index(n)] = True
     common = dict(names=names, free=free_all, lower=lower_all, upper=upper_all, biases=bias_mask,
                   output_names=outputs, segment_names=segment_names, max_iter=options.max_iter,
-                  rel_step=options.rel_step)
+                  rel_step=options.rel_step, blocks=not reference)
     start, bias0 = theta_all, None
     for frac in options.horizon:
         short = shorten(data, frac)
@@ -383,7 +385,7 @@ def exact_jacobian(model, data, theta: np.ndarray, cols: np.ndarray, x0_fixed: n
     return model.sensitivities(theta, data, cols, x0=x0, dx0=dx0)
 
 
-def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
+def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray, split: bool = True):
     """Outputs of members b = 0..B-1 (model parameters theta [B, P], initial states x0 [B, S, nx])
     on every segment, simulating each distinct history once: each distinct parameter vector
     only on the distinct (segment, initial state) starts its members use, those with the same
@@ -392,7 +394,8 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
     replace (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those
     of the dense batch (every history is the same computation). On the numpy engine, whose
     every call costs the per-step interpreter overhead, the starts are split by parameter vector
-    only when that saves more than CALL_MEMBERS histories per extra call."""
+    only when that saves more than CALL_MEMBERS histories per extra call; never without `split`
+    (every distinct vector on every distinct start in one call)."""
     b, s_count, nx = x0.shape
     thetas, t_inv = np.unique(theta, axis=0, return_inverse=True)
     t_inv = np.asarray(t_inv).reshape(-1)
@@ -410,35 +413,63 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
     for u in range(len(thetas)):
         groups.setdefault(np.packbits(used[u]).tobytes(), []).append(u)
     needed = sum(len(us) * int(used[us[0]].sum()) for us in groups.values())
+    product = len(thetas) * stacked_count
+    overhead = 0 if model.backend == "compiled" else CALL_MEMBERS
+    if not split or product - needed <= overhead * (len(groups) - 1):
+        groups, needed = {b"": list(range(len(thetas)))}, product
+        used[:] = True
     if needed >= b * s_count:
         with np.errstate(all="ignore"):
             res = model.simulate(theta, data, x0=x0, detail=False)
         return res.y, res.diverged
-    overhead = 0 if model.backend == "compiled" else CALL_MEMBERS
-    if len(thetas) * stacked_count - needed <= overhead * (len(groups) - 1):
-        groups = {b"": list(range(len(thetas)))}
-        used[:] = True
     seg_of = np.array(seg_of)
     x_all = np.concatenate(starts)
     row_of = np.full((len(thetas), stacked_count), -1)
     rows, bad, count = [], [], 0
+    N = data.N
     for us in groups.values():
         cols = np.flatnonzero(used[us[0]])
-        idx = seg_of[cols]
-        sub = dataclasses.replace(
-            data, t=data.t[idx], u=data.u[idx], z=data.z[idx], mask=data.mask[idx], n=data.n[idx], E=data.E[idx],
-            names=[data.names[i] for i in idx], first={k: v[idx] for k, v in data.first.items()},
-            has_z=None if data.has_z is None else data.has_z[idx],
-        )
-        x0s = np.broadcast_to(x_all[cols][None], (len(us), len(cols), nx)).copy()
-        with np.errstate(all="ignore"):
-            res = model.simulate(thetas[us], sub, x0=x0s, detail=False)
+        # on the compiled kernel each call may integrate only as far as its longest segment
+        chunks = _by_length(cols, data.n[seg_of[cols]]) if overhead == 0 else [cols]
+        y = np.full((len(us), len(cols)) + data.z.shape[1:], np.nan)
+        dv = np.zeros((len(us), len(cols)), bool)
+        at_col = {c: i for i, c in enumerate(cols)}
+        for part in chunks:
+            idx = seg_of[part]
+            length = int(data.n[idx].max()) if overhead == 0 else N
+            x0s = np.broadcast_to(x_all[part][None], (len(us), len(part), nx)).copy()
+            with np.errstate(all="ignore"):
+                res = model.simulate(thetas[us], _subset(data, idx, length), x0=x0s, detail=False)
+            pos = [at_col[c] for c in part]
+            y[:, pos, :length] = res.y
+            dv[:, pos] = res.diverged
         row_of[np.ix_(us, cols)] = count + np.arange(len(us) * len(cols)).reshape(len(us), len(cols))
         count += len(us) * len(cols)
-        rows.append(np.asarray(res.y).reshape(len(us) * len(cols), *res.y.shape[2:]))
-        bad.append(np.asarray(res.diverged).reshape(-1))
+        rows.append(y.reshape(len(us) * len(cols), *y.shape[2:]))
+        bad.append(dv.reshape(-1))
     index = row_of[t_inv[:, None], at]
     return Rows(np.concatenate(rows), index), np.concatenate(bad)[index]
+
+
+LENGTH_CHUNKS = 8   # calls per group of starts on the compiled kernel, by segment length
+
+
+def _by_length(cols: np.ndarray, n: np.ndarray) -> list[np.ndarray]:
+    """`cols` in up to LENGTH_CHUNKS parts of similar segment length n (samples): a call then
+    integrates little past its segments' ends."""
+    order = np.argsort(n, kind="stable")
+    return [cols[np.sort(part)] for part in np.array_split(order, min(LENGTH_CHUNKS, len(cols))) if len(part)]
+
+
+def _subset(data, idx: np.ndarray, length: int):
+    """Segments idx of a Prepared batch (repeats allowed), cut to their first `length` samples
+    (outputs past a segment's end are NaN whatever the padding, so no member's numbers change)."""
+    return dataclasses.replace(
+        data, t=data.t[idx, :length], u=data.u[idx, :length], z=data.z[idx, :length], mask=data.mask[idx, :length],
+        n=data.n[idx], E=data.E[idx, :length], names=[data.names[i] for i in idx],
+        first={k: v[idx] for k, v in data.first.items()},
+        has_z=None if data.has_z is None else data.has_z[idx],
+    )
 
 
 def enough_samples(n: int, n_model: int, n_x0: int, n_bias: int, where: str) -> None:
