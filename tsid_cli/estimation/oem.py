@@ -152,7 +152,7 @@ class _Problem:
         y, diverged = self.simulate(np.ascontiguousarray(thetas[:, : self.n_model]))
         if isinstance(y, Rows):
             if rows and not len(self.bias_at):
-                ok = np.isfinite(np.where(self.m3[self._seg_of(y)], y.rows, 0.0)).all(axis=(1, 2))
+                ok = ~(~np.isfinite(y.rows).all(axis=2) & self.mask[self._seg_of(y)]).any(axis=1)
                 return y, np.asarray(diverged, bool) | ~ok[y.index]
             y = y.dense()
         y = np.array(y, dtype=float)

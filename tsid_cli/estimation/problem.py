@@ -397,13 +397,12 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray, split: bool = 
     only when that saves more than CALL_MEMBERS histories per extra call; never without `split`
     (every distinct vector on every distinct start in one call)."""
     b, s_count, nx = x0.shape
-    thetas, t_inv = np.unique(theta, axis=0, return_inverse=True)
-    t_inv = np.asarray(t_inv).reshape(-1)
+    thetas, t_inv = _distinct(theta)
     seg_of, starts = [], []
     at = np.empty((b, s_count), int)
     for s in range(s_count):
-        xs, x_inv = np.unique(x0[:, s], axis=0, return_inverse=True)
-        at[:, s] = len(seg_of) + np.asarray(x_inv).reshape(-1)
+        xs, x_inv = _distinct(x0[:, s])
+        at[:, s] = len(seg_of) + x_inv
         seg_of += [s] * len(xs)
         starts.append(xs)
     stacked_count = len(seg_of)
@@ -425,38 +424,48 @@ def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray, split: bool = 
     seg_of = np.array(seg_of)
     x_all = np.concatenate(starts)
     row_of = np.full((len(thetas), stacked_count), -1)
-    rows, bad, count = [], [], 0
-    N = data.N
+    rows = np.empty((needed,) + data.z.shape[1:])
+    bad = np.empty(needed, bool)
+    count = 0
     for us in groups.values():
         cols = np.flatnonzero(used[us[0]])
+        size = len(us) * len(cols)
+        y = rows[count:count + size].reshape(len(us), len(cols), *rows.shape[1:])
+        dv = bad[count:count + size].reshape(len(us), len(cols))
         # on the compiled kernel each call may integrate only as far as its longest segment
-        chunks = _by_length(cols, data.n[seg_of[cols]]) if overhead == 0 else [cols]
-        y = np.full((len(us), len(cols)) + data.z.shape[1:], np.nan)
-        dv = np.zeros((len(us), len(cols)), bool)
-        at_col = {c: i for i, c in enumerate(cols)}
-        for part in chunks:
-            idx = seg_of[part]
-            length = int(data.n[idx].max()) if overhead == 0 else N
-            x0s = np.broadcast_to(x_all[part][None], (len(us), len(part), nx)).copy()
+        chunks = _by_length(np.arange(len(cols)), data.n[seg_of[cols]]) if overhead == 0 else [np.arange(len(cols))]
+        for pos in chunks:
+            idx = seg_of[cols[pos]]
+            length = int(data.n[idx].max()) if overhead == 0 else data.N
+            x0s = np.broadcast_to(x_all[cols[pos]][None], (len(us), len(pos), nx)).copy()
             with np.errstate(all="ignore"):
                 res = model.simulate(thetas[us], _subset(data, idx, length), x0=x0s, detail=False)
-            pos = [at_col[c] for c in part]
             y[:, pos, :length] = res.y
+            y[:, pos, length:] = np.nan
             dv[:, pos] = res.diverged
-        row_of[np.ix_(us, cols)] = count + np.arange(len(us) * len(cols)).reshape(len(us), len(cols))
-        count += len(us) * len(cols)
-        rows.append(y.reshape(len(us) * len(cols), *y.shape[2:]))
-        bad.append(dv.reshape(-1))
+        row_of[np.ix_(us, cols)] = count + np.arange(size).reshape(len(us), len(cols))
+        count += size
     index = row_of[t_inv[:, None], at]
-    return Rows(np.concatenate(rows), index), np.concatenate(bad)[index]
+    return Rows(rows, index), bad[index]
+
+
+def _distinct(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of a [B, k], the first row first, and the row of each: (rows [D, k], which [B])."""
+    other = np.flatnonzero(np.any(a != a[0], axis=1))
+    which = np.zeros(len(a), int)
+    if not len(other):
+        return a[:1], which
+    rest, inv = np.unique(a[other], axis=0, return_inverse=True)
+    which[other] = 1 + np.asarray(inv).reshape(-1)
+    return np.concatenate([a[:1], rest]), which
 
 
 LENGTH_CHUNKS = 8   # calls per group of starts on the compiled kernel, by segment length
 
 
 def _by_length(cols: np.ndarray, n: np.ndarray) -> list[np.ndarray]:
-    """`cols` in up to LENGTH_CHUNKS parts of similar segment length n (samples): a call then
-    integrates little past its segments' ends."""
+    """`cols` in up to LENGTH_CHUNKS parts of similar segment length n (samples, one per
+    column): a call then integrates little past its segments' ends."""
     order = np.argsort(n, kind="stable")
     return [cols[np.sort(part)] for part in np.array_split(order, min(LENGTH_CHUNKS, len(cols))) if len(part)]
 
