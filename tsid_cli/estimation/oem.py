@@ -126,11 +126,8 @@ class _Eval:
 class _Problem:
     """The fixed data of one estimation: simulate, measurements, parameter layout, bounds."""
 
-    def __init__(self, simulate, z, mask, n_model, bias_at, free, lower, upper, rel_step, names, segments,
-                 blocks=True):
+    def __init__(self, simulate, z, mask, n_model, bias_at, free, lower, upper, rel_step, names, segments):
         self.names = names
-        self.blocks = blocks
-        self.layout = None
         self.segments = segments
         self.simulate = simulate
         self.z = z
@@ -266,7 +263,7 @@ class _Problem:
         """Information matrix, gradient and (with `keep`) the weighted sensitivities w = mask
         dy/dtheta / R, per segment over only the parameters it sees (shared ones plus its own
         initial states and biases), so many segments with their own initial states stay cheap.
-        The layout of the step's block solve (`Layout`) is taken from the same columns."""
+        """
         info = np.zeros((sens.p, sens.p))
         grad = np.zeros(sens.p)
         kept = []
@@ -279,13 +276,10 @@ class _Problem:
             ws = ws.reshape(-1, len(cols))
             info[np.ix_(cols, cols)] += ws.T @ sens.blocks[s].reshape(-1, len(cols))
             grad[cols] += ws.T @ ev.e[s].reshape(-1)
-        self.layout = Layout.of(sens) if self.blocks else None
         return info, grad, Blocks(sens.cols, kept, sens.p) if keep else None
 
     def step(self, info: np.ndarray, grad: np.ndarray, lam: float, theta: np.ndarray) -> np.ndarray:
-        """Damped Gauss-Newton step on the free parameters, holding those pushed into a bound;
-        by the Schur complement of the per-segment blocks where `layout` has them (`Layout.solve`),
-        else (or where that finds a block singular) one dense least-squares solve."""
+        """Damped Gauss-Newton step on the free parameters, holding those pushed into a bound."""
         th = theta[self.idx]
         lo, hi = self.lower[self.idx], self.upper[self.idx]
         d = np.sqrt(np.diag(info))
@@ -296,12 +290,8 @@ class _Problem:
             if not len(a):
                 break
             da = d[a]
-            x = None
-            if self.layout is not None:
-                x = self.layout.solve(info, grad, d, lam, active)
-            if x is None:
-                scaled = info[np.ix_(a, a)] / np.outer(da, da) + lam * np.eye(len(a))
-                x = np.linalg.lstsq(scaled, grad[a] / da, rcond=1e-14)[0] / da
+            scaled = info[np.ix_(a, a)] / np.outer(da, da) + lam * np.eye(len(a))
+            x = np.linalg.lstsq(scaled, grad[a] / da, rcond=1e-14)[0] / da
             delta[:] = 0.0
             delta[a] = x
             pushed = ((th <= lo) & (delta < 0)) | ((th >= hi) & (delta > 0))
@@ -311,111 +301,6 @@ class _Problem:
         full = np.zeros_like(theta)
         full[self.idx] = delta
         return full
-
-
-@dataclass
-class Layout:
-    """Block structure of an information matrix over the free parameters: `shared` columns (seen
-    by several segments) and, per group of segments with the same number k of own columns,
-    `local` [G, k] (columns seen by one segment only: its initial states and biases). The
-    entries between two segments' own columns are zero, so a system solves by the Schur
-    complement of the block-diagonal part: G k x k factorisations and one shared x shared
-    solve in place of one dense solve over every column."""
-
-    shared: np.ndarray
-    local: list[np.ndarray]
-
-    @staticmethod
-    def of(sens: Blocks) -> Layout | None:
-        """The layout of `sens`'s columns, or None where fewer than two segments have own columns."""
-        count = np.zeros(sens.p, int)
-        for cols in sens.cols:
-            count[cols] += 1
-        groups: dict[int, list[np.ndarray]] = {}
-        for cols in sens.cols:
-            own = cols[count[cols] == 1]
-            if len(own):
-                groups.setdefault(len(own), []).append(np.sort(own))
-        if sum(len(g) for g in groups.values()) < 2:
-            return None
-        return Layout(np.flatnonzero(count > 1), [np.array(g) for g in groups.values()])
-
-    def _factor(self, info: np.ndarray, d: np.ndarray, lam: float, active: np.ndarray):
-        """The Schur complement S of the scaled system (D^-1 M D^-1 + lam I over the active
-        columns) and per group (columns, C^-1 B^T, Cholesky factor of C), or None where the
-        layout does not cover the active columns or a block is not positive definite."""
-        shared = self.shared[active[self.shared]]
-        local = [blk for blk in self.local if active[blk].all()]
-        if sum(blk.size for blk in local) + len(shared) != int(active.sum()):
-            return None
-        ds = d[shared]
-        S = info[np.ix_(shared, shared)] / np.outer(ds, ds) + lam * np.eye(len(shared))
-        parts = []
-        for blk in local:
-            dl = d[blk]                                                      # [G, k]
-            C = info[blk[:, :, None], blk[:, None, :]] / (dl[:, :, None] * dl[:, None, :])
-            C = C + lam * np.eye(blk.shape[1])
-            Bt = info[blk[:, :, None], shared[None, None, :]] / (dl[:, :, None] * ds[None, None, :])
-            try:
-                L = np.linalg.cholesky(C)
-            except np.linalg.LinAlgError:
-                return None
-            X = _chol_solve(L, Bt)                                           # C^-1 B^T [G, k, g]
-            S = S - np.einsum("gkh,gkj->hj", Bt, X)
-            parts.append((blk, Bt, X, L))
-        return shared, S, parts
-
-    def solve(self, info: np.ndarray, grad: np.ndarray, d: np.ndarray, lam: float,
-              active: np.ndarray) -> np.ndarray | None:
-        """x over the active columns of (D^-1 M D^-1 + lam I) D x = D^-1 g, D = diag(d) (the
-        step's scaled system), or None where `_factor` has none or the shared system is
-        rank-deficient (the dense least-squares solve then decides)."""
-        got = self._factor(info, d, lam, active)
-        if got is None:
-            return None
-        shared, S, parts = got
-        ds = d[shared]
-        r = grad[shared] / ds
-        ys = []
-        for blk, Bt, _, L in parts:
-            y = _chol_solve(L, (grad[blk] / d[blk])[..., None])[..., 0]   # C^-1 g_l [G, k]
-            r = r - np.einsum("gkh,gk->h", Bt, y)
-            ys.append(y)
-        xs, _, rank, _ = np.linalg.lstsq(S, r, rcond=1e-14)
-        if rank < len(shared):
-            return None
-        x = np.zeros(len(d))
-        x[shared] = xs / ds
-        for (blk, _, X, _), y in zip(parts, ys, strict=True):
-            x[blk] = (y - X @ xs) / d[blk]
-        return x[active]
-
-    def variances(self, info: np.ndarray) -> np.ndarray | None:
-        """diag(M^-1) over the free parameters (NaN where M's row is zero), or None where the
-        blocks or the shared Schur complement are singular (crb_covariance's pseudo-inverse then)."""
-        d = np.sqrt(np.diag(info))
-        active = d > 0
-        got = self._factor(info, d, 0.0, active)
-        if got is None:
-            return None
-        shared, S, parts = got
-        try:
-            Sinv = np.linalg.inv(np.linalg.cholesky(S))
-        except np.linalg.LinAlgError:
-            return None
-        Sinv = Sinv.T @ Sinv
-        out = np.full(len(d), np.nan)
-        out[shared] = np.diag(Sinv)
-        for blk, _, X, L in parts:
-            Li = np.linalg.inv(L)
-            out[blk] = (np.einsum("gij,gij->gj", Li, Li)
-                        + np.einsum("gkh,hj,gkj->gk", X, Sinv, X))
-        return out / d**2
-
-
-def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """C^-1 b for stacked Cholesky factors L [G, k, k] of C and right-hand sides b [G, k, m]."""
-    return np.linalg.solve(np.swapaxes(L, -1, -2), np.linalg.solve(L, b))
 
 
 def _with_biases(blk: np.ndarray, cols, biases: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -441,17 +326,13 @@ def _replace_members(y, members: np.ndarray, y2):
     return y
 
 
-def step_in_sigmas(info: np.ndarray, delta: np.ndarray, layout: Layout | None = None) -> float:
+def step_in_sigmas(info: np.ndarray, delta: np.ndarray) -> float:
     """Largest |delta_i| / sigma_i over the free parameters, sigma the Cramer-Rao sigma of the
-    information matrix `info` (parameters it cannot resolve left out; by `layout`'s blocks where
-    given and regular); 0 for no parameters."""
-    var = None if layout is None else layout.variances(info)
-    if var is None:
-        cov, null = stats.crb_covariance(info)
-        var = np.where(null, np.nan, np.diag(cov))
+    information matrix `info` (parameters it cannot resolve left out); 0 for no parameters."""
+    cov, null = stats.crb_covariance(info)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.abs(delta) / np.sqrt(var)
-    ratio = ratio[np.isfinite(ratio)]
+        ratio = np.abs(delta) / np.sqrt(np.diag(cov))
+    ratio = ratio[~null & np.isfinite(ratio)]
     return float(ratio.max()) if len(ratio) else 0.0
 
 
@@ -479,7 +360,6 @@ def estimate(
     rel_step: float = 1e-6,
     colored: str = "bartlett",
     tol_sigma: float | None = None,
-    blocks: bool = True,
 ) -> OemResult:
     """Output-error ML estimate of the free parameters from theta0.
 
@@ -490,8 +370,6 @@ def estimate(
     a warning. colored: the colored-residual definition of std_corrected, 'bartlett' or 'all-lags'
     (stats.colored_info; output error takes the unbiased correlations). tol_sigma: also require,
     to stop, that the step moved every free parameter by less than tol_sigma Cramer-Rao sigmas.
-    blocks: solve each step by the Schur complement of the per-segment parameters (`Layout`)
-    where at least two segments have their own; False: one dense solve (the reference).
     """
     t_start = time.perf_counter()
     z = np.asarray(z, float)
@@ -511,8 +389,7 @@ def estimate(
     lo = np.concatenate([np.full(p, -np.inf) if lower is None else np.asarray(lower, float), np.full(nb, -np.inf)])
     hi = np.concatenate([np.full(p, np.inf) if upper is None else np.asarray(upper, float), np.full(nb, np.inf)])
     z_clean = np.where(mask[..., None], np.nan_to_num(z), 0.0)
-    prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step, names, segment_names,
-                    blocks)
+    prob = _Problem(simulate, z_clean, mask, p, bias_at, free_all, lo, hi, rel_step, names, segment_names)
 
     theta = np.clip(np.concatenate([theta0, b0[bias_at[:, 0], bias_at[:, 1]] if nb else []]), lo, hi)
     t_a = time.perf_counter()
@@ -574,7 +451,7 @@ def estimate(
                 warnings.append(f"fit stalled at iteration {iteration + 1}: no step reduces det(R)")
             break
         rel = float(abs(np.expm1(new.log_det - ev.log_det)))
-        moved = step_in_sigmas(info, new.theta[prob.idx] - theta[prob.idx], prob.layout)
+        moved = step_in_sigmas(info, new.theta[prob.idx] - theta[prob.idx])
         history.append(Iteration(iteration, float(np.exp(new.log_det)), new.log_det, rel, lam, halvings,
                                  new.r.tolist(), moved))
         progress.note(iteration, history[-1].det_r)

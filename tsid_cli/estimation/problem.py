@@ -246,9 +246,9 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
     """Estimate the model's free parameters from the prepared segments under `options`.
 
     `segments` (the channel dicts `data` was prepared from) are needed for equation-error start
-    values, which regress on the measured states. `reference`: the plain numerics the faster
-    ones are measured against (benchmarks/multipoint.py): every distinct parameter vector
-    simulated on every distinct start (`simulate_rows`) and one dense solve per step."""
+    values, which regress on the measured states. `reference`: the plain simulation the faster
+    one is measured against (benchmarks/multipoint.py): every distinct parameter vector on every
+    distinct start (`simulate_rows`), in one call."""
     mopts = dict(getattr(model, "options", {}) or {})
     initial = options.initial_state or mopts.get("initial_state", "first-sample")
     bias_outputs = options.biases if options.biases is not None else list(mopts.get("biases", []) or [])
@@ -331,7 +331,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
         bias_mask[:, outputs.index(n)] = True
     common = dict(names=names, free=free_all, lower=lower_all, upper=upper_all, biases=bias_mask,
                   output_names=outputs, segment_names=segment_names, max_iter=options.max_iter,
-                  rel_step=options.rel_step, blocks=not reference)
+                  rel_step=options.rel_step)
     start, bias0 = theta_all, None
     for frac in options.horizon:
         short = shorten(data, frac)
