@@ -398,3 +398,58 @@ def test_replacing_perturbed_members_mixes_dense_and_distinct_histories():
     assert np.array_equal(got[1], rows[[0, 0]]) and np.array_equal(got[2], want[2])
     both = _replace_members(y, np.array([1]), Rows(rows[2:], np.array([[0, 0]])))
     assert isinstance(both, Rows) and np.array_equal(both.dense(1), rows[[2, 2]])
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_distinct_histories_are_the_dense_batch(monkeypatch, split):
+    """A sensitivity batch with estimated initial states (the nominal member, perturbed model
+    parameters, one perturbed initial state each) on segments of unequal length: simulating
+    each parameter vector only on the starts it uses, in calls by segment length cut to their
+    longest segment (CALL_MEMBERS 0: as on the compiled kernel), or every vector on every start
+    in one call (split False), gives every member the dense batch's outputs and divergence."""
+    from tsid_cli.estimation import problem
+    from tsid_cli.estimation.oem import Rows
+    from tsid_cli.model import model_from_text
+
+    model = model_from_text('''
+kind = "state-space"
+[inputs]
+de = "de"
+[states]
+alpha = "Za*alpha + q + Zde*de"
+q = "Ma*alpha + Mq*q + Mde*de + k2*alpha*abs(alpha)"
+[outputs]
+alpha = "alpha"
+q = "q"
+[parameters]
+Za = -0.8
+Zde = -0.1
+Ma = -4.0
+Mq = -1.5
+Mde = -6.0
+k2 = 3.0
+''')
+    segs = []
+    for s, n in enumerate((120, 300, 75, 210, 160)):
+        t = 0.04 * np.arange(n)
+        segs.append({"t": t, "de": 0.03 * np.sign(np.sin(1.1 * t + s)), "alpha": np.zeros(n), "q": np.zeros(n)})
+    data = model.prepare(segs)
+    theta0 = np.array([p.value for p in model.parameters])
+    x00 = np.asarray(model.initial_state(theta0[None], data), float)[0]
+    P, S, nx = len(theta0), data.S, x00.shape[1]
+    theta = np.repeat(theta0[None], 1 + P + S * nx, axis=0)
+    theta[1 + np.arange(P), np.arange(P)] *= 1.001
+    x0 = np.repeat(x00[None], len(theta), axis=0)
+    for j, (s, k) in enumerate((s, k) for s in range(S) for k in range(nx)):
+        x0[1 + P + j, s, k] += 0.01
+    x0[1 + P, 2, 0] = 50.0                                   # this member's segment 2 diverges
+    monkeypatch.setattr(problem, "CALL_MEMBERS", 0)
+    rows, bad = problem.simulate_rows(model, data, theta, x0, split=split)
+    with np.errstate(all="ignore"):
+        ref = model.simulate(theta, data, x0=x0, detail=False)
+    if split:                                                # the nominal, the perturbed and the diverging starts
+        assert len(rows.rows) == (1 + P) * S + S * nx + 1
+    else:                                                    # every vector on every start: more than the batch
+        assert not isinstance(rows, Rows) and (1 + P) * (S + S * nx + 1) > len(theta) * S
+    assert np.array_equal(rows.dense() if split else rows, ref.y, equal_nan=True)
+    assert np.array_equal(bad, ref.diverged) and bad[1 + P, 2] and bad.sum() == 1
