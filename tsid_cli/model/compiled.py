@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import multiprocessing
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -705,13 +706,16 @@ class Kernel:
 
 
 def threads() -> int:
-    """Threads a kernel run uses: TSID_THREADS, else the cores this process may run on."""
+    """Threads a kernel run uses: TSID_THREADS, else one in a worker process (the pool shares
+    the cores), else the cores this process may run on."""
     raw = os.environ.get("TSID_THREADS", "")
     if raw.strip():
         try:
             return max(1, int(raw))
         except ValueError:
             raise TsidError(f"TSID_THREADS must be a positive integer (got {raw!r})") from None
+    if multiprocessing.parent_process() is not None:
+        return 1
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:
