@@ -11,10 +11,11 @@ thrust, mass and c.g.) with its basic aerodynamic parameters free and started 10
 truth, eight initial states per manoeuvre. For each backend (numpy, the reference, and the
 compiled kernel), in one process: three fits to convergence (the whole set; half the
 manoeuvres, so half the samples; half the model parameters) with wall time, iterations and
-s/iteration, the two scalings as ratios against the whole set; and "before/after": one
-iteration of the whole set on the reference numerics (`run_fit(reference=True)`: every
-parameter vector simulated on every start, one dense solve per step) against the same
-iteration on today's, as a ratio. Target of issue [multipoint-increment]: < 60 s to
+s/iteration (wall and process CPU time: on a shared machine the CPU time is the steadier
+figure), the two scalings as ratios against the whole set; and "before/after": one iteration
+of the whole set with the reference simulation (`run_fit(reference=True)`: every parameter
+vector simulated on every start in one call, as before) against the same iteration today, as
+ratios. Target of issue [multipoint-increment]: < 60 s to
 convergence on 2 cores.
 
     python benchmarks/multipoint.py [--manoeuvres 75] [--out DIR] [--max-iter 100]
@@ -112,12 +113,12 @@ def fit(model, segments, names, free: list[str], max_iter: int, reference: bool 
                        "tol": 1e-4}, "bench")
     opt.fix = [n for n in model.param_names if n not in free]
     data = model.prepare(segments, names=names)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_fit(model, data, opt, names, reference=reference).result
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     samples = int(data.mask.sum())
     return {"manoeuvres": len(names), "samples": samples, "free": int(res.free.sum()), "model": len(free),
-            "iterations": res.iterations, "converged": bool(res.converged), "wall": wall,
+            "iterations": res.iterations, "converged": bool(res.converged), "wall": wall, "cpu": cpu,
             "per_iteration": wall / max(res.iterations, 1), "value": res.value}
 
 
@@ -125,10 +126,11 @@ def table(backend: str, runs: list[tuple[str, dict]]) -> None:
     base = runs[0][1]
     print(f"\n{backend} backend")
     print(f"{'fit':22s} {'manoeuvres':>10s} {'samples':>8s} {'free':>5s} {'model':>5s} {'iter':>4s} {'conv':>5s} "
-          f"{'wall s':>8s} {'s/iter':>7s} {'s/iter ratio':>12s}")
+          f"{'wall s':>8s} {'cpu s':>8s} {'s/iter':>7s} {'s/iter ratio':>12s}")
     for label, r in runs:
         print(f"{label:22s} {r['manoeuvres']:10d} {r['samples']:8d} {r['free']:5d} {r['model']:5d} "
-              f"{r['iterations']:4d} {str(r['converged']):>5s} {r['wall']:8.1f} {r['per_iteration']:7.2f} "
+              f"{r['iterations']:4d} {str(r['converged']):>5s} {r['wall']:8.1f} {r['cpu']:8.1f} "
+              f"{r['per_iteration']:7.2f} "
               f"{r['per_iteration'] / base['per_iteration']:12.2f}")
     print(f"target: < 60 s to convergence on 2 cores; whole set {base['wall']:.0f} s "
           f"({'met' if base['wall'] < 60 and base['converged'] else 'not met'})")
@@ -164,8 +166,10 @@ def main(argv: list[str] | None = None) -> None:
             old = fit(model, segments, names, free, 1, reference=True)
             new = fit(model, segments, names, free, 1)
             rel = np.max(np.abs(new["value"] - old["value"]) / np.maximum(np.abs(old["value"]), 1e-300))
-            print(f"before/after (one iteration of the whole set, {backend}): reference numerics "
-                  f"{old['wall']:.1f} s, today's {new['wall']:.1f} s: {old['wall'] / new['wall']:.1f}x; "
+            print(f"before/after (one iteration of the whole set, {backend}): reference simulation "
+                  f"{old['wall']:.1f} s wall ({old['cpu']:.1f} s cpu), today's {new['wall']:.1f} s "
+                  f"({new['cpu']:.1f} s): "
+                  f"{old['wall'] / new['wall']:.1f}x wall, {old['cpu'] / new['cpu']:.1f}x cpu; "
                   f"estimates agree to {rel:.1e} relative")
 
 
