@@ -11,12 +11,12 @@ thrust, mass and c.g.) with its basic aerodynamic parameters free and started 10
 truth, eight initial states per manoeuvre. For each backend (numpy, the reference, and the
 compiled kernel), in one process: three fits to convergence (the whole set; half the
 manoeuvres, so half the samples; half the model parameters) with wall time, iterations and
-s/iteration (wall and process CPU time: on a shared machine the CPU time is the steadier
-figure), the two scalings as ratios against the whole set; and "before/after": one iteration
-of the whole set with the reference simulation (`run_fit(reference=True)`: every parameter
-vector simulated on every start in one call, as before) against the same iteration today, as
-ratios. Target of issue [multipoint-increment]: < 60 s to
-convergence on 2 cores.
+s/iteration (the median time between accepted steps; wall and process CPU time: on a shared
+machine the CPU time is the steadier figure), the two scalings as ratios against the whole
+set; and "before/after": one iteration of the whole set with the reference simulation
+(`run_fit(reference=True)`: every parameter vector simulated on every start in one call, as
+before) against the same iteration today, as ratios. Target of issue [multipoint-increment]:
+< 60 s to convergence on 2 cores.
 
     python benchmarks/multipoint.py [--manoeuvres 75] [--out DIR] [--max-iter 100]
         [--backends numpy,compiled] [--no-before]
@@ -104,7 +104,15 @@ def segments_of(out: Path, work, manoeuvres: int):
 
 
 def fit(model, segments, names, free: list[str], max_iter: int, reference: bool = False) -> dict:
+    from tsid_cli.common import progress
     from tsid_cli.estimation.problem import fit_options, run_fit
+
+    class Steps(progress.Progress):
+        def __init__(self):
+            self.at = []
+
+        def note(self, iteration, cost, item=""):
+            self.at.append(time.perf_counter())
 
     truth = {p.name: p.value for p in model.spec.parameters}
     values = {n: truth[n] * 1.1 if truth[n] else 0.01 for n in free}
@@ -113,13 +121,18 @@ def fit(model, segments, names, free: list[str], max_iter: int, reference: bool 
                        "tol": 1e-4}, "bench")
     opt.fix = [n for n in model.param_names if n not in free]
     data = model.prepare(segments, names=names)
+    steps = Steps()
     t0, c0 = time.perf_counter(), time.process_time()
-    res = run_fit(model, data, opt, names, reference=reference).result
+    with progress.using(steps):
+        res = run_fit(model, data, opt, names, reference=reference).result
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    # an iteration: the step's trial simulations, then the sensitivities and normal equations at
+    # the new point (the time between accepted steps); the first also holds the start's
+    step = float(np.median(np.diff(steps.at))) if len(steps.at) > 1 else wall / max(res.iterations, 1)
     samples = int(data.mask.sum())
     return {"manoeuvres": len(names), "samples": samples, "free": int(res.free.sum()), "model": len(free),
             "iterations": res.iterations, "converged": bool(res.converged), "wall": wall, "cpu": cpu,
-            "per_iteration": wall / max(res.iterations, 1), "value": res.value}
+            "per_iteration": step, "value": res.value}
 
 
 def table(backend: str, runs: list[tuple[str, dict]]) -> None:
@@ -162,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
         runs.append(("half the manoeuvres", fit(model, segments[:half], names[:half], free, a.max_iter)))
         runs.append(("half the parameters", fit(model, segments, names, free[: len(free) // 2], a.max_iter)))
         table(backend, runs)
+        sys.stdout.flush()
         if not a.no_before:
             old = fit(model, segments, names, free, 1, reference=True)
             new = fit(model, segments, names, free, 1)
