@@ -149,7 +149,7 @@ class _Problem:
         y, diverged = self.simulate(np.ascontiguousarray(thetas[:, : self.n_model]))
         if isinstance(y, Rows):
             if rows and not len(self.bias_at):
-                ok = np.isfinite(np.where(self.m3[self._seg_of(y)], y.rows, 0.0)).all(axis=(1, 2))
+                ok = ~(~np.isfinite(y.rows).all(axis=2) & self.mask[self._seg_of(y)]).any(axis=1)
                 return y, np.asarray(diverged, bool) | ~ok[y.index]
             y = y.dense()
         y = np.array(y, dtype=float)
@@ -259,20 +259,24 @@ class _Problem:
     def where(self, bad: np.ndarray) -> str:
         return ", ".join(self.segments[i] for i in np.flatnonzero(bad))
 
-    def normal(self, sens: Blocks, ev: _Eval) -> tuple[np.ndarray, np.ndarray, Blocks]:
-        """Information matrix, gradient and weighted sensitivities w = mask dy/dtheta / R, per
-        segment over only the parameters it sees (shared ones plus its own initial states and
-        biases), so many segments with their own initial states stay cheap."""
-        w = sens.weighted(self.m3, ev.r)
+    def normal(self, sens: Blocks, ev: _Eval, keep: bool = False) -> tuple[np.ndarray, np.ndarray, Blocks | None]:
+        """Information matrix, gradient and (with `keep`) the weighted sensitivities w = mask
+        dy/dtheta / R, per segment over only the parameters it sees (shared ones plus its own
+        initial states and biases), so many segments with their own initial states stay cheap.
+        """
         info = np.zeros((sens.p, sens.p))
         grad = np.zeros(sens.p)
+        kept = []
         for s, cols in enumerate(sens.cols):
+            ws = sens.blocks[s] * (self.m3[s] / ev.r)[..., None]
+            if keep:
+                kept.append(ws)
             if not len(cols):
                 continue
-            ws = w.blocks[s].reshape(-1, len(cols))
+            ws = ws.reshape(-1, len(cols))
             info[np.ix_(cols, cols)] += ws.T @ sens.blocks[s].reshape(-1, len(cols))
             grad[cols] += ws.T @ ev.e[s].reshape(-1)
-        return info, grad, w
+        return info, grad, Blocks(sens.cols, kept, sens.p) if keep else None
 
     def step(self, info: np.ndarray, grad: np.ndarray, lam: float, theta: np.ndarray) -> np.ndarray:
         """Damped Gauss-Newton step on the free parameters, holding those pushed into a bound."""
@@ -466,7 +470,7 @@ def estimate(
     else:
         warnings.append(f"not converged after {max_iter} iterations (det R change {history[-1].rel_change:.2e})")
 
-    info, _, w = prob.normal(sens, ev)
+    info, _, w = prob.normal(sens, ev, keep=True)
     cov_f, null_f = stats.crb_covariance(info)
     ccov_f = stats.colored_covariance(cov_f, w, ev.e, mask, colored)
 

@@ -10,6 +10,7 @@ unit) and the labels needed to write tables and figures.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,7 @@ from ..errors import TsidError
 from . import stats
 from .oem import OemResult, Rows, estimate
 
+CALL_MEMBERS = 256  # members whose simulation costs about one numpy-engine call's per-step overhead
 MIN_SAMPLES_PER_PARAMETER = 5  # samples of each output per free parameter (docs/estimation.md)
 INITIAL_MODES = ("first-sample", "first-segment", "given", "estimated")
 START_MODES = ("given", "equation-error")
@@ -240,11 +242,13 @@ def _input_names(model) -> list[str]:
 
 
 def run_fit(model, data, options: FitOptions, segment_names: list[str], where: str = "fit",
-            segments: list[dict] | None = None) -> Fit:
+            segments: list[dict] | None = None, reference: bool = False) -> Fit:
     """Estimate the model's free parameters from the prepared segments under `options`.
 
     `segments` (the channel dicts `data` was prepared from) are needed for equation-error start
-    values, which regress on the measured states."""
+    values, which regress on the measured states. `reference`: the plain simulation the faster
+    one is measured against (benchmarks/multipoint.py): every distinct parameter vector on every
+    distinct start (`simulate_rows`), in one call."""
     mopts = dict(getattr(model, "options", {}) or {})
     initial = options.initial_state or mopts.get("initial_state", "first-sample")
     bias_outputs = options.biases if options.biases is not None else list(mopts.get("biases", []) or [])
@@ -308,7 +312,7 @@ def run_fit(model, data, options: FitOptions, segment_names: list[str], where: s
                     si = np.array([s for s, _ in x0_idx])
                     ki = np.array([k for _, k in x0_idx])
                     x0[:, si, ki] = theta[:, p:]
-                    return simulate_rows(model, d, theta[:, :p], x0)
+                    return simulate_rows(model, d, theta[:, :p], x0, split=not reference)
             with np.errstate(all="ignore"):
                 res = model.simulate(theta[:, :p], d, x0=x0, detail=False)
             return res.y, res.diverged
@@ -381,43 +385,102 @@ def exact_jacobian(model, data, theta: np.ndarray, cols: np.ndarray, x0_fixed: n
     return model.sensitivities(theta, data, cols, x0=x0, dx0=dx0)
 
 
-def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray):
+def simulate_rows(model, data, theta: np.ndarray, x0: np.ndarray, split: bool = True):
     """Outputs of members b = 0..B-1 (model parameters theta [B, P], initial states x0 [B, S, nx])
-    on every segment, simulating each distinct history once: the distinct parameter vectors
-    times the segments repeated once per distinct initial state they are started from, in one
-    batched call. With estimated initial states most members of a sensitivity batch differ from
-    the nominal one in a single segment, so (1 + n_model) S + n_x0 histories replace
-    (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those of the
-    dense batch (every history is the same computation)."""
-    import dataclasses
-
+    on every segment, simulating each distinct history once: each distinct parameter vector
+    only on the distinct (segment, initial state) starts its members use, those with the same
+    starts in one batched call. With estimated initial states most members of a sensitivity
+    batch differ from the nominal one in a single segment, so (1 + n_model) S + n_x0 histories
+    replace (1 + n_model + n_x0) S. Returns (oem.Rows, diverged [B, S]); the numbers are those
+    of the dense batch (every history is the same computation). On the numpy engine, whose
+    every call costs the per-step interpreter overhead, the starts are split by parameter vector
+    only when that saves more than CALL_MEMBERS histories per extra call; never without `split`
+    (every distinct vector on every distinct start in one call)."""
     b, s_count, nx = x0.shape
-    thetas, t_inv = np.unique(theta, axis=0, return_inverse=True)
-    t_inv = np.asarray(t_inv).reshape(-1)
+    thetas, t_inv = _distinct(theta)
     seg_of, starts = [], []
     at = np.empty((b, s_count), int)
     for s in range(s_count):
-        xs, x_inv = np.unique(x0[:, s], axis=0, return_inverse=True)
-        at[:, s] = len(seg_of) + np.asarray(x_inv).reshape(-1)
+        xs, x_inv = _distinct(x0[:, s])
+        at[:, s] = len(seg_of) + x_inv
         seg_of += [s] * len(xs)
         starts.append(xs)
     stacked_count = len(seg_of)
-    if len(thetas) * stacked_count >= b * s_count:
+    used = np.zeros((len(thetas), stacked_count), bool)
+    used[np.repeat(t_inv, s_count), at.reshape(-1)] = True
+    groups: dict[bytes, list[int]] = {}
+    for u in range(len(thetas)):
+        groups.setdefault(np.packbits(used[u]).tobytes(), []).append(u)
+    needed = sum(len(us) * int(used[us[0]].sum()) for us in groups.values())
+    product = len(thetas) * stacked_count
+    overhead = 0 if model.backend == "compiled" else CALL_MEMBERS
+    if not split or product - needed <= overhead * (len(groups) - 1):
+        groups, needed = {b"": list(range(len(thetas)))}, product
+        used[:] = True
+    if needed >= b * s_count:
         with np.errstate(all="ignore"):
             res = model.simulate(theta, data, x0=x0, detail=False)
         return res.y, res.diverged
-    idx = np.array(seg_of)
-    stacked = dataclasses.replace(
-        data, t=data.t[idx], u=data.u[idx], z=data.z[idx], mask=data.mask[idx], n=data.n[idx], E=data.E[idx],
-        names=[data.names[i] for i in idx], first={k: v[idx] for k, v in data.first.items()},
+    seg_of = np.array(seg_of)
+    x_all = np.concatenate(starts)
+    row_of = np.full((len(thetas), stacked_count), -1)
+    rows = np.empty((needed,) + data.z.shape[1:])
+    bad = np.empty(needed, bool)
+    count = 0
+    for us in groups.values():
+        cols = np.flatnonzero(used[us[0]])
+        size = len(us) * len(cols)
+        y = rows[count:count + size].reshape(len(us), len(cols), *rows.shape[1:])
+        dv = bad[count:count + size].reshape(len(us), len(cols))
+        # on the compiled kernel each call may integrate only as far as its longest segment
+        chunks = _by_length(np.arange(len(cols)), data.n[seg_of[cols]]) if overhead == 0 else [np.arange(len(cols))]
+        for pos in chunks:
+            idx = seg_of[cols[pos]]
+            length = int(data.n[idx].max()) if overhead == 0 else data.N
+            x0s = np.broadcast_to(x_all[cols[pos]][None], (len(us), len(pos), nx)).copy()
+            with np.errstate(all="ignore"):
+                res = model.simulate(thetas[us], _subset(data, idx, length), x0=x0s, detail=False)
+            y[:, pos, :length] = res.y
+            y[:, pos, length:] = np.nan
+            dv[:, pos] = res.diverged
+        row_of[np.ix_(us, cols)] = count + np.arange(size).reshape(len(us), len(cols))
+        count += size
+    index = row_of[t_inv[:, None], at]
+    return Rows(rows, index), bad[index]
+
+
+def _distinct(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of a [B, k], the first row first, and the row of each: (rows [D, k], which [B])."""
+    other = np.flatnonzero(np.any(a != a[0], axis=1))
+    which = np.zeros(len(a), int)
+    if not len(other):
+        return a[:1], which
+    rest, inv = np.unique(a[other], axis=0, return_inverse=True)
+    which[other] = 1 + np.asarray(inv).reshape(-1)
+    return np.concatenate([a[:1], rest]), which
+
+
+LENGTH_CHUNKS = 8   # calls per group of starts on the compiled kernel, by segment length
+
+
+def _by_length(cols: np.ndarray, n: np.ndarray) -> list[np.ndarray]:
+    """`cols` in up to LENGTH_CHUNKS parts of similar segment length n (samples, one per
+    column): a call then integrates little past its segments' ends."""
+    order = np.argsort(n, kind="stable")
+    return [cols[np.sort(part)] for part in np.array_split(order, min(LENGTH_CHUNKS, len(cols))) if len(part)]
+
+
+def _subset(data, idx: np.ndarray, length: int):
+    """Segments idx of a Prepared batch (repeats allowed), cut to their first `length` samples
+    (outputs past a segment's end are NaN whatever the padding, so no member's numbers change)."""
+    return dataclasses.replace(
+        data, t=data.t[idx, :length], u=data.u[idx, :length], z=data.z[idx, :length], mask=data.mask[idx, :length],
+        n=data.n[idx], E=data.E[idx, :length], names=[data.names[i] for i in idx],
+        first={k: v[idx] for k, v in data.first.items()},
         has_z=None if data.has_z is None else data.has_z[idx],
     )
-    x0s = np.broadcast_to(np.concatenate(starts)[None], (len(thetas), stacked_count, nx)).copy()
-    with np.errstate(all="ignore"):
-        res = model.simulate(thetas, stacked, x0=x0s, detail=False)
-    rows = np.asarray(res.y).reshape(len(thetas) * stacked_count, *res.y.shape[2:])
-    index = t_inv[:, None] * stacked_count + at
-    return Rows(rows, index), np.asarray(res.diverged).reshape(-1)[index]
+
+
 def enough_samples(n: int, n_model: int, n_x0: int, n_bias: int, where: str) -> None:
     """Refuse a fit whose `n` samples of each output (all segments) are fewer than
     MIN_SAMPLES_PER_PARAMETER times its free parameters (model parameters, estimated initial
