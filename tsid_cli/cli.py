@@ -5,6 +5,13 @@ traceback), 2 bad input (one line on stderr naming the file, line or channel; a 
 unreadable input, an unusable or read-only workspace and a full disk too), 3 workspace locked,
 4 an estimation failed, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM). Heavy libraries are
 imported inside the commands so `tsid --help` starts fast.
+
+BLAS runs on one thread unless the user chose (`TSID_BLAS_THREADS`, or the libraries' own
+OPENBLAS_NUM_THREADS / OMP_NUM_THREADS / MKL_NUM_THREADS): tsid's products are small (a
+sensitivity block of 12,254 x 40) and its parallelism is per work unit (worker processes,
+compiled-kernel threads), so BLAS threads only contend; on a 2-core machine with one other job a
+12,254 x 40 product took 1.9 ms on one thread and 14.5 ms on two, and the seed-scale multipoint
+fit 26 s against 348 s (benchmarks/multipoint.py).
 """
 
 from __future__ import annotations
@@ -24,6 +31,10 @@ from rich.table import Table
 from . import __version__
 from .console import console
 from .errors import BAD_INPUT, BUG, INTERRUPTED, STALE, TsidError, WorkspaceLocked, fault
+
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _name in BLAS_THREADS:              # before numpy is first imported (the commands import it)
+    os.environ.setdefault(_name, os.environ.get("TSID_BLAS_THREADS", "1"))
 
 app = typer.Typer(
     name="tsid",
