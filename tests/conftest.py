@@ -13,7 +13,7 @@ on the import path.
 
 Console scripts run here print no progress (TSID_PROGRESS=none, inherited by every subprocess),
 so the tests of stderr's one error line read just that line; tests/test_progress.py runs them
-with progress on.
+with progress on. BLAS runs on one thread here as under the `tsid` command (tsid_cli.cli).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ TRANSALL = PIPELINES / "transall"
 DOCS = ROOT / "docs"
 TSID = Path(sys.executable).with_name("tsid")
 os.environ.setdefault("TSID_PROGRESS", "none")
+import tsid_cli.cli  # noqa: E402, F401  (before numpy: BLAS on one thread, as under the tsid command)
 
 
 def sample_log(name: str) -> Path:
