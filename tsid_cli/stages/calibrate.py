@@ -77,7 +77,8 @@ COMPATIBILITY = Artefact("compatibility", "sensor errors with sigmas, residuals 
     "report": Part("compatibility.json", "mode, fit_flights, errors [{name, value, std, std_corrected, std_total, "
                    "unit, estimated}], covariance {names, units, corrected, total} of the estimated errors (per flight "
                    "when not pooled), flights {<flight>: {errors, residual_rms (rad, m/s, m), max_rms, pass, "
-                   "channels_failed, segments [[t0, t1] s], iterations, converged}}"),
+                   "channels_failed, segments [[t0, t1] s], iterations, converged, with a wind model wind {mean, "
+                   "variation_rms} m/s north, east, down}}"),
     "figures": Part("figures/*.png", "figures/<flight>.png (-2, ... when split): measured and reconstructed "
                                      "outputs with residuals"),
 })
