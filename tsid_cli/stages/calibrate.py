@@ -40,12 +40,13 @@ from . import Artefact, Need, Part, Stage
 from .ingest import FLIGHTS
 
 STAGE_NAME = "calibrate"
+AIR_AND_ATTITUDE = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
 GROUND = ("v_north", "v_east", "v_down")
-OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h", *GROUND)
+OUTPUTS = (*AIR_AND_ATTITUDE, *GROUND)
 WIND = ("none", "steady", "varying")
 DEFAULTS: dict[str, Any] = {
     "channels": {},
-    "outputs": list(OUTPUTS[:7]),
+    "outputs": list(AIR_AND_ATTITUDE),
     "estimate": ["bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",
                  "scale_alpha", "bias_alpha", "scale_beta", "bias_beta"],
     "per_segment": [],
