@@ -148,7 +148,9 @@ def lateral_truth(logs: Path, segments: pd.DataFrame) -> dict[str, float]:
     mean alpha_trim) with the dihedral's alpha slope Clb1, and the control channels' skew."""
     meta = json.loads((logs / "truth" / f"{FLIGHT}.json").read_text())
     d, par = meta["local_derivatives"], meta["parameters"]
-    tab = tomllib.loads((PIPE / "truth.toml").read_text())["tables"]["Clb1"]
+    from tsid_cli.model import load_model
+
+    tab = tomllib.loads(load_model(PIPE / "truth.toml").spec.source)["tables"]["Clb1"]   # truth.toml includes it
     clb1 = par["k_clb_alpha"] * float(np.interp(meta["condition"]["flap"], tab["x"], tab["y"]))
     lat = segments[segments.kind.isin(["bank_to_bank", "rudder_doublet"]) & (segments.flight == FLIGHT)]
     names = [f"{c}_{x}" for c in ("CY", "Cl", "Cn") for x in ("beta", "p", "r", "da", "dr", "sp_l", "sp_r")]
