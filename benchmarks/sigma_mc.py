@@ -24,8 +24,8 @@ truth) / scatter and the 95 % coverage, printed as a table; the per-seed values 
 table in `OUT/sigma_mc_table.csv`. Seeds run in parallel processes (`--workers`).
 Usage: python benchmarks/sigma_mc.py [--seeds 30] [--first-seed 1] [--cases transall,turbulence,linear]
        [--workers 2] [--out sigma-mc] [--keep]
-Cost (2 shared cores): a transall or turbulence seed 4-6 min (simulation 1.5 min, calibrate 1 min,
-the four fits 2 min), so 30 seeds of both take 2-3 h; the linear case 1-2 s per seed.
+Cost (2 cores, `--workers 2`): a transall or turbulence seed 2.3-3.4 min of one worker (8 seed
+runs in 735 s), so 30 seeds of both take about 1.5 h; the linear case 1-2 s per seed.
 """
 
 from __future__ import annotations
