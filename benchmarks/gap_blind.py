@@ -116,15 +116,6 @@ def campaign_file(out: Path, turbulence: str) -> Path:
     return path
 
 
-def toml_value(v) -> str:
-    """A TOML value of a number, string, bool, list or table (inline)."""
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
-    if isinstance(v, list):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    return json.dumps(v)
-
-
 def twin_name(test: str, effect: str) -> str:
     return f"{test}__no_{effect}"
 
@@ -136,6 +127,7 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
     import hashlib
     import shutil
 
+    from tsid_cli.model import toml_text
     from tsid_cli.pipeline import load_pipeline, run_pipeline
     from tsid_cli.simulate.run import simulate_campaign
     from tsid_cli.workspace import Workspace
@@ -177,13 +169,12 @@ def workspace(out: Path, group: int, plan: dict, say=print) -> Path:
     if turb != "none":
         cal.update(rough)
     geo = base["trim"]["geometry"]
-    lines = [f'name = "blind-g{group}"', 'stages = ["ingest", "calibrate", "trim"]',
-             "logs = [" + ", ".join(f'"logs/{n}.csv"' for n in names) + "]", "",
-             "[ingest]", f'channels = "{(PIPELINE.parent / "channels.toml").as_posix()}"', "", "[calibrate]"]
-    lines += [f"{k} = {toml_value(v)}" for k, v in cal.items()]
-    lines += ["", "[trim]", f"detents_deg = {json.dumps(base['trim']['detents_deg'])}",
-              f"geometry = {{ x_mac_le = {geo['x_mac_le']}, c = {geo['c']} }}"]
-    (folder / "pipeline.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    doc = {"name": f"blind-g{group}", "stages": ["ingest", "calibrate", "trim"],
+           "logs": [f"logs/{n}.csv" for n in names],
+           "ingest": {"channels": (PIPELINE.parent / "channels.toml").as_posix()}, "calibrate": cal,
+           "trim": {"detents_deg": base["trim"]["detents_deg"],
+                    "geometry": {"x_mac_le": geo["x_mac_le"], "c": geo["c"]}}}
+    (folder / "pipeline.toml").write_text(toml_text(doc), encoding="utf-8")
     say(f"ingest, calibrate, trim: {folder}")
     run_pipeline(load_pipeline(folder / "pipeline.toml"), Workspace(work))
     return work

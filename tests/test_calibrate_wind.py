@@ -58,14 +58,6 @@ def measure(t, u, xs, wind: np.ndarray, knot_s: float | None, seed: int = 4, seg
         names=[f"s{i}" for i in range(segments)], wind=compat.wind_basis(mask, tt, knot_s, 30.0))
 
 
-def fitted_wind(res, data) -> np.ndarray:
-    """The fit's wind [S, N, 3] (north, east, down) from its per-segment values."""
-    K = data.knots
-    values = np.array([[res.value[[p.name for p in res.params].index(f"wind_{c}{k}_{s}")] for c in "ned"
-                        for k in range(K)] for s in data.names]).reshape(data.segments, 3, K)
-    return np.einsum("snk,sck->snc", data.wind, values)
-
-
 @pytest.mark.parametrize("varying", [False, True])
 def test_wind_model_recovers_sensor_errors_and_the_wind(varying):
     t, u, xs = flight()
@@ -77,7 +69,7 @@ def test_wind_model_recovers_sensor_errors_and_the_wind(varying):
     dev = {k: (est[k]["value"] - v) / est[k]["std_total"] for k, v in TRUTH.items()}
     assert all(abs(d) < 3.0 for d in dev.values()), {k: round(d, 2) for k, d in dev.items()}
     true = wind[: data.t.size].reshape(data.segments, -1, 3)
-    err = np.sqrt(np.mean((fitted_wind(res, data) - true) ** 2, axis=(0, 1)))
+    err = np.sqrt(np.mean((compat.wind_history(res, data) - true) ** 2, axis=(0, 1)))
     assert np.all(err < 0.25), err                                      # m/s, against an 8 m/s wind
     assert res.rms["alpha"] < 1.3e-3 and res.rms["h"] < 0.6 and res.rms["v_north"] < 0.07
 
@@ -143,5 +135,5 @@ def test_wind_model_without_the_vertical_ground_velocity():
     est = {e["name"]: e for e in res.errors() if e["estimated"]}
     dev = {k: (est[k]["value"] - v) / est[k]["std_total"] for k, v in TRUTH.items()}
     assert all(abs(d) < 3.0 for d in dev.values()), {k: round(d, 2) for k, d in dev.items()}
-    err = np.abs(fitted_wind(res, data)[..., :2].mean(axis=(0, 1)) - wind[0, :2])
+    err = np.abs(compat.wind_history(res, data)[..., :2].mean(axis=(0, 1)) - wind[0, :2])
     assert np.all(err < 0.25), err

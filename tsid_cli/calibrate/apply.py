@@ -88,15 +88,15 @@ def omega_dot(cols: dict[str, np.ndarray], omega: np.ndarray, dt: float) -> np.n
 
 def fpr_data(cols: dict[str, np.ndarray], setup: Setup, segment_s: float,
              breaks: list[tuple[float, float]] = (), min_s: float = 5.0, earth: np.ndarray | None = None,
-             terms: dict[str, np.ndarray] | None = None, wind: float | None = None) -> FprData:
+             terms: dict[str, np.ndarray] | None = None, wind: str = "none", knot_s: float = 2.0) -> FprData:
     """The flight cut into reconstruction segments of about segment_s (padded, masked).
 
     breaks: time windows (s) where the kinematics do not hold for this data (e.g. a load moving
     the c.g. faster than the recorded c.g. follows); they are left out and start new segments.
     Pieces shorter than min_s are dropped. earth [N, 6]: per-sample earth terms of a round,
     rotating earth (earth.environment), None for the flat, still one; terms: the same with each
-    left-out term added (earth.variants); wind: None for air-relative states, 0 for a steady
-    wind per segment, else the knot spacing (s) of a varying one (reconstruction.wind_basis)."""
+    left-out term added (earth.variants); wind: "none" (air-relative states), "steady" (a
+    constant wind per segment) or "varying" (knots about knot_s apart; reconstruction.wind_basis)."""
     t = cols["t"]
     dt = float(np.median(np.diff(t)))
     omega = np.stack([cols[c] for c in RATES], axis=-1)
@@ -131,7 +131,7 @@ def fpr_data(cols: dict[str, np.ndarray], setup: Setup, segment_s: float,
     rates = smooth(omega, dt, RATE_SMOOTH_S, 2)
     times = np.stack([np.concatenate([t[p], t[p[-1]] + dt * np.arange(1, n - p.size + 1)]) for p in parts])
     return FprData(
-        wind=None if wind is None else wind_basis(mask, times, wind or None, segment_s),
+        wind=None if wind == "none" else wind_basis(mask, times, knot_s if wind == "varying" else None, segment_s),
         rates=np.stack([pad(rates, p) for p in parts]),
         t=times, u=np.stack([pad(u, p) for p in parts]), z=np.stack([pad(z, p) for p in parts]), mask=mask, dt=dt,
         outputs=outs, arms={k: np.stack([pad(v, p) for p in parts]) for k, v in arms.items()},

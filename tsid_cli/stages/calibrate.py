@@ -558,7 +558,7 @@ def fpr_data(name: str, cols: dict, setup, cfg: dict):
     try:
         return make(used, setup, cfg["segment_s"], breaks=windows, earth=env,
                     terms=variants(used, cfg["gravity"], cfg["earth_rotation"]),
-                    wind=None if cfg["wind"] == "none" else (cfg["wind_knot_s"] if cfg["wind"] == "varying" else 0.0))
+                    wind=cfg["wind"], knot_s=cfg["wind_knot_s"])
     except TsidError as err:
         raise TsidError(f"flight {name}: {err}") from None
 
