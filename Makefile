@@ -4,6 +4,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 WORK   ?= tsid-work
+# pytest-xdist processes for `make test` (each runs whole test files)
+TEST_WORKERS ?= auto
 
 .PHONY: demo test bench lint clean
 
@@ -26,7 +28,7 @@ demo: $(STAMP)
 	@echo "The whole report on one page (open it in a browser): $(WORK)/report.html"
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -m slow

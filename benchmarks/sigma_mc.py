@@ -252,6 +252,8 @@ def table(per_seed: pd.DataFrame) -> pd.DataFrame:
         wide = {c: g.pivot_table(index="seed", columns="parameter", values=c, dropna=False)
                 .reindex(columns=params) for c in ["value", *[s for s in SIGMAS if s in g]]}
         truth = g.groupby("parameter").truth.first().reindex(params).to_numpy()
+        flagged = (g.assign(st=g.get("flags", pd.Series("", index=g.index)).fillna("").str.contains("structure"))
+                   .groupby("parameter").st.mean().reindex(params).to_numpy())
         for col in SIGMAS:
             if col not in wide or not np.isfinite(wide[col].to_numpy()).any():
                 continue
@@ -260,8 +262,26 @@ def table(per_seed: pd.DataFrame) -> pd.DataFrame:
                 rows.append({"case": case, "fit": fit, "colored": colored, "parameter": p, "sigma_column": col,
                              "seeds": int(np.isfinite(wide["value"][p]).sum()), "truth": truth[j],
                              "mean": chk["mean"][j], "scatter": chk["scatter"][j], "sigma": chk["sigma"][j],
-                             "ratio": chk["ratio"][j], "bias": chk["bias"][j], "coverage": chk["coverage"][j]})
+                             "ratio": chk["ratio"][j], "bias": chk["bias"][j], "coverage": chk["coverage"][j],
+                             "structure": flagged[j]})
     return pd.DataFrame(rows)
+
+
+def verdict(tab: pd.DataFrame, column: str = "std_total_cal", colored: str = "bartlett",
+            rel_max: float = 0.10, ratio: tuple[float, float] = (0.8, 1.25), coverage: float = 0.9,
+            flag_share: float = 0.5) -> pd.DataFrame:
+    """The issue's Done-when per well-excited derivative (a truth, relative `std_corrected` below
+    `rel_max`): the default sigma's ratio within `ratio` and coverage at least `coverage`, or the
+    structure flag in at least `flag_share` of the seeds. Rows: case, fit, parameter, ratio,
+    coverage, structure share, 'honest' | 'flagged' | 'fails'."""
+    sel = tab[(tab.colored == colored) & tab.truth.notna()]
+    rel = sel[sel.sigma_column == "std_corrected"].set_index(["case", "fit", "parameter"])
+    rel = (rel.sigma / rel["mean"].abs()).rename("rel")
+    d = sel[sel.sigma_column == column].join(rel, on=["case", "fit", "parameter"])
+    d = d[d.rel < rel_max].copy()
+    honest = d.ratio.between(*ratio) & (d.coverage >= coverage)
+    d["verdict"] = np.where(honest, "honest", np.where(d.structure >= flag_share, "flagged", "fails"))
+    return d[["case", "fit", "parameter", "ratio", "coverage", "structure", "verdict"]]
 
 
 def show(tab: pd.DataFrame) -> None:
@@ -295,7 +315,7 @@ def markdown(tab: pd.DataFrame) -> str:
         have = [(c, s) for c, s in cols if ((g.colored == c) & (g.sigma_column == s)).any()]
         lines += ["", f"{case} / {fit}, {int(g.seeds.max())} seeds: scatter / mean sigma (95 % coverage)", "",
                   "| parameter | bias | " + " | ".join(s if c == "bartlett" else f"{s} (all-lags)" for c, s in have)
-                  + " |", "|---|---|" + "---|" * len(have)]
+                  + " | structure flag |", "|---|---|" + "---|" * (len(have) + 1)]
         for p in dict.fromkeys(g.parameter):
             r = g[g.parameter == p]
             b = r.bias.iloc[0]
@@ -303,6 +323,8 @@ def markdown(tab: pd.DataFrame) -> str:
             for c, s in have:
                 x = r[(r.colored == c) & (r.sigma_column == s)]
                 cells.append(f"{x.ratio.iloc[0]:.2f} ({100 * x.coverage.iloc[0]:.0f} %)" if len(x) else "")
+            share = r.structure.iloc[0] if "structure" in r else np.nan
+            cells.append(f"{100 * share:.0f} %" if np.isfinite(share) else "")
             lines.append(f"| {p} | {b:+.1f} | " + " | ".join(cells) + " |" if np.isfinite(b)
                          else f"| {p} | - | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -353,6 +375,15 @@ def main() -> None:
     show(tab)
     if args.markdown:
         print(markdown(tab))
+    v = verdict(tab)
+    if len(v):
+        print("\nDone-when check (std_total_cal, bartlett; well-excited derivatives with a truth): ratio in "
+              "0.8-1.25 with 95 % coverage >= 90 %, or the structure flag in >= half the seeds")
+        for (case, fit), g in v.groupby(["case", "fit"], sort=False):
+            fails = g[g.verdict == "fails"]
+            bad = ", ".join(f"{r.parameter} {r.ratio:.2f} ({100 * r.coverage:.0f} %)" for r in fails.itertuples())
+            print(f"  {case} / {fit}: {(g.verdict == 'honest').sum()} honest, {(g.verdict == 'flagged').sum()} "
+                  f"flagged, {len(fails)} fail" + (f": {bad}" if bad else ""))
     print(f"\n{len(frames)} of {len(jobs)} seed runs in {time.perf_counter() - t0:.0f} s ({args.workers} workers); "
           f"per-seed values: {args.out / 'sigma_mc.parquet'}")
 

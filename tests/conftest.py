@@ -13,7 +13,8 @@ on the import path.
 
 Console scripts run here print no progress (TSID_PROGRESS=none, inherited by every subprocess),
 so the tests of stderr's one error line read just that line; tests/test_progress.py runs them
-with progress on. BLAS runs on one thread here as under the `tsid` command (tsid_cli.cli).
+with progress on. BLAS runs on one thread here as under the `tsid` command (tsid_cli.cli), and
+compiled kernels on one thread in the parallel test processes of `make test` (pytest-xdist).
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ TRANSALL = PIPELINES / "transall"
 DOCS = ROOT / "docs"
 TSID = Path(sys.executable).with_name("tsid")
 os.environ.setdefault("TSID_PROGRESS", "none")
+if os.environ.get("PYTEST_XDIST_WORKER"):        # `make test` runs test files in parallel processes
+    os.environ.setdefault("TSID_THREADS", "1")
+    for _size in ("COLUMNS", "LINES"):            # xdist's terminal size: console scripts print as in a serial run
+        os.environ.pop(_size, None)
 import tsid_cli.cli  # noqa: E402, F401  (before numpy: BLAS on one thread, as under the tsid command)
 
 
