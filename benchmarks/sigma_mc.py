@@ -16,14 +16,15 @@ Cases (`--cases`, comma separated):
 - `linear`: ATTAS test case 3 (pipelines/attas-tc3/model.toml) simulated with its published
   parameters on the recorded inputs, plus white and first-order colored noise on p and r, fitted
   with estimated initial states: the truth is exact.
-Every fit runs twice, once per colored-residual definition (`colored` = bartlett, all-lags).
+Every fit runs once per colored-residual definition (`colored` = bartlett, all-lags; `--colored`
+to choose).
 
 Output: per case, fit, parameter and sigma column the scatter / mean sigma, the bias (mean -
 truth) / scatter and the 95 % coverage, printed as a table; the per-seed values in
 `OUT/sigma_mc.parquet` (case, seed, fit, colored, parameter, value, truth, std columns) and the
 table in `OUT/sigma_mc_table.csv`. Seeds run in parallel processes (`--workers`).
 Usage: python benchmarks/sigma_mc.py [--seeds 30] [--first-seed 1] [--cases transall,turbulence,linear]
-       [--workers 2] [--out sigma-mc] [--keep]
+       [--colored bartlett,all-lags] [--workers 2] [--out sigma-mc] [--keep] [--markdown]
 Cost (2 cores, `--workers 2`): a transall or turbulence seed 2.3-3.4 min of one worker (8 seed
 runs in 735 s), so 30 seeds of both take about 1.5 h; the linear case 1-2 s per seed.
 """
@@ -75,7 +76,7 @@ def _stage(work, module, config: dict) -> None:
         run_stage(work, module.plan(work, config, PIPE), module.run)
 
 
-def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.DataFrame:
+def transall_seed(seed: int, folder: Path, turbulence: str | None = None, colored=COLORED) -> pd.DataFrame:
     """One seed of the sample pipeline's point fits: rows per fit, colored definition and parameter."""
     from tsid_cli.pipeline import load_pipeline
     from tsid_cli.simulate.run import simulate_campaign
@@ -106,7 +107,7 @@ def transall_seed(seed: int, folder: Path, turbulence: str | None = None) -> pd.
     _stage(work, ingest, {**cfg["ingest"], "logs": flights})
     _stage(work, calibrate, cal_cfg)
     _stage(work, trim, cfg["trim"])
-    fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in COLORED for f in cfg["point-identify"]["fits"]
+    fits = [{**f, "name": f"{f['name']}.{c}", "colored": c} for c in colored for f in cfg["point-identify"]["fits"]
             if f["name"] in TRUTH_OF]
     _stage(work, point_identify, {**cfg["point-identify"], "fits": fits, "figures": False, "workers": 1})
     out = work.stage_dir("point-identify")
@@ -186,11 +187,12 @@ def _tc3():
     return _TC3
 
 
-def linear_seed(seed: int, white: float = 0.002, colored: float = 0.004, a: float = 0.95) -> pd.DataFrame:
+def linear_seed(seed: int, white: float = 0.002, colored: float = 0.004, a: float = 0.95,
+                definitions=COLORED) -> pd.DataFrame:
     """One seed of the TC3-like linear case: p, r simulated at the published values from the
     records' inputs and first samples, plus white noise (std `white`, rad/s) and AR(1) noise
     (stationary std `colored`, pole `a` per 0.04 s sample); fitted with estimated initial states
-    under both colored-residual definitions."""
+    under each colored-residual definition of `definitions`."""
     from tsid_cli.estimation.problem import fit_options, run_fit
     from tsid_cli.model import load_model
 
@@ -212,7 +214,7 @@ def linear_seed(seed: int, white: float = 0.002, colored: float = 0.004, a: floa
             ar[k] = a * ar[k - 1] + np.sqrt(1 - a * a) * e[k]
         noisy = y[s, :n] + white * rng.standard_normal((n, 2)) + colored * ar
         segs.append({**seg, "p": noisy[:, 0], "r": noisy[:, 1]})
-    for c in COLORED:
+    for c in definitions:
         data_k = model.prepare(segs, names=tc3["names"], dt=0.04)
         opt = fit_options({"initial_state": "estimated", "colored": c, "input_noise": False, "tol_sigma": 1e-3},
                           "linear")
@@ -229,13 +231,13 @@ def linear_seed(seed: int, white: float = 0.002, colored: float = 0.004, a: floa
 
 # --- the study ---------------------------------------------------------------------------------
 
-def run_case(case: str, seed: int, base: Path, turbulence: str) -> pd.DataFrame:
+def run_case(case: str, seed: int, base: Path, turbulence: str, colored=COLORED) -> pd.DataFrame:
     t0 = time.perf_counter()
     if case == "linear":
-        df = linear_seed(seed)
+        df = linear_seed(seed, definitions=colored)
     else:
         folder = base / f"{case}-{seed}"
-        df = transall_seed(seed, folder, turbulence if case == "turbulence" else None)
+        df = transall_seed(seed, folder, turbulence if case == "turbulence" else None, colored)
     df["case"] = case
     df["seconds"] = time.perf_counter() - t0
     return df
@@ -289,11 +291,11 @@ def show(tab: pd.DataFrame) -> None:
     and the bias in scatter units."""
     for (case, fit), g in tab.groupby(["case", "fit"], sort=False):
         cols = [(c, s) for c in COLORED for s in SIGMAS if ((g.colored == c) & (g.sigma_column == s)).any()
-                and not (c == "all-lags" and s in ("std", "std_input", "std_calibration"))]
+                and not (c != "bartlett" and s in ("std", "std_input", "std_calibration"))]
         seeds = int(g.seeds.max())
         print(f"\n{case} / {fit}: {seeds} seeds; scatter / mean sigma (95 % coverage %); bias = (mean - truth) / "
               "scatter")
-        head = "".join(f"{(s if c == 'bartlett' else s + '@all-lags'):>26s}" for c, s in cols)
+        head = "".join(f"{(s if c == 'bartlett' else s + '@' + c):>26s}" for c, s in cols)
         print(f"{'parameter':16s}{'bias':>7s}{head}")
         for p in dict.fromkeys(g.parameter):
             r = g[g.parameter == p]
@@ -307,14 +309,13 @@ def show(tab: pd.DataFrame) -> None:
 
 def markdown(tab: pd.DataFrame) -> str:
     """The table as Markdown per case and fit (docs/estimation.md): ratio (coverage %) per column."""
-    cols = [("bartlett", "std"), ("bartlett", "std_corrected"), ("all-lags", "std_corrected"),
-            ("bartlett", "std_total"), ("all-lags", "std_total"), ("bartlett", "std_total_cal"),
-            ("all-lags", "std_total_cal")]
+    cols = [("bartlett", "std"), *(("bartlett", s) for s in ("std_corrected", "std_total", "std_total_cal")),
+            *((c, s) for c in COLORED[1:] for s in ("std_corrected", "std_total", "std_total_cal"))]
     lines = []
     for (case, fit), g in tab.groupby(["case", "fit"], sort=False):
         have = [(c, s) for c, s in cols if ((g.colored == c) & (g.sigma_column == s)).any()]
         lines += ["", f"{case} / {fit}, {int(g.seeds.max())} seeds: scatter / mean sigma (95 % coverage)", "",
-                  "| parameter | bias | " + " | ".join(s if c == "bartlett" else f"{s} (all-lags)" for c, s in have)
+                  "| parameter | bias | " + " | ".join(s if c == "bartlett" else f"{s} ({c})" for c, s in have)
                   + " | structure flag |", "|---|---|" + "---|" * (len(have) + 1)]
         for p in dict.fromkeys(g.parameter):
             r = g[g.parameter == p]
@@ -336,6 +337,7 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--cases", default="transall,turbulence,linear")
     ap.add_argument("--turbulence", default="0.5")
+    ap.add_argument("--colored", default=",".join(COLORED), help="colored-residual definitions, comma separated")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("sigma-mc"))
     ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/ (a rerun "
@@ -348,6 +350,7 @@ def main() -> None:
     from tsid_cli.common.workers import pool
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    colored = tuple(c.strip() for c in args.colored.split(",") if c.strip())
     args.out.mkdir(parents=True, exist_ok=True)
     base = args.out / "seeds" if args.keep else Path(tempfile.mkdtemp(prefix="sigma-mc-"))
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -358,7 +361,7 @@ def main() -> None:
         jobs = [(c, s) for c, s in jobs if c == "linear"
                 or (base / f"{c}-{s}" / "work" / "point-identify" / "estimates.parquet").is_file()]
     with pool(max(1, args.workers)) as running:
-        futures = {running.submit(run_case, c, s, base, args.turbulence): (c, s) for c, s in jobs}
+        futures = {running.submit(run_case, c, s, base, args.turbulence, colored): (c, s) for c, s in jobs}
         for fut in futures:
             c, s = futures[fut]
             try:
