@@ -30,10 +30,11 @@ TRIM_MODES = ("segment", "none")
 REGRESSION_KEYS = {"equations", "trim", "f_in", "f_out"}     # regression.py; refused by an output-error fit
 FIT_KEYS = {
     "name", "initial_state", "biases", "start", "tol", "max_iter", "rel_step", "values", "fix",
-    "free", "x0_states", "horizon", "input_noise", "input_noise_members", "colored", "tol_sigma",
+    "free", "x0_states", "horizon", "input_noise", "input_noise_members", "input_bias", "colored", "tol_sigma",
     "method", "sensitivities", *REGRESSION_KEYS,
 }
 SENSITIVITIES = ("differences", "exact")
+INPUT_BIAS = ("off", "simex")
 F_FLIGHT = 20.0   # partial F to enter and to stay (stepwise) for flight data with colored residuals
 
 
@@ -53,6 +54,8 @@ class FitOptions:
     of every recorded input channel estimated from the data), False (inputs taken as exact, no
     input-noise term), or channel -> std in channel units (SI; 0: exact), the others estimated;
     input_noise_members: Monte-Carlo members of the input-noise covariance (inputnoise.py);
+    input_bias: 'simex' removes the bias the input noise puts into the estimates (simex.py: refits
+    with added noise, extrapolated to none; needs the input-noise term), 'off' leaves it;
     colored: the colored-residual definition of std_corrected, 'bartlett' (lag window) or
     'all-lags' (Morelli & Klein, SIDPAC m_colores; stats.colored_info); tol_sigma: with tol,
     stop only once a step moves every free parameter by less than tol_sigma Cramer-Rao sigmas
@@ -80,6 +83,7 @@ class FitOptions:
     horizon: list[float] = field(default_factory=list)
     input_noise: bool | dict[str, float] = True
     input_noise_members: int = 256
+    input_bias: str = "off"
     colored: str = "bartlett"
     tol_sigma: float | None = None
     method: str = "output-error"
@@ -109,6 +113,8 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
         opt.colored = _choice(merged["colored"], stats.COLORED, f"{where}: 'colored'")
     if "method" in merged:
         opt.method = _choice(merged["method"], METHODS, f"{where}: 'method'")
+    if "input_bias" in merged:
+        opt.input_bias = _choice(merged["input_bias"], INPUT_BIAS, f"{where}: 'input_bias'")
     if "sensitivities" in merged:
         opt.sensitivities = _choice(merged["sensitivities"], SENSITIVITIES, f"{where}: 'sensitivities'")
     if opt.method == "output-error":

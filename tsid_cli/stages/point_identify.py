@@ -19,9 +19,11 @@ records that join manoeuvres with time gaps, as the published ATTAS files do),
 compared with them).
 Makes `estimates` in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value,
 std, std_corrected, colored (its definition), std_input, std_total, std_calibration, std_total_cal,
-rel_std, start, unit, free, flags, description; std_input from white noise on the recorded input
-channels, estimation/inputnoise.py; reference and deviation_sigma = (value - reference) /
-std_total, NaN where the reference file gives none; the flight condition the fit holds at,
+bias_input, std_bias_input, rel_std, start, unit, free, flags, description; std_input from white
+noise on the recorded input channels, estimation/inputnoise.py; bias_input the pull of that
+noise removed from `value` under `input_bias = "simex"` (estimation/simex.py; NaN otherwise);
+reference and deviation_sigma = (value - reference) / std_total, NaN where the reference file
+gives none; the flight condition the fit holds at,
 CONDITION: h, v_tas, mach, alpha_trim, mass, xcg_mac, flap_deg, dsb, gear, ramp, load_state, units
 in the field metadata), `fits.parquet` (fit, segment, output, n, rms, theil, noise_var: the
 estimated noise variance, R's diagonal, output unit^2; per output and segment, plus segment
@@ -48,7 +50,7 @@ import numpy as np
 from ..common import channels
 from ..common.files import write_parquet
 from ..errors import TsidError
-from ..estimation.problem import FIT_KEYS, INITIAL_MODES, METHODS, SENSITIVITIES, START_MODES, TRIM_MODES
+from ..estimation.problem import FIT_KEYS, INITIAL_MODES, INPUT_BIAS, METHODS, SENSITIVITIES, START_MODES, TRIM_MODES
 from ..estimation.stats import COLORED
 from ..schema import REQUIRED, Key
 from ..workspace import StageContext, StageRequest, Workspace, abspath, recorded
@@ -101,6 +103,8 @@ FIT = {  # one fit's settings (estimation/problem.py FitOptions); at the stage l
                        doc="input-noise sigmas (std_input)"),
     "input_noise_members": Key("int", ge=2, says="an integer >= 2", doc="Monte Carlo members of the input-noise "
                                "sigmas"),
+    "input_bias": Key("choice", choices=INPUT_BIAS, doc="simex: remove the bias that the input noise puts into the "
+                      "estimates (refits with added noise, extrapolated to none; bias_input column)"),
     "method": Key("choice", choices=METHODS, doc="output-error, or a regression of the model's equations "
                   "(equation-error, stepwise)"),
     "equations": Key("any", any_of=(Key("list", items=Key("string", nonempty=True), nonempty=True),
@@ -126,6 +130,7 @@ ESTIMATES = Artefact("estimates", "local estimates of each fit's parameters, wit
                       "parameter's unit", columns={"fit": "", "parameter": "", "kind": "", "value": "", "std": "",
                                                    "std_corrected": "", "std_input": "", "std_total": "",
                                                    "std_calibration": "", "std_total_cal": "",
+                                                   "bias_input": "", "std_bias_input": "",
                                                    "rel_std": "1", "start": "", "unit": "", "free": "",
                                                    "flags": "", "description": "", "reference": "",
                                                    "deviation_sigma": "1", **CONDITION}),
@@ -434,6 +439,11 @@ def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float
         fit.input_noise = propagate(model, data, fit, segments, given=given, members=options.input_noise_members,
                                     where=f"fit '{label}'")
         fit.warnings += fit.input_noise.warnings
+        if options.input_bias == "simex":
+            from ..estimation.simex import simex
+
+            fit.simex = simex(model, fit, segments, fit.input_noise, dt=dt, where=f"fit '{label}'")
+            fit.warnings += fit.simex.warnings
     from ..estimation.structure import structure_check
 
     fit.structure = structure_check(model, data, fit)       # after the input noise: its members count
@@ -446,6 +456,9 @@ def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float
         errors, cov_e, moves = calibration
         fit.calibration = propagate_calibration(model, data, fit, segments, moves, cov_e, errors)
         fit.warnings += fit.calibration.warnings
+    sx = getattr(fit, "simex", None)
+    if sx is not None:          # last: every sigma and check is of the fit as estimated
+        fit.result.value[: len(sx.bias)] -= np.nan_to_num(sx.bias)
     return fit
 
 
@@ -532,6 +545,9 @@ def run(ctx: StageContext) -> None:
         sig = sigma_columns(fit)
         std_input, std_total = sig["std_input"], sig["std_total"]
         std_cal, std_total_cal = sig["std_calibration"], sig["std_total_cal"]
+        sx = getattr(fit, "simex", None)
+        bias_in = sx.bias if sx is not None else np.full(len(r.names), np.nan)
+        bias_in_std = sx.std if sx is not None else np.full(len(r.names), np.nan)
         ref, dev = reference_columns(refs.get(label), r.names, r.value, std_total, p.get("reference", ""), label)
         cond = condition(table, segments, rows_of_unit[label])
         for j, name in enumerate(r.names):
@@ -540,7 +556,7 @@ def run(ctx: StageContext) -> None:
                 "std": r.std[j], "std_corrected": r.std_corrected[j], "colored": r.colored,
                 "std_input": std_input[j],
                 "std_total": std_total[j], "std_calibration": std_cal[j], "std_total_cal": std_total_cal[j],
-                "rel_std": r.rel_std[j],
+                "bias_input": bias_in[j], "std_bias_input": bias_in_std[j], "rel_std": r.rel_std[j],
                 "start": fit.start[j], "unit": fit.units[j], "free": bool(r.free[j]),
                 "flags": ",".join(r.flags[j]), "description": fit.descriptions[j],
                 "reference": ref[j], "deviation_sigma": dev[j], **cond,
@@ -573,6 +589,8 @@ def run(ctx: StageContext) -> None:
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
             **_noise_summary(noise), **_calibration_summary(calib, r.names),
+            **({"input_bias": {"method": "simex", "pairs": fit.simex.pairs, "lambdas": list(fit.simex.lambdas),
+                               "seconds": round(fit.simex.seconds, 4)}} if getattr(fit, "simex", None) else {}),
             **({"structure": _structure_summary(fit)} if getattr(fit, "structure", None) is not None else {}),
             **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),

@@ -1,0 +1,101 @@
+"""The input-noise bias by SIMEX (tsid_cli/estimation/simex.py) against a known truth.
+
+A short-period model (tests/test_input_noise.py's) simulated from known derivatives and recorded
+K = 30 times, each with its own white noise on the measured elevator, 0.012 rad (a third of the
+3-2-1-1's amplitude: enough for the errors-in-variables bias to stand out of the scatter of the
+K estimates' mean) and on alpha and q. Measured: the mean errors of Za, Zde, Mde are 3.4, 3.4 and
+3.8 times their standard error (Zde -27 %, Mde +2.4 %); SIMEX takes 64 %, 63 % and 91 % of them,
+and every corrected mean lies within 1.3 standard errors of the truth. And the stage: with
+`input_bias = "simex"` point-identify subtracts the bias it reports (ATTAS TC3).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_input_noise import DT, SHORT_PERIOD, SIGMA_Y, TRUTH, elevator_3211
+
+from tsid_cli.errors import TsidError
+from tsid_cli.estimation.inputnoise import propagate
+from tsid_cli.estimation.problem import fit_options, run_fit
+from tsid_cli.estimation.simex import extrapolation, simex
+from tsid_cli.model import model_from_text
+from tsid_cli.pipeline import load_pipeline, run_pipeline
+from tsid_cli.workspace import Workspace
+
+ROOT = Path(__file__).resolve().parents[1]
+SIGMA_DE = 0.012
+K = 30
+
+
+def test_extrapolation_weights():
+    np.testing.assert_allclose(extrapolation((1.0,)), [1.0])
+    np.testing.assert_allclose(extrapolation((1.0, 2.0)), [3.0, -1.0])
+    # a move quadratic in lambda is extrapolated exactly
+    c1, c2 = 0.3, -0.05
+    moves = np.array([c1 * lam + c2 * lam**2 for lam in (1.0, 2.0)])
+    assert extrapolation((1.0, 2.0)) @ moves == pytest.approx(-(c1 * -1 + c2 * 1))
+
+
+def test_simex_removes_most_of_the_input_noise_bias():
+    model = model_from_text(SHORT_PERIOD)
+    t = np.arange(0, 16, DT)
+    de = elevator_3211(t)
+    clean = {"t": t, "de": de, "alpha": np.zeros_like(t), "q": np.zeros_like(t)}
+    y = model.simulate(TRUTH[None], model.prepare([clean], names=["s"])).y[0, 0]
+    rng = np.random.default_rng(1)
+    est, bias = [], []
+    for k in range(K):
+        rec = {"t": t, "de": de + SIGMA_DE * rng.standard_normal(len(t)),
+               "alpha": y[:, 0] + SIGMA_Y * rng.standard_normal(len(t)),
+               "q": y[:, 1] + SIGMA_Y * rng.standard_normal(len(t))}
+        data = model.prepare([rec], names=["s"])
+        fit = run_fit(model, data, fit_options({"input_noise": {"de": SIGMA_DE}, "tol_sigma": 1e-3}, "x"), ["s"])
+        noise = propagate(model, data, fit, [rec], given={"de": SIGMA_DE}, members=16)
+        sx = simex(model, fit, [rec], noise, seed=k)
+        assert sx.pairs == 4 and sx.lambdas == (1.0, 2.0) and np.all(sx.std[:5] >= 0)
+        est.append(fit.result.value[:5])
+        bias.append(sx.bias[:5])
+    err, bias = np.array(est) - TRUTH, np.array(bias)
+    se = err.std(axis=0, ddof=1) / np.sqrt(K)
+    raw, corrected = err.mean(axis=0), (err - bias).mean(axis=0)
+    strong = [0, 1, 4]                                   # Za, Zde, Mde
+    assert np.all(np.abs(raw[strong]) > 3 * se[strong]), raw / se
+    assert np.all(np.sign(bias.mean(axis=0)[strong]) == np.sign(raw[strong]))
+    assert np.all(np.abs(corrected[strong]) < 0.5 * np.abs(raw[strong])), corrected / raw
+    assert np.all(np.abs(corrected) < 2 * se), corrected / se
+
+
+def test_point_identify_subtracts_the_bias_it_reports(tmp_path):
+    base = ROOT / "pipelines" / "attas-tc3"
+    logs = ", ".join(f'"{ROOT / "sample_logs" / "flight" / f}.mat"' for f in ("fAttasAilRud1", "fAttasAilRud2"))
+    (tmp_path / "pipeline.toml").write_text(f"""
+name = "tc3-simex"
+stages = ["ingest", "point-identify"]
+logs = [{logs}]
+[ingest]
+channels = "{ROOT / 'pipelines' / 'attas' / 'channels.toml'}"
+[point-identify]
+model = "{base / 'model.toml'}"
+dt = 0.04
+figures = false
+input_noise_members = 32
+fits = [{{ name = "plain" }}, {{ name = "simex", input_bias = "simex" }}]
+""")
+    work = tmp_path / "work"
+    run_pipeline(load_pipeline(tmp_path / "pipeline.toml"), Workspace(work))
+    est = pd.read_parquet(work / "point-identify" / "estimates.parquet")
+    plain = est[est.fit == "plain"].set_index("parameter")
+    sx = est[est.fit == "simex"].set_index("parameter")
+    model = sx.kind == "model"
+    assert plain.bias_input.isna().all() and sx.bias_input[model].notna().all()
+    np.testing.assert_allclose(sx.value[model], plain.value[model] - sx.bias_input[model], rtol=0, atol=1e-12)
+    # the records' own input noise is small: the pull is a small part of each sigma
+    assert (sx.bias_input[model].abs() < sx.std_total_cal[model]).all()
+
+
+def test_input_bias_is_validated():
+    assert fit_options({}, "x").input_bias == "off"
+    with pytest.raises(TsidError, match="'input_bias' must be one of off, simex"):
+        fit_options({"input_bias": "yes"}, "[point-identify] fits[0]")
