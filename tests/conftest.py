@@ -10,6 +10,9 @@ on the import path.
 - `tsid(*args, cwd, env)`: the installed console script in a subprocess (text output captured).
 - `reference(pipeline, fit)`: the published values of a pipeline's fit, from its reference.toml
   (the one home of the published numbers; a missing file fails the test).
+- `tc3_pipeline(folder, name, point_identify)`: a pipeline.toml in `folder` that ingests the two
+  ATTAS test case 3 records and runs point-identify with the TC3 model at dt 0.04 and the given
+  further `[point-identify]` lines; returns its path.
 
 Console scripts run here print no progress (TSID_PROGRESS=none, inherited by every subprocess),
 so the tests of stderr's one error line read just that line; tests/test_progress.py runs them
@@ -65,3 +68,20 @@ def reference(pipeline: str, fit: str) -> dict[str, float]:
     path = PIPELINES / pipeline / "reference.toml"
     assert path.is_file(), f"published values missing: {path}"
     return read_reference(path)[fit]["values"]
+
+
+def tc3_pipeline(folder: Path, name: str, point_identify: str) -> Path:
+    """pipeline.toml over the ATTAS TC3 records with these `[point-identify]` lines (module doc)."""
+    logs = ", ".join(f'"{FLIGHT_DATA / f}.mat"' for f in ("fAttasAilRud1", "fAttasAilRud2"))
+    path = folder / "pipeline.toml"
+    path.write_text(f"""name = "{name}"
+stages = ["ingest", "point-identify"]
+logs = [{logs}]
+[ingest]
+channels = "{PIPELINES / 'attas' / 'channels.toml'}"
+[point-identify]
+model = "{PIPELINES / 'attas-tc3' / 'model.toml'}"
+dt = 0.04
+{point_identify.strip()}
+""")
+    return path

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import reference
+from conftest import reference, tc3_pipeline
 
 from tsid_cli.errors import TsidError
 from tsid_cli.estimation import inputnoise, stats
@@ -168,20 +168,10 @@ TC3 = reference("attas-tc3", "fit")
 def test_tc3_reproduces_published_estimates_under_both_definitions(tmp_path):
     """ATTAS TC3 fitted twice, once per definition: identical estimates (the definition changes
     only the corrected sigmas), both on the published values; the column and summary say which."""
-    base = ROOT / "pipelines" / "attas-tc3"
-    logs = ", ".join(f'"{ROOT / "sample_logs" / "flight" / f}.mat"' for f in ("fAttasAilRud1", "fAttasAilRud2"))
-    (tmp_path / "pipeline.toml").write_text(f"""
-name = "tc3-colored"
-stages = ["ingest", "point-identify"]
-logs = [{logs}]
-[ingest]
-channels = "{ROOT / 'pipelines' / 'attas' / 'channels.toml'}"
-[point-identify]
-model = "{base / 'model.toml'}"
-dt = 0.04
+    tc3_pipeline(tmp_path, "tc3-colored", """
 input_noise = false
 figures = false
-fits = [{{ name = "bartlett" }}, {{ name = "all-lags", colored = "all-lags" }}]
+fits = [{ name = "bartlett" }, { name = "all-lags", colored = "all-lags" }]
 """)
     work = tmp_path / "work"
     run_pipeline(load_pipeline(tmp_path / "pipeline.toml"), Workspace(work))

@@ -66,23 +66,29 @@ def elevator_3211(t: np.ndarray) -> np.ndarray:
     return ramp_steps(t, [(1, 4, 0.035), (4, 6, -0.035), (6, 7, 0.035), (7, 8, -0.035)])
 
 
-@pytest.fixture(scope="module")
-def campaign():
-    """K noisy recordings of one 3-2-1-1 of the short-period truth, each fitted."""
-    model = model_from_text(SHORT_PERIOD)
+def noisy_recordings(model, k: int, sigma_de: float, seed: int = 1) -> list[tuple[dict, object]]:
+    """k recordings (channels, prepared data) of one 3-2-1-1 of the short-period truth, each with
+    its own white noise: sigma_de (rad) on the elevator, SIGMA_Y on alpha and q."""
     t = np.arange(0, 16, DT)
     de = elevator_3211(t)
     clean = {"t": t, "de": de, "alpha": np.zeros_like(t), "q": np.zeros_like(t)}
     y = model.simulate(TRUTH[None], model.prepare([clean], names=["s"])).y[0, 0]
-    rng = np.random.default_rng(1)
-    fits, recordings = [], []
-    for _ in range(K):
-        rec = {"t": t, "de": de + SIGMA_DE * rng.standard_normal(len(t)),
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(k):
+        rec = {"t": t, "de": de + sigma_de * rng.standard_normal(len(t)),
                "alpha": y[:, 0] + SIGMA_Y * rng.standard_normal(len(t)),
                "q": y[:, 1] + SIGMA_Y * rng.standard_normal(len(t))}
-        data = model.prepare([rec], names=["s"])
-        fits.append(run_fit(model, data, FitOptions(), ["s"], segments=[rec]))
-        recordings.append((rec, data))
+        out.append((rec, model.prepare([rec], names=["s"])))
+    return out
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    """K noisy recordings of one 3-2-1-1 of the short-period truth, each fitted."""
+    model = model_from_text(SHORT_PERIOD)
+    recordings = noisy_recordings(model, K, SIGMA_DE)
+    fits = [run_fit(model, data, FitOptions(), ["s"], segments=[rec]) for rec, data in recordings]
     return model, fits, recordings
 
 

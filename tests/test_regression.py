@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import FLIGHT_DATA, PIPELINES
+from conftest import FLIGHT_DATA, PIPELINES, tc3_pipeline
 from scipy.linalg import toeplitz
 
 from tsid_cli.errors import TsidError
@@ -50,22 +50,13 @@ def tc3(tmp_path_factory):
 def tc3_variants(tmp_path_factory):
     """The same records: all-lags colored bounds, trim = "none", and stepwise with a high F."""
     root = tmp_path_factory.mktemp("tc3var")
-    logs = ", ".join(f'"{FLIGHT_DATA / f}.mat"' for f in RECORDS)
-    (root / "pipeline.toml").write_text(f"""
-name = "tc3-regression"
-stages = ["ingest", "point-identify"]
-logs = [{logs}]
-[ingest]
-channels = "{PIPELINES / 'attas' / 'channels.toml'}"
-[point-identify]
-model = "{PIPELINES / 'attas-tc3' / 'model.toml'}"
-dt = 0.04
+    tc3_pipeline(root, "tc3-regression", """
 figures = false
 method = "equation-error"
 fits = [
-    {{ name = "all-lags", colored = "all-lags" }},
-    {{ name = "no-trim", trim = "none" }},
-    {{ name = "strict", method = "stepwise", f_in = 1300.0, f_out = 1200.0 }},
+    { name = "all-lags", colored = "all-lags" },
+    { name = "no-trim", trim = "none" },
+    { name = "strict", method = "stepwise", f_in = 1300.0, f_out = 1200.0 },
 ]
 """)
     run(root / "pipeline.toml", root / "work")

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_input_noise import DT, SHORT_PERIOD, SIGMA_Y, TRUTH, elevator_3211
+from conftest import tc3_pipeline
+from test_input_noise import SHORT_PERIOD, TRUTH, noisy_recordings
 
 from tsid_cli.errors import TsidError
 from tsid_cli.estimation.inputnoise import propagate
@@ -40,17 +41,8 @@ def test_extrapolation_weights():
 
 def test_simex_removes_most_of_the_input_noise_bias():
     model = model_from_text(SHORT_PERIOD)
-    t = np.arange(0, 16, DT)
-    de = elevator_3211(t)
-    clean = {"t": t, "de": de, "alpha": np.zeros_like(t), "q": np.zeros_like(t)}
-    y = model.simulate(TRUTH[None], model.prepare([clean], names=["s"])).y[0, 0]
-    rng = np.random.default_rng(1)
     est, bias = [], []
-    for k in range(K):
-        rec = {"t": t, "de": de + SIGMA_DE * rng.standard_normal(len(t)),
-               "alpha": y[:, 0] + SIGMA_Y * rng.standard_normal(len(t)),
-               "q": y[:, 1] + SIGMA_Y * rng.standard_normal(len(t))}
-        data = model.prepare([rec], names=["s"])
+    for k, (rec, data) in enumerate(noisy_recordings(model, K, SIGMA_DE)):
         fit = run_fit(model, data, fit_options({"input_noise": {"de": SIGMA_DE}, "tol_sigma": 1e-3}, "x"), ["s"])
         noise = propagate(model, data, fit, [rec], given={"de": SIGMA_DE}, members=16)
         sx = simex(model, fit, [rec], noise, seed=k)
@@ -68,20 +60,10 @@ def test_simex_removes_most_of_the_input_noise_bias():
 
 
 def test_point_identify_subtracts_the_bias_it_reports(tmp_path):
-    base = ROOT / "pipelines" / "attas-tc3"
-    logs = ", ".join(f'"{ROOT / "sample_logs" / "flight" / f}.mat"' for f in ("fAttasAilRud1", "fAttasAilRud2"))
-    (tmp_path / "pipeline.toml").write_text(f"""
-name = "tc3-simex"
-stages = ["ingest", "point-identify"]
-logs = [{logs}]
-[ingest]
-channels = "{ROOT / 'pipelines' / 'attas' / 'channels.toml'}"
-[point-identify]
-model = "{base / 'model.toml'}"
-dt = 0.04
+    tc3_pipeline(tmp_path, "tc3-simex", """
 figures = false
 input_noise_members = 32
-fits = [{{ name = "plain" }}, {{ name = "simex", input_bias = "simex" }}]
+fits = [{ name = "plain" }, { name = "simex", input_bias = "simex" }]
 """)
     work = tmp_path / "work"
     run_pipeline(load_pipeline(tmp_path / "pipeline.toml"), Workspace(work))
