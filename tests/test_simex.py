@@ -9,12 +9,13 @@ and every corrected mean lies within 1.3 standard errors of the truth. And the s
 `input_bias = "simex"` point-identify subtracts the bias it reports (ATTAS TC3).
 """
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import tc3_pipeline
+from conftest import tc3_pipeline, tsid
 from test_input_noise import SHORT_PERIOD, TRUTH, noisy_recordings
 
 from tsid_cli.errors import TsidError
@@ -75,6 +76,10 @@ fits = [{ name = "plain" }, { name = "simex", input_bias = "simex" }]
     np.testing.assert_allclose(sx.value[model], plain.value[model] - sx.bias_input[model], rtol=0, atol=1e-12)
     # the records' own input noise is small: the pull is a small part of each sigma
     assert (sx.bias_input[model].abs() < sx.std_total_cal[model]).all()
+    shown = tsid("show", "point-identify", "--work", work, env={"COLUMNS": "200"})
+    assert shown.returncode == 0 and "bias_input" in shown.stdout, shown.stdout
+    summary = json.loads((work / "point-identify" / "summary.json").read_text())["fits"]
+    assert [f.get("input_bias", {}).get("method") for f in summary] == [None, "simex"]
 
 
 def test_input_bias_is_validated():

@@ -501,8 +501,8 @@ def show_point_identify(ws) -> None:
 def print_estimates(summary: dict) -> None:
     """One table per fit: parameter, estimate, the default sigma (point_identify.DEFAULT_SIGMA) and
     it in % of the value, the Cramer-Rao sigma (std), unit, flags; with a reference file std and
-    the default sigma, the reference value and the deviation in std_total; columns named as
-    estimates.parquet names them."""
+    the default sigma, the reference value and the deviation in std_total; with input_bias =
+    "simex" the bias removed (bias_input); columns named as estimates.parquet names them."""
     from .report.page import condition_text
     from .stages.point_identify import DEFAULT_SIGMA
 
@@ -520,6 +520,8 @@ def print_estimates(summary: dict) -> None:
         cols = [("parameter", "left"), ("estimate", "right"), ("std" if ref else DEFAULT_SIGMA, "right")]
         cols += ([(DEFAULT_SIGMA, "right"), ("reference", "right"), ("dev/std_total", "right")] if ref
                  else [(f"{DEFAULT_SIGMA} %", "right"), ("std", "right")])
+        pulled = any(p.get("bias_input") is not None for p in fit["estimates"])   # input_bias = "simex"
+        cols += [("bias_input", "right")] if pulled else []
         cols += [("unit", "left")] + ([("flags", "left")] if flags or not ref else [])
         for col, just in cols:
             table.add_column(col, justify=just, no_wrap=col != "flags")
@@ -534,6 +536,8 @@ def print_estimates(summary: dict) -> None:
                           "" if p.get("deviation_sigma") is None else f"{p['deviation_sigma']:+.2g}"]
             else:
                 cells += [rel, crb]
+            if pulled:
+                cells.append("" if p.get("bias_input") is None else f"{p['bias_input']:+.2g}")
             cells.append(p["unit"])
             if flags or not ref:
                 cells.append(f"[yellow]{p['flags']}[/]" if p["flags"] else "")
