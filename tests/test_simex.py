@@ -86,3 +86,6 @@ def test_input_bias_is_validated():
     assert fit_options({}, "x").input_bias == "off"
     with pytest.raises(TsidError, match="'input_bias' must be one of off, simex"):
         fit_options({"input_bias": "yes"}, "[point-identify] fits[0]")
+    for raw in ({"input_noise": False}, {"method": "stepwise"}):
+        with pytest.raises(TsidError, match=r"fits\[1\]: 'input_bias' = \"simex\" needs an output-error fit"):
+            fit_options({"input_bias": "simex", **raw}, "[point-identify] fits[1]")

@@ -178,6 +178,9 @@ def fit_options(raw: dict[str, Any], where: str, defaults: dict[str, Any] | None
         if not isinstance(merged["max_iter"], int) or isinstance(merged["max_iter"], bool) or merged["max_iter"] < 1:
             raise TsidError(f"{where}: 'max_iter' must be a positive integer")
         opt.max_iter = merged["max_iter"]
+    if opt.input_bias == "simex" and (opt.method != "output-error" or opt.input_noise is False):
+        raise TsidError(f"{where}: 'input_bias' = \"simex\" needs an output-error fit with its input-noise term "
+                        f"(method = \"{opt.method}\", input_noise = {str(opt.input_noise).lower()})")
     return opt
 
 
