@@ -24,6 +24,7 @@ from tsid_cli.estimation.problem import fit_options, run_fit
 from tsid_cli.estimation.simex import extrapolation, simex
 from tsid_cli.model import model_from_text
 from tsid_cli.pipeline import load_pipeline, run_pipeline
+from tsid_cli.report import page
 from tsid_cli.workspace import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,6 +81,8 @@ fits = [{ name = "plain" }, { name = "simex", input_bias = "simex" }]
     assert shown.returncode == 0 and "bias_input" in shown.stdout, shown.stdout
     summary = json.loads((work / "point-identify" / "summary.json").read_text())["fits"]
     assert [f.get("input_bias", {}).get("method") for f in summary] == [None, "simex"]
+    html = page.section_point_identify(Workspace(work))
+    assert html.count("bias_input (removed)") == 1          # the simex fit's table, not the plain one
 
 
 def test_input_bias_is_validated():

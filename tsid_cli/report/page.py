@@ -309,7 +309,8 @@ def section_point_identify(ws) -> str:
     fits = _parquet(folder / "fits.parquet")
     corr = _parquet(folder / "correlation.parquet")
     out = ["<p>std: Cramer-Rao; std_corrected: for colored residuals; std_input: from the input noise; "
-           "std_total: both; std_calibration, std_total_cal: with the sensor errors' uncertainty "
+           "std_total: both; std_calibration, std_total_cal: with the sensor errors' uncertainty; "
+           "bias_input: the input noise's bias removed from value (input_bias = \"simex\") "
            "(docs/estimation.md)</p>"]
     for fit in doc["fits"]:
         label = fit["fit"]
@@ -323,11 +324,14 @@ def section_point_identify(ws) -> str:
         if params:
             out.append(_condition(params[0]))
         ref = any(p.get("reference") is not None for p in params)
+        pulled = any(p.get("bias_input") is not None for p in params)      # input_bias = "simex"
         rows = [[p["parameter"], p.get("kind", ""), (p["value"], "{:.6g}"), *[(p.get(s), "{:.3g}") for s in SIGMAS],
+                 *([(p.get("bias_input"), "{:+.3g}")] if pulled else []),
                  (p.get("rel_std"), "{:.3g}"), p.get("unit") or "1", p.get("free"), p.get("flags") or "",
                  *([(p.get("reference"), "{:.6g}"), (p.get("deviation_sigma"), "{:+.2f}")] if ref else [])]
                 for p in params]
         out.append(table([("parameter", ""), ("kind", ""), ("value", IN), *[(s, IN) for s in SIGMAS],
+                          *([("bias_input (removed)", IN)] if pulled else []),
                           ("rel_std", "1"), ("unit", ""), ("free", ""), ("flags", ""),
                           *([("reference", IN), ("deviation", "std_total")] if ref else [])], rows, "estimates"))
         mine = fits[fits["fit"] == label]
