@@ -25,8 +25,8 @@ truth) / scatter and the 95 % coverage, printed as a table; the per-seed values 
 table in `OUT/sigma_mc_table.csv`. Seeds run in parallel processes (`--workers`).
 Usage: python benchmarks/sigma_mc.py [--seeds 30] [--first-seed 1] [--cases transall,turbulence,linear]
        [--colored bartlett,all-lags] [--workers 2] [--out sigma-mc] [--keep] [--markdown]
-Cost (2 cores, `--workers 2`): a transall or turbulence seed 2.3-3.4 min of one worker (8 seed
-runs in 735 s), so 30 seeds of both take about 1.5 h; the linear case 1-2 s per seed.
+Cost (2 cores, `--workers 2`): 30 seeds of transall, turbulence and linear took 1 h 44 min (a
+transall seed 1.9-5.2 min of one worker, a turbulence seed 2.9-6.1 min, linear 1-2 s).
 """
 
 from __future__ import annotations
