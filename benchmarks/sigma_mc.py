@@ -272,10 +272,10 @@ def table(per_seed: pd.DataFrame) -> pd.DataFrame:
 def verdict(tab: pd.DataFrame, column: str = "std_total_cal", colored: str = "bartlett",
             rel_max: float = 0.10, ratio: tuple[float, float] = (0.8, 1.25), coverage: float = 0.9,
             flag_share: float = 0.5) -> pd.DataFrame:
-    """The issue's Done-when per well-excited derivative (a truth, relative `std_corrected` below
-    `rel_max`): the default sigma's ratio within `ratio` and coverage at least `coverage`, or the
-    structure flag in at least `flag_share` of the seeds. Rows: case, fit, parameter, ratio,
-    coverage, structure share, 'honest' | 'flagged' | 'fails'."""
+    """The study's acceptance rule (docs/estimation.md) per well-excited derivative (a truth,
+    relative `std_corrected` below `rel_max`): the default sigma's ratio within `ratio` and
+    coverage at least `coverage`, or the structure flag in at least `flag_share` of the seeds.
+    Rows: case, fit, parameter, ratio, coverage, structure share, 'honest' | 'flagged' | 'fails'."""
     sel = tab[(tab.colored == colored) & tab.truth.notna()]
     rel = sel[sel.sigma_column == "std_corrected"].set_index(["case", "fit", "parameter"])
     rel = (rel.sigma / rel["mean"].abs()).rename("rel")
@@ -380,7 +380,7 @@ def main() -> None:
         print(markdown(tab))
     v = verdict(tab)
     if len(v):
-        print("\nDone-when check (std_total_cal, bartlett; well-excited derivatives with a truth): ratio in "
+        print("\nAcceptance check (std_total_cal, bartlett; well-excited derivatives with a truth): ratio in "
               "0.8-1.25 with 95 % coverage >= 90 %, or the structure flag in >= half the seeds")
         for (case, fit), g in v.groupby(["case", "fit"], sort=False):
             fails = g[g.verdict == "fails"]
