@@ -12,7 +12,8 @@ on the import path.
   (the one home of the published numbers; a missing file fails the test).
 - `tc3_pipeline(folder, name, point_identify)`: a pipeline.toml in `folder` that ingests the two
   ATTAS test case 3 records and runs point-identify with the TC3 model at dt 0.04 and the given
-  further `[point-identify]` lines; returns its path.
+  further `[point-identify]` lines; returns its path. `tc3_run(folder, name, point_identify)`
+  writes it, runs it into `folder/work` and returns (the workspace path, estimates.parquet).
 
 Console scripts run here print no progress (TSID_PROGRESS=none, inherited by every subprocess),
 so the tests of stderr's one error line read just that line; tests/test_progress.py runs them
@@ -85,3 +86,15 @@ dt = 0.04
 {point_identify.strip()}
 """)
     return path
+
+
+def tc3_run(folder: Path, name: str, point_identify: str):
+    """Write (tc3_pipeline) and run the TC3 pipeline into folder/work: (work, estimates)."""
+    import pandas as pd
+
+    from tsid_cli.pipeline import load_pipeline, run_pipeline
+    from tsid_cli.workspace import Workspace
+
+    work = folder / "work"
+    run_pipeline(load_pipeline(tc3_pipeline(folder, name, point_identify)), Workspace(work))
+    return work, pd.read_parquet(work / "point-identify" / "estimates.parquet")

@@ -14,9 +14,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
-from conftest import reference, tc3_pipeline
+from conftest import reference, tc3_run
 
 from tsid_cli.errors import TsidError
 from tsid_cli.estimation import inputnoise, stats
@@ -24,8 +23,6 @@ from tsid_cli.estimation.lesq import ols
 from tsid_cli.estimation.oem import estimate
 from tsid_cli.estimation.problem import FitOptions, fit_options
 from tsid_cli.estimation.swr import stepwise
-from tsid_cli.pipeline import load_pipeline, run_pipeline
-from tsid_cli.workspace import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,14 +165,11 @@ TC3 = reference("attas-tc3", "fit")
 def test_tc3_reproduces_published_estimates_under_both_definitions(tmp_path):
     """ATTAS TC3 fitted twice, once per definition: identical estimates (the definition changes
     only the corrected sigmas), both on the published values; the column and summary say which."""
-    tc3_pipeline(tmp_path, "tc3-colored", """
+    work, est = tc3_run(tmp_path, "tc3-colored", """
 input_noise = false
 figures = false
 fits = [{ name = "bartlett" }, { name = "all-lags", colored = "all-lags" }]
 """)
-    work = tmp_path / "work"
-    run_pipeline(load_pipeline(tmp_path / "pipeline.toml"), Workspace(work))
-    est = pd.read_parquet(work / "point-identify" / "estimates.parquet")
     b = est[est.fit == "bartlett"].set_index("parameter")
     a = est[est.fit == "all-lags"].set_index("parameter")
     assert set(b.colored) == {"bartlett"} and set(a.colored) == {"all-lags"}

@@ -13,9 +13,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
-from conftest import tc3_pipeline, tsid
+from conftest import tc3_run, tsid
 from test_input_noise import SHORT_PERIOD, TRUTH, noisy_recordings
 
 from tsid_cli.errors import TsidError
@@ -23,7 +22,6 @@ from tsid_cli.estimation.inputnoise import propagate
 from tsid_cli.estimation.problem import fit_options, run_fit
 from tsid_cli.estimation.simex import extrapolation, simex
 from tsid_cli.model import model_from_text
-from tsid_cli.pipeline import load_pipeline, run_pipeline
 from tsid_cli.report import page
 from tsid_cli.workspace import Workspace
 
@@ -62,14 +60,11 @@ def test_simex_removes_most_of_the_input_noise_bias():
 
 
 def test_point_identify_subtracts_the_bias_it_reports(tmp_path):
-    tc3_pipeline(tmp_path, "tc3-simex", """
+    work, est = tc3_run(tmp_path, "tc3-simex", """
 figures = false
 input_noise_members = 32
 fits = [{ name = "plain" }, { name = "simex", input_bias = "simex" }]
 """)
-    work = tmp_path / "work"
-    run_pipeline(load_pipeline(tmp_path / "pipeline.toml"), Workspace(work))
-    est = pd.read_parquet(work / "point-identify" / "estimates.parquet")
     plain = est[est.fit == "plain"].set_index("parameter")
     sx = est[est.fit == "simex"].set_index("parameter")
     model = sx.kind == "model"
