@@ -61,3 +61,24 @@ def test_white_noise_sigma_strays_under_colored_noise(study):
     ratio, _ = ratios(study, "bartlett", "std")
     lo, hi = ratio_bounds(SEEDS, ALPHA / len(ratio))
     assert np.mean(ratio > hi) > 0.5, ratio
+
+
+def test_acceptance_check_classifies_each_derivative():
+    """sigma_mc.verdict on per-seed values made to order (40 seeds at the normal quantiles, truth
+    1, std_corrected 0.01 so every parameter is well excited, std_total_cal the reported sigma):
+    honest where the sigma is the scatter, flagged where a biased parameter carries the structure
+    flag in most seeds, fails where the sigma is half the scatter and nothing flags it."""
+    from scipy.stats import norm
+
+    z = norm.ppf((np.arange(40) + 0.5) / 40)              # a normal sample without sampling error
+    rows = []
+    for seed in range(40):
+        for name, scatter, bias, flag in (("honest", 0.01, 0.0, ""), ("biased", 0.01, 0.05, "structure"),
+                                          ("small", 0.02, 0.0, "")):
+            rows.append({"case": "c", "fit": "f", "colored": "bartlett", "parameter": name, "seed": seed,
+                         "value": 1.0 + bias + scatter * z[seed], "truth": 1.0,
+                         "std": 0.01, "std_corrected": 0.01, "std_total_cal": 0.01,
+                         "flags": flag if seed % 4 else ""})
+    v = sigma_mc.verdict(sigma_mc.table(pd.DataFrame(rows))).set_index("parameter")
+    assert v.verdict.to_dict() == {"honest": "honest", "biased": "flagged", "small": "fails"}
+    assert v.structure["biased"] == pytest.approx(0.75) and v.structure["honest"] == 0.0
