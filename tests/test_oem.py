@@ -13,6 +13,24 @@ from tsid_cli.estimation import stats
 from tsid_cli.estimation.oem import estimate
 
 DT = 0.05
+SHORT_PERIOD = """
+kind = "state-space"
+[inputs]
+de = "de"
+[states]
+alpha = "Za*alpha + q + Zde*de"
+q = "Ma*alpha + Mq*q + Mde*de{q_extra}"
+[outputs]
+alpha = "alpha"
+q = "q"
+[parameters]
+Za = -0.8
+Zde = -0.1
+Ma = -4.0
+Mq = -1.5
+Mde = -6.0
+{k2}
+"""   # a short-period model (with q_extra, k2: a nonlinear pitch term) for the fits below
 
 
 def doublet_inputs(n: int, s: int, rng) -> np.ndarray:
@@ -317,23 +335,7 @@ def test_estimated_initial_states_and_output_biases_through_the_engine():
     from tsid_cli.estimation.problem import FitOptions, run_fit
     from tsid_cli.model import model_from_text
 
-    model = model_from_text('''
-kind = "state-space"
-[inputs]
-de = "de"
-[states]
-alpha = "Za*alpha + q + Zde*de"
-q = "Ma*alpha + Mq*q + Mde*de"
-[outputs]
-alpha = "alpha"
-q = "q"
-[parameters]
-Za = -0.8
-Zde = -0.1
-Ma = -4.0
-Mq = -1.5
-Mde = -6.0
-''')
+    model = model_from_text(SHORT_PERIOD.format(q_extra="", k2=""))
     rng = np.random.default_rng(13)
     truth = np.array([-0.6, -0.08, -5.0, -2.0, -7.2])
     x0_true = np.array([[0.02, -0.01], [-0.015, 0.02]])
@@ -411,24 +413,7 @@ def test_distinct_histories_are_the_dense_batch(monkeypatch, split):
     from tsid_cli.estimation.oem import Rows
     from tsid_cli.model import model_from_text
 
-    model = model_from_text('''
-kind = "state-space"
-[inputs]
-de = "de"
-[states]
-alpha = "Za*alpha + q + Zde*de"
-q = "Ma*alpha + Mq*q + Mde*de + k2*alpha*abs(alpha)"
-[outputs]
-alpha = "alpha"
-q = "q"
-[parameters]
-Za = -0.8
-Zde = -0.1
-Ma = -4.0
-Mq = -1.5
-Mde = -6.0
-k2 = 3.0
-''')
+    model = model_from_text(SHORT_PERIOD.format(q_extra=" + k2*alpha*abs(alpha)", k2="k2 = 3.0"))
     segs = []
     for s, n in enumerate((120, 300, 75, 210, 160)):
         t = 0.04 * np.arange(n)

@@ -232,6 +232,7 @@ class Fit:
     input_noise: Any = None                    # inputnoise.InputNoise, when computed
     calibration: Any = None                    # calibration.Calibration, when the flights carry one
     structure: Any = None                      # structure.Structure: the windows' check (output error)
+    simex: Any = None                          # simex.Simex: the input noise's bias removed (input_bias)
     regression: list[dict] | None = None       # regression fits: per group of equations, its statistics
 
 

@@ -456,7 +456,7 @@ def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float
         errors, cov_e, moves = calibration
         fit.calibration = propagate_calibration(model, data, fit, segments, moves, cov_e, errors)
         fit.warnings += fit.calibration.warnings
-    sx = getattr(fit, "simex", None)
+    sx = fit.simex
     if sx is not None:          # last: every sigma and check is of the fit as estimated
         fit.result.value[: len(sx.bias)] -= np.nan_to_num(sx.bias)
     return fit
@@ -545,7 +545,7 @@ def run(ctx: StageContext) -> None:
         sig = sigma_columns(fit)
         std_input, std_total = sig["std_input"], sig["std_total"]
         std_cal, std_total_cal = sig["std_calibration"], sig["std_total_cal"]
-        sx = getattr(fit, "simex", None)
+        sx = fit.simex
         bias_in = sx.bias if sx is not None else np.full(len(r.names), np.nan)
         bias_in_std = sx.std if sx is not None else np.full(len(r.names), np.nan)
         ref, dev = reference_columns(refs.get(label), r.names, r.value, std_total, p.get("reference", ""), label)
@@ -590,7 +590,7 @@ def run(ctx: StageContext) -> None:
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
             **_noise_summary(noise), **_calibration_summary(calib, r.names),
             **({"input_bias": {"method": "simex", "pairs": fit.simex.pairs, "lambdas": list(fit.simex.lambdas),
-                               "seconds": round(fit.simex.seconds, 4)}} if getattr(fit, "simex", None) else {}),
+                               "seconds": round(fit.simex.seconds, 4)}} if fit.simex else {}),
             **({"structure": _structure_summary(fit)} if getattr(fit, "structure", None) is not None else {}),
             **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),
