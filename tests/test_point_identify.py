@@ -241,17 +241,19 @@ def test_unexcited_input_and_unidentifiable_parameter_are_warned(elv, tmp_path):
 
 def test_one_fit_per_segment_in_worker_processes(elv, tmp_path):
     """group = "segment": each elevator record fitted alone (two work units in two processes);
-    each matches a fit of that record made directly."""
+    each matches a fit of that record made directly. `workers` says where the work runs, not
+    what it gives: it is not hashed, so another value leaves the stage up to date."""
     from tsid_cli.estimation.problem import FitOptions, run_fit
     from tsid_cli.model import load_model
     from tsid_cli.stages import point_identify as stage
-    from tsid_cli.workspace import run_stage
+    from tsid_cli.workspace import run_stage, staleness
 
     ws = Workspace(elv)
     cfg = {"model": "model.toml", "dt": 0.04, "group": "segment", "workers": 2, "figures": False}
     with ws.lock():
         out = run_stage(ws, stage.plan(ws, cfg, PIPES / "attas-tc11"), stage.run, force=True)
-    assert out.manifest["workers"] == 2
+    assert "workers" not in out.manifest["params"]
+    assert staleness(ws, stage.plan(ws, {**cfg, "workers": 1}, PIPES / "attas-tc11")) == []
     est = pd.read_parquet(elv / "point-identify" / "estimates.parquet")
     assert sorted(set(est["fit"])) == ["fit/fAttasElv1", "fit/fAttasElv2"]
     model = load_model(PIPES / "attas-tc11" / "model.toml")

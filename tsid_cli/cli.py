@@ -51,6 +51,12 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even when up to d
 DetachOpt = Annotated[bool, typer.Option(
     "--detach", help="In a workspace made by `tsid run`, leave its pipeline: use this command's settings.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    "--scheduler", envvar="TSID_SCHEDULER", show_envvar=False,
+    help="Run the work units on the dask.distributed cluster at this address, e.g. tcp://head:8786 (default: this "
+         "machine; TSID_SCHEDULER; a pipeline's [run] scheduler); docs/scale.md.")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", min=1, help="Local worker processes (default: the usable cores, or a pipeline's [run] workers).")]
 DEFAULT_WORK = Path("tsid-work")
 
 
@@ -72,17 +78,20 @@ def _root(
 
 
 def run_one(name: str, work: Path, config: dict | None = None, force: bool = False, base: Path | None = None,
-            told: str = "the command line", overrides: dict | None = None, detach: bool = False):
+            told: str = "the command line", overrides: dict | None = None, detach: bool = False,
+            scheduler: str | None = None, workers: int | None = None):
     """Run one stage alone under the workspace lock (pipeline.run_alone: the settings of the
     pipeline that made the workspace, or these): (workspace, stage module, outcome). Relative
-    file names in `config` are taken from `base` (default: the current folder)."""
+    file names in `config` are taken from `base` (default: the current folder); its work units
+    run on `scheduler`'s cluster or `workers` local processes (common/executor.py)."""
     from . import stages
+    from .common.executor import Executor, using
     from .pipeline import run_alone
     from .workspace import Workspace
 
     ws = Workspace(work)
     try:
-        with progress_shown():
+        with progress_shown(), using(Executor(scheduler, workers)):
             outcome = run_alone(ws, name, config, base, told, overrides, detach=detach, force=force)
     finally:
         print_notes(ws)
@@ -156,6 +165,8 @@ def ingest(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Raw flight logs to canonical SI Parquet in WORK/ingest/, with a quality report.
 
@@ -169,7 +180,8 @@ def ingest(
     given = {k: v for k, v in given.items() if v is not None}
     if not _made_by_pipeline(work, detach) and ("logs" not in given or "channels" not in given):
         raise TsidError("ingest: give the logs and --channels MAP.toml (a workspace made by `tsid run` has them)")
-    ws, stage, outcome = run_one("ingest", work, None, force, overrides=given, detach=detach)
+    ws, stage, outcome = run_one("ingest", work, None, force, overrides=given, detach=detach,
+                                 scheduler=scheduler, workers=workers)
     if as_json:
         sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **ingest_summary(ws)}, indent=2) + "\n")
         return
@@ -306,6 +318,8 @@ def calibrate(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Data compatibility (flight-path reconstruction) and corrected channels in WORK/calibrate/.
 
@@ -314,7 +328,8 @@ def calibrate(
     Example: tsid calibrate --work tsid-work --force (rerun with the workspace pipeline's settings)
     """
     ws, stage, outcome = run_one("calibrate", work, _stage_config(config, "calibrate"), force,
-                                 config.resolve().parent if config else None, f"--config {config}", detach=detach)
+                                 config.resolve().parent if config else None, f"--config {config}", detach=detach,
+                                 scheduler=scheduler, workers=workers)
     report = stage.summary(ws)
     if as_json:
         row = outcome_row(outcome)
@@ -377,6 +392,8 @@ def trim(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Trim points and manoeuvres of every flight: WORK/trim/segments.parquet.
 
@@ -385,7 +402,8 @@ def trim(
     Example: tsid trim --work ws --config trim.toml --json
     """
     ws, stage, outcome = run_one("trim", work, _stage_config(config, "trim"), force,
-                                 config.resolve().parent if config else None, f"--config {config}", detach=detach)
+                                 config.resolve().parent if config else None, f"--config {config}", detach=detach,
+                                 scheduler=scheduler, workers=workers)
     if as_json:
         row = outcome_row(outcome)
         sys.stdout.write(json.dumps({"stages": [row], "segments": stage.summary(ws, where)}, indent=2, default=str)
@@ -468,6 +486,8 @@ def point_identify(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Output-error estimates of a model's parameters from the workspace's segments.
 
@@ -482,7 +502,7 @@ def point_identify(
     given = {k: v for k, v in given.items() if v is not None}
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
     ws, stage, outcome = run_one("point-identify", work, settings, force, config.resolve().parent if config else None,
-                                 told, given, detach)
+                                 told, given, detach, scheduler, workers)
     summary = stage.summary(ws)
     if as_json:
         row = outcome_row(outcome)
@@ -690,7 +710,6 @@ def diagnose(
         "--candidates", help="Candidate file (TOML) added to the shipped library, docs/diagnose.md.")] = None,
     only: Annotated[list[str] | None, typer.Option(
         "--only", help="Test only this candidate (repeatable).")] = None,
-    workers: Annotated[int | None, typer.Option("--workers", help="Processes for the candidates' refits.")] = None,
     figures: Annotated[bool | None, typer.Option("--figures/--no-figures", help="Draw the figures.")] = None,
     fail_on: Annotated[list[str] | None, typer.Option(
         "--fail-on", help="Exit with code 5 when: 'effect' (a significant unmodelled effect), 'part60' (a Part 60 "
@@ -698,6 +717,8 @@ def diagnose(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Where a model departs from the flights, which unmodelled effect explains it, how far the gap shrinks.
 
@@ -713,11 +734,11 @@ def diagnose(
         raise TsidError("diagnose: give --model MODEL.toml or --config FILE with a [diagnose] table")
     given = {"model": str(model.resolve()) if model else None, "where": where, "holdout": holdout,
              "candidates": str(candidates.resolve()) if candidates else None, "only": only or None,
-             "workers": workers, "figures": figures}
+             "figures": figures}
     given = {k: v for k, v in given.items() if v is not None}
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
     ws, stage, outcome = run_one("diagnose", work, settings, force, config.resolve().parent if config else None,
-                                 told, given, detach)
+                                 told, given, detach, scheduler, workers)
     doc = stage.summary(ws)
     if as_json:
         sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], "verdict": doc.get("verdict", {})},
@@ -748,6 +769,8 @@ def run(
         "--only", help=f"Run just this stage of the pipeline: {', '.join(_stage_names())}.")] = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """Run a pipeline's stages in order, skipping those that are up to date; print each stage's results.
 
@@ -755,6 +778,7 @@ def run(
 
     Example: tsid run pipelines/attas-tc3 --work ws --only point-identify --force
     """
+    from .common.executor import Executor, using
     from .pipeline import load_pipeline, run_pipeline
     from .workspace import Workspace
 
@@ -762,7 +786,7 @@ def run(
     log_paths = [Path(os.path.abspath(p)) for p in logs] if logs else None
     ws = Workspace(work)
     try:
-        with progress_shown():
+        with progress_shown(), using(Executor(scheduler, workers)):
             outcomes = run_pipeline(pipe, ws, logs=log_paths, only=only, force=force)
     except BaseException as err:
         print_notes(ws)
@@ -953,9 +977,11 @@ def _generic(name: str, target: typer.Typer = app) -> None:
     the workspace pipeline's), printing its outcome."""
 
     def command(work: WorkOpt = DEFAULT_WORK, config: ConfigOpt = None, force: ForceOpt = False,
-                detach: DetachOpt = False, as_json: JsonOpt = False) -> None:
+                detach: DetachOpt = False, as_json: JsonOpt = False, scheduler: SchedulerOpt = None,
+                workers: WorkersOpt = None) -> None:
         _, _, outcome = run_one(name, work, _stage_config(config, name), force,
-                                config.resolve().parent if config else None, f"--config {config}", detach=detach)
+                                config.resolve().parent if config else None, f"--config {config}", detach=detach,
+                                scheduler=scheduler, workers=workers)
         print_outcomes([outcome], as_json)
 
     command.__doc__ = (f"Run the {name} stage alone (declared in tsid_cli/stages/{name.replace('-', '_')}.py).\n\n"

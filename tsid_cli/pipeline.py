@@ -8,6 +8,9 @@ pipeline.toml:
     channels = "../attas/channels.toml"
     [point-identify]
     model = "model.toml"
+    [run]                        # where the work units run (common/executor.py); no stage's result
+    scheduler = "tcp://head:8786"  # depends on it, so no manifest records it
+    workers = 4
 
 `load_pipeline` checks the whole file before anything runs: the stage list against the stages'
 declared needs, every stage table against its schema, every named file; errors name the file.
@@ -15,6 +18,7 @@ declared needs, every stage table against its schema, every named file; errors n
 in order; `run_alone` runs one stage with the settings of the pipeline that made the workspace
 (refusing conflicting ones) or, in a workspace made by stage commands, with the command's;
 `status` says per stage whether it is up to date, the same with or without the pipeline named.
+The `[run]` table fills what the command line (`--scheduler`, `--workers`) leaves unset.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from . import stages as registry
+from .common import executor
 from .common.files import read_toml
 from .errors import TsidError
 from .schema import REQUIRED, Key, check, unknown
@@ -47,6 +52,11 @@ TOP = {
     "stages": Key("list", REQUIRED, "the stages to run, in an order their needs allow", nonempty=True,
                   items=Key("string")),
     "logs": Key("list", [], "raw logs to ingest, relative to the file", items=Key("file", what="log file")),
+    "run": Key("table", {}, "where the stages' work units run (the command line's --scheduler and --workers win)",
+               keys={"scheduler": Key("string", doc="a dask.distributed scheduler's address, e.g. tcp://head:8786",
+                                      nonempty=True),
+                     "workers": Key("int", doc="local worker processes (default: the usable cores)", ge=1,
+                                    says="a positive integer")}),
 }
 
 
@@ -57,6 +67,7 @@ class Pipeline:
     stages: list[str]
     config: dict[str, dict[str, Any]]
     logs: list[Path] = field(default_factory=list)
+    run: dict[str, Any] = field(default_factory=dict)
 
     @property
     def base(self) -> Path:
@@ -88,7 +99,7 @@ def load_pipeline(path: Path | str) -> Pipeline:
         registry.check(s, {**table, **extra}, f"{path}: [{s}]", path.parent)
         config[s] = table
     return Pipeline(path=abspath(path), name=str(top.get("name", path.parent.name)), stages=stages, config=config,
-                    logs=logs)
+                    logs=logs, run=dict(top.get("run") or {}))
 
 
 def plan(pipeline: Pipeline, work: Workspace, stage: str, logs: list[Path] | None = None):
@@ -131,7 +142,7 @@ def run_pipeline(
         raise TsidError(f"{pipeline.path}: stage '{only}' is not in this pipeline ({', '.join(pipeline.stages)})")
     todo = [only] if only else pipeline.stages
     outcomes: list[StageOutcome] = []
-    with work.lock():
+    with work.lock(), executor.defaults(pipeline.run):
         before = work.pipeline_file()
         if before is not None and before != pipeline.path:
             work.notes.append(f"the workspace was made by {before}; it now follows {pipeline.path}")
@@ -206,7 +217,8 @@ def run_alone(
                     "edit the pipeline and run it, or pass --detach to use the command's settings")
         work.write_record(record_of(pipe, work))
         request = plan(pipe, work, stage)
-        return run_stage(work, request, module.run, force=force)
+        with executor.defaults(pipe.run):
+            return run_stage(work, request, module.run, force=force)
 
 
 def overridden(stage: str, table: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

@@ -72,6 +72,8 @@ class StageRequest:
     config and input paths outside the workspace relative to it (None: absolute).
     artefacts: the needed artefacts (name -> stages.Found), for the run function.
     makes: artefact -> part -> file pattern of the outputs, recorded with the manifest.
+    execution: settings that change no result (a stage's own `workers`): neither hashed nor
+    recorded, so they never make a stage stale.
     """
 
     stage: str
@@ -81,6 +83,7 @@ class StageRequest:
     base: Path | None = None
     artefacts: dict[str, Any] = field(default_factory=dict)
     makes: dict[str, dict[str, str]] = field(default_factory=dict)
+    execution: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         self.base = None if self.base is None else Path(self.base)

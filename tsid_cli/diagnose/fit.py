@@ -49,7 +49,7 @@ class Settings:
     smooth_s: float = 0.5          # s, moving mean before the band test
     min_window_s: float = 0.5      # s, shortest window
     merge_s: float = 1.0           # s, windows closer than this are joined
-    workers: int = 1
+    workers: int | None = 1
 
 
 @dataclass

@@ -424,26 +424,13 @@ def _contribution(a: Tested, final: F.Run, scale: dict, eq1: EQ.Equations) -> np
     return eq1.model - null.model
 
 
-def _map(jobs: list, workers: int) -> list:
-    """Run refit jobs, in worker processes when workers > 1; a failure is returned, not raised."""
-    def one(args):
-        try:
-            return _refit_job(args)
-        except TsidError as err:
-            return err
-    if workers <= 1 or len(jobs) <= 1:
-        return [one(j) for j in jobs]
-    from ..common.workers import pool as worker_pool
+def _map(jobs: list, workers: int | None) -> list:
+    """Run refit jobs where the run's executor runs work units (`workers`: the local processes
+    when the run sets none); a failure is returned, not raised."""
+    from ..common import executor, progress
 
-    with worker_pool(min(workers, len(jobs))) as pool:         # workers die with this process
-        futures = [pool.submit(_refit_job, j) for j in jobs]
-        out = []
-        for f in futures:
-            try:
-                out.append(f.result())
-            except TsidError as err:
-                out.append(err)
-        return out
+    return executor.current().map(_refit_job, [(j,) for j in jobs], progress.Progress(), cap=workers,
+                                  returned=(TsidError,))
 
 
 def share_of(before: F.Gap | None, after: F.Gap | None) -> float:

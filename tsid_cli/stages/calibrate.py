@@ -190,9 +190,18 @@ def options(config: dict[str, Any]) -> dict[str, Any]:
     return check(STAGE_NAME, config)
 
 
-def run(ctx: StageContext) -> None:
+def fit_flight(data, catalog, per_segment: tuple, name: str):
+    """One flight's compatibility fit (a work unit: runs wherever the run's executor sends it)."""
     from ..calibrate import compat
     from ..common import progress
+
+    with progress.naming(name):
+        return compat.fit(data, catalog, per_segment=per_segment)
+
+
+def run(ctx: StageContext) -> None:
+    from ..calibrate import compat
+    from ..common import executor, progress
     from ..io import read_flight
 
     cfg = ctx.params
@@ -244,27 +253,20 @@ def run(ctx: StageContext) -> None:
         fits.update(split(res, [datas[n] for n in chosen], chosen))
     ctx.progress.task("flights" if not cfg["pool"] else "flights outside the pooled fit",
                       sum(name not in fits for name, *_ in flights))
-    for name, *_ in flights:
-        if name in fits:
-            continue
-        if cfg["pool"]:
-            fixed = compat.catalog(tuple(cfg["outputs"]), set(), values=values[name], skews=skews,
-                                   position_error=cfg["position_error"])
-            with progress.naming(name):
-                res = compat.fit(datas[name], fixed, per_segment=per)
-            for w in own_warnings(res) if per else ():
-                ctx.warn(f"{name}: {w}")
-        else:
-            shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
-            with progress.naming(name):
-                res = compat.fit(datas[name], shared, per_segment=per)
+    todo = [name for name, *_ in flights if name not in fits]
+    catalogs = {name: compat.catalog(tuple(cfg["outputs"]), set() if cfg["pool"] else free,
+                                     values=values[name] if cfg["pool"] else None, skews=skews,
+                                     position_error=cfg["position_error"]) for name in todo}
+    done = executor.current().map(fit_flight, [(datas[n], catalogs[n], per, n) for n in todo], ctx.progress,
+                                  items=todo)
+    for name, res in zip(todo, done, strict=True):
+        if not cfg["pool"]:
             values[name], entries[name] = res.sensor_values(), res.errors()
-            for w in own_warnings(res):
-                ctx.warn(f"{name}: {w}")
+        for w in own_warnings(res) if (per or not cfg["pool"]) else ():
+            ctx.warn(f"{name}: {w}")
         if per:
             segs[name] = compat.segment_errors(res, datas[name], even)
         fits[name] = res
-        ctx.progress.advance(item=name)
     for name in segs:
         for w in segment_warnings(segs[name]):
             ctx.warn(f"flight {name}: {w}")

@@ -74,7 +74,8 @@ STAGE = Stage(
         "x0_states": NAMES,
         "biases": NAMES,
         "colored": Key("choice", "bartlett", "colored-residual definition", choices=COLORED),
-        "workers": Key("int", 1, "processes for the candidates' refits", ge=1),
+        "workers": Key("int", 1, "local processes for the candidates' refits when the run sets none (never "
+                       "hashed: changing it makes nothing stale)", ge=1),
         "figures": Key("bool", True, "draw the figures"),
         "dt": Key("number", None, "sample spacing to assume", unit="s", gt=0),
         "source": Key("string", doc="the stage whose flights are read"),
@@ -89,7 +90,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     cfg = check(NAME, config, base=base)
     model = abspath(base / cfg["model"])
     configs = [model]
-    params = {k: v for k, v in cfg.items() if k not in ("model", "candidates")}
+    params = {k: v for k, v in cfg.items() if k not in ("model", "candidates", "workers")}
     params["model"] = list(recorded(work, base, model))
     if cfg.get("candidates"):
         cand = abspath(base / cfg["candidates"])
@@ -100,7 +101,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     params["source"] = flights.stage
     used = [*flights["tables"], *flights["index"], *(found["segments"]["table"] if "segments" in found else [])]
     return StageRequest(NAME, params=params, configs=configs, inputs=used, base=base, artefacts=found,
-                        makes=STAGE.patterns())
+                        makes=STAGE.patterns(), execution={"workers": cfg["workers"]})
 
 
 SWITCHES = ("dsb", "gear", "ramp", "load_release")   # fractions 0..1 or discretes (docs/conventions.md)
@@ -207,7 +208,8 @@ def run(ctx: StageContext) -> None:
     settings = Settings(alpha=p["alpha"], alpha_screen=p["alpha_screen"], min_effect=p["min_effect"],
                         min_share=p["min_share"],
                         max_refits=p["max_refits"], max_steps=p["max_steps"], x0_states=p.get("x0_states"),
-                        biases=p.get("biases"), colored=p["colored"], workers=p["workers"])
+                        biases=p.get("biases"), colored=p["colored"],
+                        workers=ctx.request.execution.get("workers"))
     diag = diagnose(model, selection(~flags), selection(flags), library, settings, progress=ctx.progress.task)
     meta = {"model": {"file": p["model"][1], "name": model.name, "kind": model.kind},
             "filters": {"where": p.get("where"), "holdout": p.get("holdout")}}

@@ -86,6 +86,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
 
 def run(ctx: StageContext) -> None:
     from ..calibrate.apply import sensor_positions
+    from ..common import executor
     from ..io.channelmap import load_map
     from ..io.flight import load, write_parquet
     from ..io.readers import flight_names
@@ -96,8 +97,10 @@ def run(ctx: StageContext) -> None:
     flights, quality, repairs, sources = [], {}, [], {}
     names = flight_names([Path(p) for p in ctx.request.inputs], cmap.flight, ctx.params.get("names"))
     ctx.progress.task("logs", len(names))
-    for log, flight_name in zip(ctx.request.inputs, names, strict=True):
-        flight = load(Path(log), cmap, repair=repair, name=flight_name)
+    loaded = executor.current().map(load, [(Path(log), cmap, repair, n) for log, n in zip(ctx.request.inputs, names,
+                                                                                          strict=True)],
+                                    ctx.progress, items=names)
+    for log, flight in zip(ctx.request.inputs, loaded, strict=True):
         name = f"{flight.name}.parquet"
         write_parquet(flight, ctx.out(name))
         ctx.rows(name, flight.rows)
@@ -117,7 +120,6 @@ def run(ctx: StageContext) -> None:
             ctx.warn(f"{flight.name}: channel '{f.channel}'{at}: {f.message}")
         for s in flight.skipped:
             ctx.warn(f"{flight.name}: optional channel '{s['channel']}' skipped: {s['reason']}")
-        ctx.progress.advance(item=flight.name)
     _json(ctx, "flights.json", flights)
     _json(ctx, "quality.json", {"flights": quality})
     ctx.rows("flights.json", len(flights))

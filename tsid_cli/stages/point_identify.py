@@ -11,10 +11,11 @@ else every flight whole), `where` (filter over the segment table, a safe express
 input_noise, equations, trim, f_in, f_out, ...}]` (default one fit named 'fit'; keys at the top
 level, `model` and `where` included, are defaults for every fit), `source`, `group` ("all":
 every selected segment in one fit, the default; "segment": one fit per segment, labelled
-'<fit>/<segment>'; or a segment-table column: one fit per value), `workers` (processes for
-independent fits, which die with the stage's process, common/workers.py; default the machine's
-cores), `figures` (default true), `dt` (s: treat samples as spaced by dt whatever `t` says, for
-records that join manoeuvres with time gaps, as the published ATTAS files do),
+'<fit>/<segment>'; or a segment-table column: one fit per value), `workers` (local processes for
+the independent fits when the run sets none, common/executor.py: a setting of where the work
+runs, never hashed, so changing it makes nothing stale), `figures` (default true), `dt` (s:
+treat samples as spaced by dt whatever `t` says, for records that join manoeuvres with time
+gaps, as the published ATTAS files do),
 `reference` (a TOML file of published values per fit, `read_reference`: the estimates are
 compared with them).
 Makes `estimates` in WORK/point-identify/: `estimates.parquet` (fit, parameter, kind, value,
@@ -252,7 +253,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     flights = found["flights"]
     params = {
         "fits": plans, "defaults": defaults, "segments": cfg["segments"], "figures": cfg["figures"],
-        "dt": cfg["dt"], "group": cfg["group"], "workers": cfg["workers"], "source": flights.stage,
+        "dt": cfg["dt"], "group": cfg["group"], "source": flights.stage,
     }
     if cfg.get("reference"):
         ref = abspath(Path(base or Path.cwd()) / cfg["reference"])
@@ -260,7 +261,7 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
         params["reference"] = recorded(work, base, ref)[1]
     used = [*flights["tables"], *flights["index"], *(found["segments"]["table"] if "segments" in found else [])]
     return StageRequest(NAME, params=params, configs=list(dict.fromkeys(models)), inputs=used,
-                        base=base, artefacts=found, makes=STAGE.patterns())
+                        base=base, artefacts=found, makes=STAGE.patterns(), execution={"workers": cfg["workers"]})
 
 
 def segment_table(flights: Found, trim: Found | None, segments: list[dict]) -> Any:
@@ -407,7 +408,7 @@ def _structure_summary(fit) -> dict:
     return {"windows": st.windows, "flagged": st.flagged, "z": z}
 
 
-def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str,
+def fit_unit(model, segments: list[dict], names: list[str], dt: float | None, options, label: str,
              calibration: tuple | None = None):
     """One independent fit (a work unit for a worker process): load, prepare, estimate, the
     input-noise covariance unless the fit's `input_noise` is false, and the calibration
@@ -417,15 +418,15 @@ def fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float 
     from ..common import progress
 
     with progress.naming(label):
-        return _fit_unit(model_path, segments, names, dt, options, label, calibration)
+        return _fit_unit(model, segments, names, dt, options, label, calibration)
 
 
-def _fit_unit(model_path: str, segments: list[dict], names: list[str], dt: float | None, options, label: str,
+def _fit_unit(model, segments: list[dict], names: list[str], dt: float | None, options, label: str,
               calibration: tuple | None):
     from ..estimation.problem import run_fit
     from ..model import load_model
 
-    model = load_model(model_path)
+    model = load_model(model) if isinstance(model, str | Path) else model
     data = model.prepare(segments, names=names, dt=dt)
     if options.method != "output-error":
         from ..estimation import regression
@@ -478,13 +479,12 @@ def groups_of(table, group: str) -> list[tuple[str, list[int]]]:
 
 
 def run(ctx: StageContext) -> None:
-    import os
-
     import pandas as pd
 
-    from ..common.workers import gather, pool
+    from ..common import executor
     from ..errors import FitFailed
     from ..estimation.problem import fit_options
+    from ..model import load_model
 
     p = ctx.params
     table = segment_table(ctx.artefacts["flights"], ctx.artefacts.get("segments"), p["segments"])
@@ -508,7 +508,6 @@ def run(ctx: StageContext) -> None:
             units.append((name, opt, [rows_of[j] for j in rows], str(ctx.path(raw["model"])), raw["model"]))
     unit_of = {name: model for name, _, _, model, _ in units}
     rows_of_unit = {name: rows for name, _, rows, _, _ in units}
-    workers = min(p["workers"] or os.cpu_count() or 1, len(units))
     cal = calibration_moves(table, segments)
 
     def cal_of(opt, rows):
@@ -516,20 +515,13 @@ def run(ctx: StageContext) -> None:
             return None
         return cal[0], cal[1], [cal[2][j] for j in rows]
 
-    fits = []
+    texts = {path: load_model(path) for path in dict.fromkeys(u[3] for u in units)}  # travel as file text
+    jobs = [(texts[model], [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt, name,
+             cal_of(opt, rows)) for name, opt, rows, model, _ in units]
     ctx.progress.task("fits", len(units))
     try:
-        if workers <= 1:
-            for name, opt, rows, model, _ in units:
-                fits.append(fit_unit(model, [segments[j] for j in rows], [seg_names[j] for j in rows], p["dt"], opt,
-                                     name, cal_of(opt, rows)))
-                ctx.progress.advance(item=name)
-        else:
-            with pool(workers, ctx.progress) as running:  # workers die with this process, even on kill -9
-                futures = [running.submit(fit_unit, model, [segments[j] for j in rows],
-                                       [seg_names[j] for j in rows], p["dt"], opt, name, cal_of(opt, rows))
-                           for name, opt, rows, model, _ in units]
-                fits = gather(running, futures, ctx.progress)
+        fits = executor.current().map(fit_unit, jobs, ctx.progress, cap=ctx.request.execution.get("workers"),
+                                      items=[u[0] for u in units])
     except FitFailed as err:
         models = {Path(u[3]).name for u in units}
         raise FitFailed(f"{', '.join(sorted(models))}: {err}") from None
@@ -615,7 +607,6 @@ def run(ctx: StageContext) -> None:
     ctx.out("summary.json").write_text(json.dumps({"fits": summary}, indent=2, default=_json_default) + "\n",
                                        encoding="utf-8")
     ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
-    ctx.record("workers", workers)
 
 
 RANGE_CHANNELS = ("alpha", "mach", "flap", "h", "v_tas")

@@ -135,30 +135,39 @@ def config_from(raw: dict[str, Any]):
     return cfg
 
 
+def trim_flight(path: str, cfg) -> tuple[list[dict], list[str], dict[str, str]]:
+    """One flight's segments (a work unit): its rows of the segment table, the warnings, and the
+    units of its trim_* columns."""
+    from ..io import read_flight
+    from ..segment.find import find_segments
+
+    cols, meta, flds = read_flight(Path(path))
+    name = meta.get("flight", Path(path).stem)
+    missing = [c for c in ("p", "q", "r", "phi", "h", "v_tas") if c not in cols]
+    if missing:
+        raise TsidError(f"flight {name}: channel '{missing[0]}' is missing; trim needs p q r phi h v_tas")
+    found, warnings = find_segments(name, cols, cfg)
+    return found, warnings, {f"trim_{c}": f.get("unit", "") for c, f in flds.items()}
+
+
 def run(ctx: StageContext) -> None:
     import pyarrow as pa
 
-    from ..io import read_flight
-    from ..segment.find import find_segments
+    from ..common import executor
 
     cfg = config_from({k: v for k, v in ctx.params.items() if k != "source"})
     rows: list[dict] = []
     units = dict(UNITS)
-    ctx.progress.task("flights", len(ctx.artefacts["flights"]["tables"]))
-    for path in ctx.artefacts["flights"]["tables"]:
-        cols, meta, flds = read_flight(path)
-        units.update({f"trim_{c}": f.get("unit", "") for c, f in flds.items()})
-        name = meta.get("flight", Path(path).stem)
-        missing = [c for c in ("p", "q", "r", "phi", "h", "v_tas") if c not in cols]
-        if missing:
-            raise TsidError(f"flight {name}: channel '{missing[0]}' is missing; trim needs p q r phi h v_tas")
-        found, warnings = find_segments(name, cols, cfg)
+    paths = [str(p) for p in ctx.artefacts["flights"]["tables"]]
+    ctx.progress.task("flights", len(paths))
+    for found, warnings, fields in executor.current().map(trim_flight, [(p, cfg) for p in paths], ctx.progress,
+                                                          items=[Path(p).stem for p in paths]):
+        units.update(fields)
         for w in warnings:
             if ctx.params.get("require_trim"):
                 raise TsidError(w)
             ctx.warn(w)
         rows += found
-        ctx.progress.advance(item=name)
     if not rows:
         raise TsidError("no segment found in any flight")
     names = list(dict.fromkeys(k for r in rows for k in r))
