@@ -104,7 +104,7 @@ class Executor:
         index = {f.key: i for i, f in enumerate(futures)}
         results: list[Any] = [None] * len(jobs)
         try:
-            for f in as_completed(futures):
+            for f in as_completed(futures, loop=client.loop):
                 results[index[f.key]] = f.result()
                 progress.advance(item=items[index[f.key]] if items else "")
         except BaseException as err:
@@ -133,6 +133,8 @@ def connect(address: str, timeout_s: float = CONNECT_S):
         from distributed import Client
     except ImportError:
         raise TsidError(f"--scheduler {address}: dask.distributed is not installed ({INSTALL})") from None
+    if not os.environ.get("TSID_DEBUG"):
+        quiet_dask()
     try:
         client = Client(address, timeout=timeout_s, set_as_default=False)
     except (OSError, TimeoutError, ValueError, TypeError) as err:
@@ -156,6 +158,15 @@ def connect(address: str, timeout_s: float = CONNECT_S):
     return client
 
 
+def quiet_dask() -> None:
+    """Keep dask's own log lines (a lost connection's tracebacks among them) off this process's
+    stderr: what failed reaches the user as one TsidError line (`tsid --debug` shows them)."""
+    import logging
+
+    for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+
+
 def tsid_version() -> str:
     """On a worker: the tsid installed there (None when it has none is an import error)."""
     from .. import __version__
@@ -170,8 +181,8 @@ def _cluster_error(err: BaseException, address: str, fn: Callable) -> BaseExcept
 
     name = type(err).__name__
     if isinstance(err, CancelledError) or name in ("FutureCancelledError", "CommClosedError"):
-        return TsidError(f"dask scheduler {address}: the connection was lost while running {_name(fn)} "
-                         f"({_reason(err)}); nothing of this stage was written")
+        return TsidError(f"dask scheduler {address}: the connection was lost while running {_name(fn)} work "
+                         "units; nothing of this stage was written")
     if name == "KilledWorker":
         return TsidError(f"dask scheduler {address}: a {_name(fn)} work unit was lost with every worker that ran "
                          f"it ({_reason(err)})")

@@ -185,14 +185,14 @@ def run(ctx: StageContext) -> None:
         PI._parquet(df, ctx.out(name))
         ctx.rows(name, len(df))
     summary = {"fit": FIT, "model": p["model"], "converged": bool(r.converged), "iterations": r.iterations,
-               "det_r": r.det_r, "seconds": round(r.seconds, 3), "segments": list(fit.segment_names),
+               "det_r": r.det_r, "segments": list(fit.segment_names),
                "samples": int(n_seg.sum()), "free_parameters": int(r.free.sum()),
                "model_parameters": int(sum(1 for j, k in enumerate(fit.kinds) if k == "model" and r.free[j])),
                "warnings": fit.warnings, "range": db.spec.identified.get("range", {})}
     ctx.out("summary.json").write_text(json.dumps(summary, indent=2, default=PI._json_default) + "\n",
                                        encoding="utf-8")
-    ctx.record("fit", {k: summary[k] for k in ("converged", "iterations", "det_r", "seconds", "samples",
-                                                "free_parameters")})
+    ctx.record("fit", {**{k: summary[k] for k in ("converged", "iterations", "det_r", "samples", "free_parameters")},
+                       "seconds": round(r.seconds, 3)})
 
 
 RANGE = {"alpha": "alpha", "mach": "mach", "flap": "flap", "h": "h", "v_tas": "v_tas"}

@@ -576,13 +576,13 @@ def run(ctx: StageContext) -> None:
         summary.append({
             "fit": label, "model": model, "method": fit.options.method, "converged": r.converged,
             "iterations": r.iterations,
-            "det_r": r.det_r, "seconds": round(r.seconds, 4), "initial_state": fit.initial_state,
+            "det_r": r.det_r, "initial_state": fit.initial_state,
             "colored": r.colored,
             "segments": names, "outputs": fit.output_names, "r": r.r.tolist(),
             "history": [h.__dict__ for h in r.history], "warnings": fit.warnings,
             **_noise_summary(noise), **_calibration_summary(calib, r.names),
-            **({"input_bias": {"method": "simex", "pairs": fit.simex.pairs, "lambdas": list(fit.simex.lambdas),
-                               "seconds": round(fit.simex.seconds, 4)}} if fit.simex else {}),
+            **({"input_bias": {"method": "simex", "pairs": fit.simex.pairs, "lambdas": list(fit.simex.lambdas)}}
+               if fit.simex else {}),
             **({"structure": _structure_summary(fit)} if getattr(fit, "structure", None) is not None else {}),
             **_reference_summary(refs.get(label), ref, dev, r.value),
             **({"regression": fit.regression} if fit.regression is not None else {}),
@@ -606,7 +606,8 @@ def run(ctx: StageContext) -> None:
         ctx.rows(name, len(df))
     ctx.out("summary.json").write_text(json.dumps({"fits": summary}, indent=2, default=_json_default) + "\n",
                                        encoding="utf-8")
-    ctx.record("fits", [{k: s[k] for k in ("fit", "converged", "iterations", "det_r", "seconds")} for s in summary])
+    ctx.record("fits", [{**{k: s[k] for k in ("fit", "converged", "iterations", "det_r")}, **seconds(fit)}
+                        for s, fit in zip(summary, fits, strict=True)])
 
 
 RANGE_CHANNELS = ("alpha", "mach", "flap", "h", "v_tas")
@@ -701,14 +702,24 @@ def _calibration_summary(calib, names: list[str]) -> dict[str, Any]:
     return {"calibration": {"errors": calib.errors, "follows": follows}}
 
 
+def seconds(fit) -> dict[str, float]:
+    """A fit's wall-clock times (s), for the manifest: the artefacts hold only what does not
+    depend on the machine, so they are the same bytes wherever the fit ran."""
+    out = {"seconds": round(fit.result.seconds, 4)}
+    if fit.input_noise is not None:
+        out["input_noise_seconds"] = round(fit.input_noise.seconds, 4)
+    if fit.simex is not None:
+        out["simex_seconds"] = round(fit.simex.seconds, 4)
+    return out
+
+
 def _noise_summary(noise) -> dict[str, Any]:
     """summary.json entries of a fit's input-noise term (false when switched off)."""
     if noise is None:
         return {"input_noise": False}
     err = noise.mc_error[np.isfinite(noise.mc_error)]
     return {"input_noise": noise.sigma_of(), "input_noise_given": noise.given,
-            "input_noise_members": noise.members, "input_noise_mc_error": float(err.max()) if len(err) else 0.0,
-            "input_noise_seconds": round(noise.seconds, 4)}
+            "input_noise_members": noise.members, "input_noise_mc_error": float(err.max()) if len(err) else 0.0}
 
 
 def _json_default(o: Any) -> Any:
