@@ -38,6 +38,7 @@ TSID = Path(sys.executable).with_name("tsid")
 os.environ.setdefault("TSID_PROGRESS", "none")
 if os.environ.get("PYTEST_XDIST_WORKER"):        # `make test` runs test files in parallel processes
     os.environ.setdefault("TSID_THREADS", "1")
+    os.environ.setdefault("TSID_WORKERS", "1")     # the test processes hold the cores already
     for _size in ("COLUMNS", "LINES"):            # xdist's terminal size: console scripts print as in a serial run
         os.environ.pop(_size, None)
 import tsid_cli.cli  # noqa: E402, F401  (before numpy: BLAS on one thread, as under the tsid command)

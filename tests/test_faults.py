@@ -702,7 +702,7 @@ def test_interrupted_mid_fit(tmp_path, sig, code, line, group):
     from test_workers import alive, children, wait_for
 
     work = tmp_path / "w"
-    proc = subprocess.Popen([str(TSID), "run", str(PIPELINES / "hfb320"), "--work", str(work)],
+    proc = subprocess.Popen([str(TSID), "run", str(PIPELINES / "hfb320"), "--work", str(work), "--workers", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         assert wait_for(lambda: len(children(proc.pid)) >= 2, 120)

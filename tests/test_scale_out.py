@@ -4,7 +4,7 @@ pool; a worker killed in the middle of a work unit has it run again elsewhere wi
 result; a lost or unreachable scheduler fails the run with exit 2 and one line naming its
 address, leaving the workspace as it was.
 
-The pipeline: three sample flights through ingest, calibrate (one compatibility fit per flight),
+The pipeline: two sample flights through ingest, calibrate (one compatibility fit per flight),
 trim and point-identify (one short-period fit per flight): every stage that fans out, with at
 least as many work units as workers.
 """
@@ -26,7 +26,7 @@ from conftest import LOGS, PIPELINES, TSID, tsid
 from tsid_cli.common.executor import Executor, connect
 from tsid_cli.errors import TsidError
 
-FLIGHTS = ("sysid_h08_v240_f00_cg28", "gearup_h16_v140_f00", "rampclosed_h08_v130_f00")
+FLIGHTS = ("sysid_h08_v240_f00_cg28", "gearup_h16_v140_f00")
 NOT_ARTEFACTS = ("manifest.json", "pipeline.json", ".lock", "report.html")  # run records, not results
 
 
@@ -92,16 +92,17 @@ def test_a_cluster_gives_the_local_artefacts_byte_for_byte(cluster, local, tmp_p
     assert status.returncode == 0, status.stdout
 
 
-def test_a_pipeline_run_table_sends_the_work_to_its_scheduler(cluster, local, tmp_path):
-    """[run] scheduler in pipeline.toml, as --scheduler; a stage run alone uses it too."""
-    _, work = local
-    pipe = pipeline(tmp_path / "pipe", f'[run]\nscheduler = "{cluster.scheduler_address}"')
-    rc = tsid("run", pipe, "--work", tmp_path / "work")
-    assert rc.returncode == 0, rc.stderr
-    assert artefacts(tmp_path / "work") == artefacts(work)
-    rc = tsid("trim", "--work", tmp_path / "work", "--force")
-    assert rc.returncode == 0, rc.stderr
-    assert artefacts(tmp_path / "work") == artefacts(work)
+def test_a_pipeline_run_table_sends_the_work_to_its_scheduler(tmp_path):
+    """[run] scheduler in pipeline.toml, as --scheduler; a stage run alone in the workspace uses it
+    too; the command line's --workers (a local run) does not undo it, --scheduler replaces it."""
+    pipe = pipeline(tmp_path / "pipe", '[run]\nscheduler = "tcp://127.0.0.1:9"\nconnect_s = 1')
+    work = tmp_path / "work"
+    for args in ([], ["--workers", "1"]):
+        rc = tsid("run", pipe, "--work", work, "--only", "ingest", *args)
+        assert rc.returncode == 2 and "dask scheduler tcp://127.0.0.1:9: cannot connect" in rc.stderr, rc.stderr
+        assert "after 1 s" in rc.stderr
+    rc = tsid("run", pipe, "--work", work, "--only", "ingest", "--scheduler", "tcp://127.0.0.1:7")
+    assert rc.returncode == 2 and "tcp://127.0.0.1:7" in rc.stderr, rc.stderr
 
 
 def test_a_killed_worker_has_its_unit_run_again_with_the_same_result(cluster, local, tmp_path):

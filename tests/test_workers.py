@@ -65,7 +65,8 @@ def kill_and_watch(proc: subprocess.Popen, workers: list[int]) -> list[int]:
 
 def test_kill_9_of_a_run_mid_fit_leaves_no_worker(tmp_path):
     """hfb320 has two fits: point-identify runs them in two worker processes."""
-    proc = subprocess.Popen([str(TSID), "run", str(PIPELINES / "hfb320"), "--work", str(tmp_path / "w")],
+    proc = subprocess.Popen([str(TSID), "run", str(PIPELINES / "hfb320"), "--work", str(tmp_path / "w"),
+                             "--workers", "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         assert wait_for(lambda: len(children(proc.pid)) >= 2, 120), "point-identify started no workers"

@@ -56,7 +56,9 @@ TOP = {
                keys={"scheduler": Key("string", doc="a dask.distributed scheduler's address, e.g. tcp://head:8786",
                                       nonempty=True),
                      "workers": Key("int", doc="local worker processes (default: the usable cores)", ge=1,
-                                    says="a positive integer")}),
+                                    says="a positive integer"),
+                     "connect_s": Key("number", doc="how long to try to reach the scheduler (default 10)", unit="s",
+                                      gt=0)}),
 }
 
 

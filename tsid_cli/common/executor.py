@@ -9,7 +9,8 @@ it runs: the artefacts do not depend on the executor, and neither do the manifes
 it is recorded in them).
 
 `current()` is the run's executor, set with `using(Executor(...))` by the CLI from `--scheduler`
-/ `TSID_SCHEDULER` / `[run] scheduler` and `--workers` / `[run] workers`.
+/ `TSID_SCHEDULER` / `[run] scheduler` and `--workers` / `[run] workers` / a stage's own
+`workers` / `TSID_WORKERS` / the usable cores, in that order.
 `ex.map(fn, jobs, progress)` runs `fn(*job)` for each job and returns the results in the jobs'
 order: in this process when there is one job or one worker, else in `workers` local processes
 (common/workers.py: they die with this process) or on the cluster at `scheduler` (a unit on a
@@ -50,9 +51,9 @@ class Executor:
         return "this process" if n <= 1 else f"{n} local processes"
 
     def local_workers(self, cap: int | None = None) -> int:
-        """Local processes: this executor's `workers` when set, else the stage's `cap`, else the
-        usable cores."""
-        return max(1, self.workers or cap or usable_cores())
+        """Local processes: this executor's `workers` when set, else the stage's `cap`, else
+        TSID_WORKERS, else the usable cores."""
+        return max(1, self.workers or cap or env_workers() or usable_cores())
 
     def map(self, fn: Callable, jobs: Sequence[tuple], progress: progress_.Progress | None = None,
             cap: int | None = None, items: Sequence[str] | None = None,
@@ -196,6 +197,21 @@ def _reason(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
+def env_workers() -> int | None:
+    """TSID_WORKERS: the machine's default of local worker processes (a CI job sharing its cores
+    with others sets 1); unset or empty: None."""
+    raw = os.environ.get("TSID_WORKERS", "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise TsidError(f"TSID_WORKERS must be a positive integer (got {raw!r})")
+    return n
+
+
 def usable_cores() -> int:
     try:
         return len(os.sched_getaffinity(0)) or 1
@@ -227,13 +243,14 @@ def using(ex: Executor) -> Iterator[Executor]:
 @contextlib.contextmanager
 def defaults(table: dict[str, Any] | None) -> Iterator[Executor]:
     """Inside the block, the current executor with the settings it leaves unset taken from a
-    pipeline's `[run]` table (`scheduler`, `workers`); the command line's win."""
+    pipeline's `[run]` table (`scheduler`, `workers`, `connect_s`); the command line's win."""
     ex = current()
     table = table or {}
     scheduler = ex.scheduler or table.get("scheduler")
     workers = ex.workers or table.get("workers")
-    if (scheduler, workers) == (ex.scheduler, ex.workers):
+    timeout = float(table.get("connect_s", ex.timeout_s))
+    if (scheduler, workers, timeout) == (ex.scheduler, ex.workers, ex.timeout_s):
         yield ex
         return
-    with using(Executor(scheduler, workers, ex.timeout_s)) as merged:
+    with using(Executor(scheduler, workers, timeout)) as merged:
         yield merged
