@@ -24,6 +24,7 @@ Scores (targets of issue [diagnose]):
   closes (within 10 points).
 
     python benchmarks/gap_blind.py [--cases 22] [--seed 7] [--out DIR] [--only-case K ...]
+                                   [--workers N | --scheduler ADDRESS]
 
 Results are cached per case in DIR/results/ (rerunning resumes); the table is printed at the end.
 """
@@ -335,6 +336,20 @@ def cached(case: dict, out: Path, twin: bool, say=print, plan: dict | None = Non
     return res
 
 
+def run_group(cases: list[dict], out: Path, plan: dict) -> list[dict]:
+    """The cases of one group and their twins, in order (a work unit: the group's cases share its
+    workspace, so a group runs in one process)."""
+    results = []
+    for c in cases:
+        for twin in (False, True):
+            t0 = time.perf_counter()
+            r = cached(c, out, twin, say=lambda s: print(f"  {s}", flush=True), plan=plan)
+            print(f"{c['case']}{' twin' if twin else ''}: found {r['found'] or '-'} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+            results.append(r)
+    return results
+
+
 def scores(results: list[dict]) -> dict:
     cases = [r for r in results if not r["twin"]]
     twins = [r for r in results if r["twin"]]
@@ -381,19 +396,25 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, default=Path("/tmp/tsid-gap-blind"))
     ap.add_argument("--only-case", type=int, nargs="*")
+    ap.add_argument("--workers", type=int, default=1, help="local processes, one group of cases each")
+    ap.add_argument("--scheduler", help="run the groups on the dask.distributed cluster at this address (OUT on "
+                    "storage its workers reach)")
     args = ap.parse_args(argv)
+    from tsid_cli.common.executor import Executor
+
     cases = case_list(args.cases, args.seed)
     if args.only_case:
         cases = [cases[i] for i in args.only_case]
     plan = needs(case_list(args.cases, args.seed))
-    results = []
+    groups: dict[int, list[dict]] = {}
     for c in cases:
-        for twin in (False, True):
-            t0 = time.perf_counter()
-            r = cached(c, args.out, twin, say=lambda s: print(f"  {s}", flush=True), plan=plan)
-            print(f"{c['case']}{' twin' if twin else ''}: found {r['found'] or '-'} ({time.perf_counter() - t0:.0f} s)",
-                  flush=True)
-            results.append(r)
+        groups.setdefault(c["group"], []).append(c)
+    ex = Executor(args.scheduler, args.workers)
+    try:
+        done = ex.map(run_group, [(g, args.out, plan) for g in groups.values()])
+    finally:
+        ex.close()
+    results = [r for rs in done for r in rs]
     print(table(results))
     s = scores(results)
     print(json.dumps(s, indent=1))

@@ -22,9 +22,10 @@ to choose).
 Output: per case, fit, parameter and sigma column the scatter / mean sigma, the bias (mean -
 truth) / scatter and the 95 % coverage, printed as a table; the per-seed values in
 `OUT/sigma_mc.parquet` (case, seed, fit, colored, parameter, value, truth, std columns) and the
-table in `OUT/sigma_mc_table.csv`. Seeds run in parallel processes (`--workers`).
+table in `OUT/sigma_mc_table.csv`. Seeds run in parallel processes (`--workers`), or on a
+dask.distributed cluster (`--scheduler ADDRESS`, common/executor.py).
 Usage: python benchmarks/sigma_mc.py [--seeds 30] [--first-seed 1] [--cases transall,turbulence,linear]
-       [--colored bartlett,all-lags] [--workers 2] [--out sigma-mc] [--keep] [--markdown]
+       [--colored bartlett,all-lags] [--workers 2 | --scheduler ADDRESS] [--out sigma-mc] [--keep] [--markdown]
 Cost (2 cores, `--workers 2`): 30 seeds of transall, turbulence and linear took 1 h 44 min (a
 transall seed 1.9-5.2 min of one worker, a turbulence seed 2.9-6.1 min, linear 1-2 s).
 """
@@ -338,7 +339,9 @@ def main() -> None:
     ap.add_argument("--cases", default="transall,turbulence,linear")
     ap.add_argument("--turbulence", default="0.5")
     ap.add_argument("--colored", default=",".join(COLORED), help="colored-residual definitions, comma separated")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2, help="local processes for the seeds")
+    ap.add_argument("--scheduler", help="run the seeds on the dask.distributed cluster at this address instead "
+                    "(OUT on storage its workers reach)")
     ap.add_argument("--out", type=Path, default=Path("sigma-mc"))
     ap.add_argument("--keep", action="store_true", help="keep each seed's logs and workspace under OUT/ (a rerun "
                     "reuses what is there)")
@@ -347,7 +350,12 @@ def main() -> None:
                     "OUT/seeds (nothing is simulated or fitted)")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
-    from tsid_cli.common.workers import pool
+    from tsid_cli.common.executor import Executor
+    from tsid_cli.common.progress import Progress
+
+    class Said(Progress):
+        def advance(self, step: int = 1, item: str = "") -> None:
+            print(f"{item}: done", flush=True)
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     colored = tuple(c.strip() for c in args.colored.split(",") if c.strip())
@@ -360,15 +368,18 @@ def main() -> None:
     if args.collect:
         jobs = [(c, s) for c, s in jobs if c == "linear"
                 or (base / f"{c}-{s}" / "work" / "point-identify" / "estimates.parquet").is_file()]
-    with pool(max(1, args.workers)) as running:
-        futures = {running.submit(run_case, c, s, base, args.turbulence, colored): (c, s) for c, s in jobs}
-        for fut in futures:
-            c, s = futures[fut]
-            try:
-                frames.append(fut.result())
-                print(f"{c} seed {s}: {frames[-1].seconds.iloc[0]:.0f} s", flush=True)
-            except Exception as err:  # a failed seed is reported and left out, not hidden
-                print(f"{c} seed {s}: FAILED {type(err).__name__}: {err}", flush=True)
+    ex = Executor(args.scheduler, max(1, args.workers))
+    try:
+        done = ex.map(run_case, [(c, s, base, args.turbulence, colored) for c, s in jobs], Said(),
+                      items=[f"{c} seed {s}" for c, s in jobs], returned=(Exception,))
+    finally:
+        ex.close()
+    for (c, s), got in zip(jobs, done, strict=True):
+        if isinstance(got, Exception):  # a failed seed is reported and left out, not hidden
+            print(f"{c} seed {s}: FAILED {type(got).__name__}: {got}", flush=True)
+        else:
+            frames.append(got)
+            print(f"{c} seed {s}: {got.seconds.iloc[0]:.0f} s", flush=True)
     if not args.keep:
         shutil.rmtree(base, ignore_errors=True)
     per_seed = pd.concat(frames, ignore_index=True)

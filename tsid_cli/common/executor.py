@@ -10,7 +10,7 @@ it is recorded in them).
 
 `current()` is the run's executor, set with `using(Executor(...))` by the CLI from `--scheduler`
 / `TSID_SCHEDULER` / `[run] scheduler` and `--workers` / `[run] workers` / a stage's own
-`workers` / `TSID_WORKERS` / the usable cores, in that order.
+`workers` / `TSID_WORKERS` / the usable cores, in that order (one inside a worker process).
 `ex.map(fn, jobs, progress)` runs `fn(*job)` for each job and returns the results in the jobs'
 order: in this process when there is one job or one worker, else in `workers` local processes
 (common/workers.py: they die with this process) or on the cluster at `scheduler` (a unit on a
@@ -52,8 +52,9 @@ class Executor:
 
     def local_workers(self, cap: int | None = None) -> int:
         """Local processes: this executor's `workers` when set, else the stage's `cap`, else
-        TSID_WORKERS, else the usable cores."""
-        return max(1, self.workers or cap or env_workers() or usable_cores())
+        TSID_WORKERS, else one inside a worker process (a unit does not fan out again: its
+        siblings hold the cores), else the usable cores."""
+        return max(1, self.workers or cap or env_workers() or (1 if in_worker() else usable_cores()))
 
     def map(self, fn: Callable, jobs: Sequence[tuple], progress: progress_.Progress | None = None,
             cap: int | None = None, items: Sequence[str] | None = None,
@@ -210,6 +211,13 @@ def env_workers() -> int | None:
     if n < 1:
         raise TsidError(f"TSID_WORKERS must be a positive integer (got {raw!r})")
     return n
+
+
+def in_worker() -> bool:
+    """This process was started by another as a worker (a local pool's or a dask nanny's)."""
+    import multiprocessing
+
+    return multiprocessing.parent_process() is not None
 
 
 def usable_cores() -> int:
