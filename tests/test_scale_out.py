@@ -225,3 +225,18 @@ def test_a_bad_run_table_is_refused_naming_the_key(tmp_path, table, complaint):
     pipe = pipeline(tmp_path / "pipe", table)
     rc = tsid("run", pipe, "--work", tmp_path / "work")
     assert rc.returncode == 2 and complaint in rc.stderr and "pipeline.toml" in rc.stderr, rc.stderr
+
+
+@pytest.mark.slow
+def test_the_transall_pipeline_on_a_cluster_gives_the_local_artefacts(cluster, tmp_path):
+    """The issue's check: `tsid run pipelines/transall --scheduler ...` against a LocalCluster
+    makes every artefact of the six stages as the local run does (about 12 min on 2 cores)."""
+    local_work, cluster_work = tmp_path / "local", tmp_path / "cluster"
+    rc = tsid("run", PIPELINES / "transall", "--work", local_work)
+    assert rc.returncode == 0, rc.stderr
+    rc = tsid("run", PIPELINES / "transall", "--work", cluster_work, "--scheduler", cluster.scheduler_address)
+    assert rc.returncode == 0, rc.stderr
+    mine = artefacts(cluster_work)
+    assert len(mine) > 100 and {k.split("/")[0] for k in mine} >= {"ingest", "calibrate", "trim", "point-identify",
+                                                                   "multipoint-identify", "increment-identify"}
+    assert mine == artefacts(local_work)

@@ -201,7 +201,7 @@ def fit_flight(data, catalog, per_segment: tuple, name: str):
 
 def run(ctx: StageContext) -> None:
     from ..calibrate import compat
-    from ..common import executor, progress
+    from ..common import executor
     from ..io import read_flight
 
     cfg = ctx.params
@@ -233,9 +233,9 @@ def run(ctx: StageContext) -> None:
         shared = compat.catalog(tuple(cfg["outputs"]), free, skews=skews, position_error=cfg["position_error"])
         parts = [datas[n] for n in chosen]
         pooled = pooled_data = compat.concat(parts, chosen)
-        ctx.progress.task(f"pooled fit of {len(chosen)} flights")
-        with progress.naming("pooled"):
-            res = pooled_res = compat.fit(pooled, shared, per_segment=per)
+        ctx.progress.task(f"pooled fit of {len(chosen)} flights", 1)
+        res = pooled_res = executor.current().map(fit_flight, [(pooled, shared, per, "pooled")], ctx.progress,
+                                                  items=["pooled"])[0]
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors(),
                       covariance=res.covariance())
@@ -315,13 +315,19 @@ def run(ctx: StageContext) -> None:
                             f"{unit}): a sensor fault, a wrong lever arm or an unmodelled sensor error")
     if failures:
         raise TsidError(failures[0] + (f" (and {len(failures) - 1} more flight(s))" if len(failures) > 1 else ""))
-    ctx.progress.task("corrected flights" + (" and figures" if cfg["figures"] else ""), len(flights))
+    if cfg["figures"]:
+        names = [name for name, *_ in flights]
+        ctx.progress.task("figures", len(names))
+        drawn = executor.current().map(reconstruction_figures, [
+            (n, f"{n}: flight-path reconstruction ({report['mode']} sensor errors)", datas[n], fits[n], limits)
+            for n in names], ctx.progress, items=names)
+        for pngs in drawn:
+            for rel, png in pngs:
+                ctx.out(rel).write_bytes(png)
+    ctx.progress.task("corrected flights", len(flights))
     for name, cols, meta, fields in flights:
         cov = report["covariance"] if cfg["pool"] else report["flights"][name].get("covariance")
         write_flight(ctx, name, cols, meta, fields, setups[name], values[name], segs.get(name, {}), cov)
-        if cfg["figures"]:
-            reconstruction_figures(ctx, name, f"{name}: flight-path reconstruction ({report['mode']} sensor errors)",
-                                   datas[name], fits[name], limits)
         ctx.progress.advance(item=name)
     out = ctx.out("compatibility.json")
     out.write_text(json.dumps(report, indent=1, allow_nan=False, default=_jsonable) + "\n", encoding="utf-8")
@@ -334,9 +340,12 @@ def run(ctx: StageContext) -> None:
 FIGURE_POINTS = 2500    # samples drawn per line at most (every k-th valid one)
 
 
-def reconstruction_figures(ctx: StageContext, name: str, title: str, data, res, limits: dict[str, float]) -> None:
+def reconstruction_figures(name: str, title: str, data, res, limits: dict[str, float]) -> list[tuple[str, bytes]]:
     """Measured against reconstructed outputs with residuals, RMS and limit per output (the
-    figure module's style, report/figures.py): figures/<flight>.png, -2, ... when split."""
+    figure module's style, report/figures.py), as (figures/<flight>.png, -2, ... when split;
+    the PNG's bytes): a work unit, drawn where the run's executor sends it, written by the stage."""
+    import tempfile
+
     from ..report.figures import pages, time_histories
 
     step = max(1, -(-int(data.mask.sum()) // FIGURE_POINTS))
@@ -348,11 +357,16 @@ def reconstruction_figures(ctx: StageContext, name: str, title: str, data, res, 
     outs = [(o, channels.unit(o), z[:, j], y[:, j]) for j, o in enumerate(data.outputs)]
     stats = [{"rms": res.rms[o], "limit": limits.get(o)} for o in data.outputs]
     split = pages(len(outs), 0)
-    for i, (ko, _) in enumerate(split):
-        path = ctx.out(f"figures/{name}.png" if i == 0 else f"figures/{name}-{i + 1}.png")
-        time_histories(path, t, [outs[k] for k in ko], [], title + (f" ({i + 1}/{len(split)})" if len(split) > 1
-                                                                    else ""),
-                       stats=[stats[k] for k in ko], labels=("measured", "reconstructed"))
+    drawn = []
+    with tempfile.TemporaryDirectory(prefix="tsid-figure-") as tmp:
+        for i, (ko, _) in enumerate(split):
+            rel = f"figures/{name}.png" if i == 0 else f"figures/{name}-{i + 1}.png"
+            path = Path(tmp) / f"{i}.png"
+            time_histories(path, t, [outs[k] for k in ko], [], title + (f" ({i + 1}/{len(split)})" if len(split) > 1
+                                                                        else ""),
+                           stats=[stats[k] for k in ko], labels=("measured", "reconstructed"))
+            drawn.append((rel, path.read_bytes()))
+    return drawn
 
 
 def model_error_hints(flights: list, fits: dict, entries: dict[str, list[dict]], cfg: dict,

@@ -121,13 +121,22 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
                         artefacts=found, makes=STAGE.patterns())
 
 
+def identify_group(group, base, data, names: list[str], library, settings, moves):
+    """One increment group's estimate on its fixed basic model (a work unit)."""
+    from ..common import progress
+    from ..diagnose.increments import identify
+
+    with progress.naming(group.name):
+        return identify(group, base, data, names, library, settings, moves)
+
+
 def run(ctx: StageContext) -> None:
     import pandas as pd
 
-    from ..common import progress
+    from ..common import executor
     from ..diagnose.build import Data
     from ..diagnose.fit import Settings
-    from ..diagnose.increments import identify, load_increments, with_group
+    from ..diagnose.increments import load_increments, with_group
     from ..model import load_model
     from .point_identify import calibration_moves, load_segments, segment_table, select
 
@@ -150,10 +159,10 @@ def run(ctx: StageContext) -> None:
         table = select(table, p["where"])
     settings = Settings(alpha=p["alpha"], x0_states=p.get("x0_states"), biases=p.get("biases"),
                         colored=p["colored"], tol=p["tol"], max_iter=p["max_iter"])
-    results, summary, bases = [], {"base": str(p["base"][1]) if p.get("base") else "multipoint-identify",
+    summary, bases = {"base": str(p["base"][1]) if p.get("base") else "multipoint-identify",
                                    "groups": []}, {}
     flights: dict[str, dict] = {}
-    ctx.progress.task("increment groups", len(groups))
+    jobs, chosen = [], []
     for g in groups:
         sel = select(table, g.where)
         if sel.empty:
@@ -167,13 +176,14 @@ def run(ctx: StageContext) -> None:
         base = load_model(point_models[g.base_fit]) if g.base_fit else database
         bases[g.name] = base
         names = list(sel["segment"])
-        data = Data(segments, list(sel["flight"]), flights, dt)
-        with progress.naming(g.name):
-            res = identify(g, base, data, names, library, settings, calibration_moves(sel, segments))
-        ctx.progress.advance(item=g.name)
+        data = Data(segments, list(sel["flight"]), {f: flights[f] for f in dict.fromkeys(sel["flight"])}, dt)
+        jobs.append((g, base, data, names, library, settings, calibration_moves(sel, segments)))
+        chosen.append(names)
+    ctx.progress.task("increment groups", len(groups))
+    results = executor.current().map(identify_group, jobs, ctx.progress, items=[g.name for g in groups])
+    for g, names, res in zip(groups, chosen, results, strict=True):
         for n in res.notes:
             ctx.warn(f"{g.name}: {n}")
-        results.append(res)
         summary["groups"].append({
             "group": g.name, "description": g.description, "where": g.where,
             "base": f"point-identify:{g.base_fit}" if g.base_fit else "base", "segments": names,
