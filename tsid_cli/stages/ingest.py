@@ -14,6 +14,7 @@ repairs done with `repair`.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -84,11 +85,39 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
     return StageRequest("ingest", params=params, configs=[cmap], inputs=logs, base=base, makes=STAGE.patterns())
 
 
+@dataclass
+class Ingested:
+    """What the stage records of a log once its Parquet is written (the columns stay on disk)."""
+
+    name: str
+    rows: int
+    t0: float
+    t1: float
+    measured_hz: float
+    channels: list[str]
+    findings: list
+    quality: dict[str, Any]
+    repairs: list[dict[str, Any]]
+    skipped: list[dict[str, str]]
+
+
+def ingest_log(log: str, cmap, repair: bool, name: str, out: str) -> Ingested:
+    """One log (a work unit): read, convert, check, and write its Parquet to `out` (the stage's
+    temporary name for it, on storage the worker reaches), so only the summary travels back."""
+    from ..io.flight import load, write_parquet
+
+    flight = load(Path(log), cmap, repair=repair, name=name)
+    write_parquet(flight, Path(out))
+    t = flight.columns["t"]
+    return Ingested(flight.name, flight.rows, float(t[0]), float(t[-1]), flight.measured_hz, list(flight.columns),
+                    flight.findings, {k: v for k, v in flight.quality().items() if k != "source"}, flight.repairs,
+                    flight.skipped)
+
+
 def run(ctx: StageContext) -> None:
     from ..calibrate.apply import sensor_positions
     from ..common import executor
     from ..io.channelmap import load_map
-    from ..io.flight import load, write_parquet
     from ..io.readers import flight_names
 
     cmap = load_map(ctx.request.configs[0])
@@ -97,22 +126,20 @@ def run(ctx: StageContext) -> None:
     flights, quality, repairs, sources = [], {}, [], {}
     names = flight_names([Path(p) for p in ctx.request.inputs], cmap.flight, ctx.params.get("names"))
     ctx.progress.task("logs", len(names))
-    loaded = executor.current().map(load, [(Path(log), cmap, repair, n) for log, n in zip(ctx.request.inputs, names,
-                                                                                          strict=True)],
-                                    ctx.progress, items=names)
-    for log, flight in zip(ctx.request.inputs, loaded, strict=True):
+    jobs = [(str(log), cmap, repair, n, str(ctx.out(f"{n}.parquet"))) for log, n in zip(ctx.request.inputs, names,
+                                                                                        strict=True)]
+    done = executor.current().map(ingest_log, jobs, ctx.progress, items=names)
+    for log, flight in zip(ctx.request.inputs, done, strict=True):
         name = f"{flight.name}.parquet"
-        write_parquet(flight, ctx.out(name))
         ctx.rows(name, flight.rows)
-        t = flight.columns["t"]
         warnings = [f for f in flight.findings if f.severity == "warning"]
         flights.append({
             "flight": flight.name, "parquet": name, "rows": flight.rows,
-            "t0": float(t[0]), "t1": float(t[-1]), "sample_rate_hz": flight.measured_hz,
+            "t0": flight.t0, "t1": flight.t1, "sample_rate_hz": flight.measured_hz,
             "warnings": len(warnings),
-            "sensors": {c: list(xyz) for c, xyz in located.items() if c in flight.columns},
+            "sensors": {c: list(xyz) for c, xyz in located.items() if c in flight.channels},
         })
-        quality[flight.name] = {k: v for k, v in flight.quality().items() if k != "source"}
+        quality[flight.name] = flight.quality
         sources[flight.name] = recorded(ctx.work, ctx.request.base, log)[1]
         repairs += flight.repairs
         for f in warnings:
