@@ -186,10 +186,8 @@ def _cluster_error(err: BaseException, address: str, fn: Callable) -> BaseExcept
         return TsidError(f"dask scheduler {address}: the connection was lost while running {_name(fn)} work "
                          "units; nothing of this stage was written")
     if name == "KilledWorker":
-        return TsidError(f"dask scheduler {address}: a {_name(fn)} work unit was lost with every worker that ran "
-                         f"it ({_reason(err)})")
-    if isinstance(err, OSError | TimeoutError) and not isinstance(err, FileNotFoundError | PermissionError):
-        return TsidError(f"dask scheduler {address}: {_reason(err)}")
+        return TsidError(f"dask scheduler {address}: every worker that ran a {_name(fn)} work unit died with it "
+                         "(dask's allowed-failures); nothing of this stage was written")
     return err
 
 
