@@ -54,9 +54,9 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable 
 SchedulerOpt = Annotated[str | None, typer.Option(
     "--scheduler", envvar="TSID_SCHEDULER", show_envvar=False,
     help="Run the work units on the dask.distributed cluster at this address, e.g. tcp://head:8786 (default: this "
-         "machine; TSID_SCHEDULER; a pipeline's [run] scheduler); docs/scale.md.")]
+         "machine; TSID_SCHEDULER; a pipeline's \\[run] scheduler); docs/scale.md.")]
 WorkersOpt = Annotated[int | None, typer.Option(
-    "--workers", min=1, help="Local worker processes (default: the usable cores, or a pipeline's [run] workers).")]
+    "--workers", min=1, help="Local worker processes (default: the usable cores, or a pipeline's \\[run] workers).")]
 DEFAULT_WORK = Path("tsid-work")
 
 
@@ -635,6 +635,8 @@ def increment_identify(
     force: ForceOpt = False,
     detach: DetachOpt = False,
     as_json: JsonOpt = False,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
 ) -> None:
     """The configuration increments, each group with the basic model held fixed: WORK/increment-identify/.
 
@@ -649,7 +651,7 @@ def increment_identify(
     given = {k: v for k, v in given.items() if v is not None}
     told = " ".join([*([f"--config {config}"] if config else []), *(f"--{k}" for k in given)]) or "the command line"
     ws, _, outcome = run_one("increment-identify", work, settings, force,
-                                 config.resolve().parent if config else None, told, given, detach)
+                                 config.resolve().parent if config else None, told, given, detach, scheduler, workers)
     if as_json:
         sys.stdout.write(json.dumps({"stages": [outcome_row(outcome)], **increment_summary(ws)}, indent=2,
                                     default=str) + "\n")

@@ -159,8 +159,8 @@ def run(ctx: StageContext) -> None:
         table = select(table, p["where"])
     settings = Settings(alpha=p["alpha"], x0_states=p.get("x0_states"), biases=p.get("biases"),
                         colored=p["colored"], tol=p["tol"], max_iter=p["max_iter"])
-    summary, bases = {"base": str(p["base"][1]) if p.get("base") else "multipoint-identify",
-                                   "groups": []}, {}
+    summary = {"base": str(p["base"][1]) if p.get("base") else "multipoint-identify", "groups": []}
+    bases: dict[str, Any] = {}
     flights: dict[str, dict] = {}
     jobs, chosen = [], []
     for g in groups:
