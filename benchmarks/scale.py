@@ -45,12 +45,16 @@ def campaign(out: Path, flights: int) -> list[Path]:
     return [logs / t["log"] for t in chosen]
 
 
-def pipeline(folder: Path, logs: list[Path]) -> Path:
+def pipeline(folder: Path, logs: list[Path], extra: str = "", figures: bool = False) -> Path:
+    """folder/pipeline.toml over `logs`: ingest, calibrate (each flight alone, its figures drawn),
+    trim and point-identify (one short-period fit per flight, figures when `figures`); `extra`
+    goes before the stage tables."""
     folder.mkdir(parents=True, exist_ok=True)
     listed = ", ".join(f'"{p}"' for p in logs)
     (folder / "pipeline.toml").write_text(f"""name = "scale"
 stages = {json.dumps(list(STAGES))}
 logs = [{listed}]
+{extra}
 [ingest]
 channels = "{TRANSALL / 'channels.toml'}"
 [calibrate]
@@ -63,7 +67,7 @@ model = "{TRANSALL / 'point-short-period-lag.toml'}"
 where = "kind == 'elevator_3211'"
 group = "flight"
 input_noise = false
-figures = false
+figures = {str(figures).lower()}
 """, encoding="utf-8")
     return folder
 

@@ -21,38 +21,21 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import LOGS, PIPELINES, TSID, tsid
+from conftest import LOGS, PIPELINES, ROOT, TSID, tsid
 
 from tsid_cli.common.executor import Executor, connect
 from tsid_cli.errors import TsidError
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import scale  # noqa: E402
 
 FLIGHTS = ("sysid_h08_v240_f00_cg28", "gearup_h16_v140_f00")
 NOT_ARTEFACTS = ("manifest.json", "pipeline.json", ".lock", "report.html")  # run records, not results
 
 
 def pipeline(folder: Path, extra: str = "") -> Path:
-    t = PIPELINES / "transall"
-    logs = ", ".join(f'"{LOGS / f}.csv.gz"' for f in FLIGHTS)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "pipeline.toml").write_text(textwrap.dedent(f"""\
-        name = "scale-small"
-        stages = ["ingest", "calibrate", "trim", "point-identify"]
-        logs = [{logs}]
-        {extra}
-        [ingest]
-        channels = "{t / 'channels.toml'}"
-        [calibrate]
-        estimate = ["bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r", "bias_alpha", "bias_beta"]
-        [trim]
-        detents_deg = [0.0, 20.0, 30.0, 40.0, 60.0]
-        geometry = {{ x_mac_le = 1.0375, c = 4.15 }}
-        [point-identify]
-        model = "{t / 'point-short-period-lag.toml'}"
-        where = "kind == 'elevator_3211'"
-        group = "flight"
-        input_noise = false
-        """))
-    return folder
+    """benchmarks/scale.py's pipeline over FLIGHTS, figures drawn (their PNGs compared too)."""
+    return scale.pipeline(folder, [LOGS / f"{f}.csv.gz" for f in FLIGHTS], extra, figures=True)
 
 
 def artefacts(work: Path) -> dict[str, str]:
