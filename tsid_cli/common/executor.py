@@ -44,12 +44,6 @@ class Executor:
     timeout_s: float = CONNECT_S
     _client: Any = field(default=None, repr=False, compare=False)
 
-    def describe(self) -> str:
-        if self.scheduler:
-            return f"dask.distributed at {self.scheduler}"
-        n = self.local_workers()
-        return "this process" if n <= 1 else f"{n} local processes"
-
     def local_workers(self, cap: int | None = None) -> int:
         """Local processes: this executor's `workers` when set, else the stage's `cap`, else
         TSID_WORKERS, else one inside a worker process (a unit does not fan out again: its
@@ -170,7 +164,8 @@ def quiet_dask() -> None:
 
 
 def tsid_version() -> str:
-    """On a worker: the tsid installed there (None when it has none is an import error)."""
+    """On a worker: the version of the tsid installed there (a worker without tsid cannot run
+    it, which `connect` reports as a worker it cannot ask)."""
     from .. import __version__
 
     return __version__
