@@ -438,3 +438,57 @@ def test_distinct_histories_are_the_dense_batch(monkeypatch, split):
         assert not isinstance(rows, Rows) and (1 + P) * (S + S * nx + 1) > len(theta) * S
     assert np.array_equal(rows.dense() if split else rows, ref.y, equal_nan=True)
     assert np.array_equal(bad, ref.diverged) and bad[1 + P, 2] and bad.sum() == 1
+
+
+class _Clock:
+    """time.perf_counter for oem.estimate: the first two intervals it measures are one member's
+    simulation (1 s) and a sensitivity batch's (`batch_s`), then 1 ms a call."""
+
+    def __init__(self, batch_s: float):
+        self.times = iter([0.0, 0.0, 1.0, 1.0, 1.0 + batch_s])
+        self.last = 1.0 + batch_s
+
+    def perf_counter(self) -> float:
+        self.last = next(self.times, self.last + 1e-3)
+        return self.last
+
+
+def test_the_clock_chosen_sensitivity_path_changes_no_bit(monkeypatch):
+    """estimate() simulates each trial point together with its perturbations when a batch costs
+    about one member (a choice made by the clock, so by the machine's load); the estimates must
+    not depend on it, or the artefacts would differ between machines (docs/scale.md): both
+    paths, forced, give the same bits, on a clean fit and on one whose first step is halved."""
+    from tsid_cli.estimation import oem
+
+    def both(case):
+        out = {}
+        for name, batch_s in (("speculative", 1.0), ("plain", 10.0)):
+            monkeypatch.setattr(oem, "time", _Clock(batch_s))
+            out[name] = case()
+        return out
+
+    def linear():
+        sim, z, mask = make_case(seed=1)
+        res = estimate(sim, z, mask, LinearSystem.truth * 0.6, names=LinearSystem.names)
+        return res, sim.calls.count(1)
+
+    got = both(linear)
+    (a, ones_a), (b, ones_b) = got["speculative"], got["plain"]
+    assert ones_a < ones_b                     # the paths differ: plain simulates trial points alone
+    for field in ("value", "std", "std_corrected", "r"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+    assert a.iterations == b.iterations
+
+    t = np.linspace(0, 10, 201)
+    z = np.exp(0.3 * t)[None, :, None] * (1 + 0.01 * np.random.default_rng(1).standard_normal((1, 201, 1)))
+
+    def simulate(theta):
+        with np.errstate(over="ignore", invalid="ignore"):
+            y = np.exp(theta[:, 0, None] * t)
+            y = np.where(y > 1e3, np.inf, y)
+        return y[:, None, :, None], ~np.isfinite(y).all(axis=1)[:, None]
+
+    got = both(lambda: estimate(simulate, z, np.ones((1, 201), bool), np.array([-1.0])))
+    assert sum(h.halvings for h in got["plain"].history) >= 1
+    assert np.array_equal(got["speculative"].value, got["plain"].value)
+    assert np.array_equal(got["speculative"].std, got["plain"].std)
