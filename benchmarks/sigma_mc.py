@@ -398,7 +398,8 @@ def main() -> None:
             bad = ", ".join(f"{r.parameter} {r.ratio:.2f} ({100 * r.coverage:.0f} %)" for r in fails.itertuples())
             print(f"  {case} / {fit}: {(g.verdict == 'honest').sum()} honest, {(g.verdict == 'flagged').sum()} "
                   f"flagged, {len(fails)} fail" + (f": {bad}" if bad else ""))
-    print(f"\n{len(frames)} of {len(jobs)} seed runs in {time.perf_counter() - t0:.0f} s ({args.workers} workers); "
+    where = f"on {args.scheduler}" if args.scheduler else f"{args.workers} workers"
+    print(f"\n{len(frames)} of {len(jobs)} seed runs in {time.perf_counter() - t0:.0f} s ({where}); "
           f"per-seed values: {args.out / 'sigma_mc.parquet'}")
 
 
