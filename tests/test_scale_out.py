@@ -77,7 +77,8 @@ def test_a_cluster_gives_the_local_artefacts_byte_for_byte(cluster, local, tmp_p
 
 def test_a_pipeline_run_table_sends_the_work_to_its_scheduler(tmp_path):
     """[run] scheduler in pipeline.toml, as --scheduler; a stage run alone in the workspace uses it
-    too; the command line's --workers (a local run) does not undo it, --scheduler replaces it."""
+    too; the command line's --workers (a local run) does not undo it, --scheduler replaces it,
+    --scheduler local runs here."""
     pipe = pipeline(tmp_path / "pipe", '[run]\nscheduler = "tcp://127.0.0.1:9"\nconnect_s = 1')
     work = tmp_path / "work"
     for args in ([], ["--workers", "1"]):
@@ -86,6 +87,10 @@ def test_a_pipeline_run_table_sends_the_work_to_its_scheduler(tmp_path):
         assert "after 1 s" in rc.stderr
     rc = tsid("run", pipe, "--work", work, "--only", "ingest", "--scheduler", "tcp://127.0.0.1:7")
     assert rc.returncode == 2 and "tcp://127.0.0.1:7" in rc.stderr, rc.stderr
+    rc = tsid("run", pipe, "--work", work, "--only", "ingest", "--scheduler", "local")
+    assert rc.returncode == 0, rc.stderr
+    rc = tsid("ingest", "--work", work, "--force")
+    assert rc.returncode == 2 and "tcp://127.0.0.1:9" in rc.stderr, rc.stderr
 
 
 def test_a_killed_worker_has_its_unit_run_again_with_the_same_result(cluster, local, tmp_path):

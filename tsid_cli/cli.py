@@ -53,8 +53,8 @@ DetachOpt = Annotated[bool, typer.Option(
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
 SchedulerOpt = Annotated[str | None, typer.Option(
     "--scheduler", envvar="TSID_SCHEDULER", show_envvar=False,
-    help="Run the work units on the dask.distributed cluster at this address, e.g. tcp://head:8786 (default: this "
-         "machine; TSID_SCHEDULER; a pipeline's \\[run] scheduler); docs/scale.md.")]
+    help="Run the work units on the dask.distributed cluster at this address, e.g. tcp://head:8786; 'local': this "
+         "machine (default: TSID_SCHEDULER, a pipeline's \\[run] scheduler, else this machine); docs/scale.md.")]
 WorkersOpt = Annotated[int | None, typer.Option(
     "--workers", min=1, help="Local worker processes (default: the usable cores, or a pipeline's \\[run] workers).")]
 DEFAULT_WORK = Path("tsid-work")

@@ -31,18 +31,23 @@ from ..errors import TsidError
 from . import progress as progress_
 
 CONNECT_S = 10.0
+LOCAL = "local"  # --scheduler local: this machine, whatever the pipeline's [run] table says
 INSTALL = "pip install 'tsid-cli[cluster]'"
 
 
 @dataclass
 class Executor:
-    """`scheduler`: a dask.distributed scheduler's address (None: this machine); `workers`: local
-    processes (None: the machine's usable cores)."""
+    """`scheduler`: a dask.distributed scheduler's address (None or "local": this machine);
+    `workers`: local processes (None: the machine's usable cores)."""
 
     scheduler: str | None = None
     workers: int | None = None
     timeout_s: float = CONNECT_S
     _client: Any = field(default=None, repr=False, compare=False)
+
+    @property
+    def remote(self) -> bool:
+        return self.scheduler not in (None, LOCAL)
 
     def local_workers(self, cap: int | None = None) -> int:
         """Local processes: this executor's `workers` when set, else the stage's `cap`, else
@@ -61,7 +66,7 @@ class Executor:
         jobs = list(jobs)
         if not jobs:
             return []
-        if self.scheduler:
+        if self.remote:
             return self._dask(fn, jobs, progress, items, returned)
         n = min(self.local_workers(cap), len(jobs))
         if n <= 1:
