@@ -95,13 +95,14 @@ def test_a_pipeline_run_table_sends_the_work_to_its_scheduler(tmp_path):
 
 def test_a_killed_worker_has_its_unit_run_again_with_the_same_result(cluster, local, tmp_path):
     """SIGKILL of the worker running a calibrate fit: the scheduler runs it again on the other
-    (or the restarted) worker, the run succeeds, the artefacts are the clean run's."""
+    (or the restarted) worker, the stage succeeds, its artefacts are the clean run's."""
     from distributed import Client
 
-    _, work = local
-    pipe = pipeline(tmp_path / "pipe")
+    pipe, work = local
+    mine = tmp_path / "work"
+    assert tsid("run", pipe, "--work", mine, "--only", "ingest").returncode == 0
     with Client(cluster.scheduler_address, set_as_default=False) as client:
-        proc = subprocess.Popen([str(TSID), "run", str(pipe), "--work", str(tmp_path / "work"),
+        proc = subprocess.Popen([str(TSID), "run", str(pipe), "--work", str(mine), "--only", "calibrate",
                                  "--scheduler", cluster.scheduler_address],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
@@ -114,7 +115,8 @@ def test_a_killed_worker_has_its_unit_run_again_with_the_same_result(cluster, lo
             if proc.poll() is None:
                 proc.kill()
     assert proc.returncode == 0, err
-    assert artefacts(tmp_path / "work") == artefacts(work)
+    calibrated = {k: v for k, v in artefacts(work).items() if k.split("/")[0] in ("ingest", "calibrate")}
+    assert artefacts(mine) == calibrated
 
 
 def running_unit(client, prefix: str, proc: subprocess.Popen, within_s: float = 300) -> str | None:
@@ -176,8 +178,8 @@ def with_suppressed_kill(proc: subprocess.Popen) -> None:
     proc.wait(timeout=30)
 
 
-def test_an_unreachable_scheduler_is_exit_2_naming_it(local, tmp_path):
-    pipe, _ = local
+def test_an_unreachable_scheduler_is_exit_2_naming_it(tmp_path):
+    pipe = pipeline(tmp_path / "pipe", "[run]\nconnect_s = 1")
     rc = tsid("run", pipe, "--work", tmp_path / "work", "--scheduler", "tcp://127.0.0.1:9")
     assert rc.returncode == 2
     assert "tcp://127.0.0.1:9" in rc.stderr and "cannot connect" in rc.stderr and "Traceback" not in rc.stderr
