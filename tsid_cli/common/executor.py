@@ -100,18 +100,20 @@ class Executor:
 
         client = self.client()
         run = os.urandom(4).hex()
-        futures = [client.submit(_call, fn, job, returned, pure=False, key=f"tsid-{_name(fn)}-{run}-{i}")
-                   for i, job in enumerate(jobs)]
-        index = {f.key: i for i, f in enumerate(futures)}
+        futures: list[Any] = []
         results: list[Any] = [None] * len(jobs)
         try:
+            futures = [client.submit(_call, fn, job, returned, pure=False, key=f"tsid-{_name(fn)}-{run}-{i}")
+                       for i, job in enumerate(jobs)]
+            index = {f.key: i for i, f in enumerate(futures)}
             for f in as_completed(futures, loop=client.loop):
                 results[index[f.key]] = f.result()
                 progress.advance(item=items[index[f.key]] if items else "")
         except BaseException as err:
             with contextlib.suppress(Exception):
                 client.cancel(futures)
-            raise _cluster_error(err, self.scheduler, fn) from None
+            lost = getattr(client, "status", "running") not in ("running", "connecting")
+            raise _cluster_error(err, self.scheduler, fn, lost) from None
         return results
 
 
@@ -176,13 +178,16 @@ def tsid_version() -> str:
     return __version__
 
 
-def _cluster_error(err: BaseException, address: str, fn: Callable) -> BaseException:
-    """What a failed map raises: the unit's own error as it is; a lost scheduler or a unit that
-    kept killing its workers as a `TsidError` naming the address."""
+def _cluster_error(err: BaseException, address: str, fn: Callable, lost: bool = False) -> BaseException:
+    """What a failed map raises: the unit's own error as it is; a lost scheduler (`lost`: the
+    client is no longer connected, whatever it raised) or a unit that kept killing its workers
+    as a `TsidError` naming the address."""
     from asyncio import CancelledError
 
     name = type(err).__name__
-    if isinstance(err, CancelledError) or name in ("FutureCancelledError", "CommClosedError"):
+    if isinstance(err, KeyboardInterrupt):
+        return err
+    if lost or isinstance(err, CancelledError) or name in ("FutureCancelledError", "CommClosedError"):
         return TsidError(f"dask scheduler {address}: the connection was lost while running {_name(fn)} work "
                          "units; nothing of this stage was written")
     if name == "KilledWorker":
