@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -119,7 +120,7 @@ def main(argv=None) -> int:
     results, works = {}, {}
     for mode in ("serial", "pool", "cluster"):
         work = args.out / f"work-{mode}"
-        subprocess.run(["rm", "-rf", str(work)], check=True)
+        shutil.rmtree(work, ignore_errors=True)
         if mode == "cluster":
             with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                               dashboard_address=":0") as cluster:

@@ -59,9 +59,9 @@ class Executor:
             cap: int | None = None, items: Sequence[str] | None = None,
             returned: tuple[type[BaseException], ...] = ()) -> list[Any]:
         """`[fn(*job) for job in jobs]`, run where this executor runs work; `progress` advances
-        per finished job (naming `items[i]`); `cap` is the stage's own `workers` setting, used
-        when the executor has none (a cluster ignores it); exceptions of the `returned` types
-        are results, others raise."""
+        per finished job, and the fit steps a job notes are named `items[i]`; `cap` is the
+        stage's own `workers` setting, used when the executor has none (a cluster ignores it);
+        exceptions of the `returned` types are results, others raise."""
         progress = progress or progress_.current()
         jobs = list(jobs)
         if not jobs:
@@ -69,16 +69,17 @@ class Executor:
         if self.remote:
             return self._dask(fn, jobs, progress, items, returned)
         n = min(self.local_workers(cap), len(jobs))
+        names = list(items) if items else [""] * len(jobs)
         if n <= 1:
             out = []
-            for i, job in enumerate(jobs):
-                out.append(_call(fn, job, returned))
-                progress.advance(item=items[i] if items else "")
+            for job, item in zip(jobs, names, strict=True):
+                out.append(_call(fn, job, returned, item))
+                progress.advance(item=item)
             return out
         from .workers import gather, pool
 
         with pool(n, progress) as running:  # workers die with this process, even on kill -9
-            futures = [running.submit(_call, fn, job, returned) for job in jobs]
+            futures = [running.submit(_call, fn, job, returned, item) for job, item in zip(jobs, names, strict=True)]
             return gather(running, futures, progress)
 
     # -- dask.distributed ---------------------------------------------------------------------
@@ -103,8 +104,8 @@ class Executor:
         futures: list[Any] = []
         results: list[Any] = [None] * len(jobs)
         try:
-            futures = [client.submit(_call, fn, job, returned, pure=False, key=f"tsid-{_name(fn)}-{run}-{i}")
-                       for i, job in enumerate(jobs)]
+            futures = [client.submit(_call, fn, job, returned, items[i] if items else "", pure=False,
+                                     key=f"tsid-{_name(fn)}-{run}-{i}") for i, job in enumerate(jobs)]
             index = {f.key: i for i, f in enumerate(futures)}
             for f in as_completed(futures, loop=client.loop):
                 results[index[f.key]] = f.result()
@@ -117,10 +118,12 @@ class Executor:
         return results
 
 
-def _call(fn: Callable, job: tuple, returned: tuple[type[BaseException], ...]) -> Any:
-    """One work unit; an exception of the `returned` types is its result."""
+def _call(fn: Callable, job: tuple, returned: tuple[type[BaseException], ...], item: str = "") -> Any:
+    """One work unit, its fit steps named `item`; an exception of the `returned` types is its
+    result."""
     try:
-        return fn(*job)
+        with progress_.naming(item) if item else contextlib.nullcontext():
+            return fn(*job)
     except returned as err:
         return err
 

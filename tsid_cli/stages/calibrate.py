@@ -190,13 +190,11 @@ def options(config: dict[str, Any]) -> dict[str, Any]:
     return check(STAGE_NAME, config)
 
 
-def fit_flight(data, catalog, per_segment: tuple, name: str):
+def fit_flight(data, catalog, per_segment: tuple):
     """One flight's compatibility fit (a work unit: runs wherever the run's executor sends it)."""
     from ..calibrate import compat
-    from ..common import progress
 
-    with progress.naming(name):
-        return compat.fit(data, catalog, per_segment=per_segment)
+    return compat.fit(data, catalog, per_segment=per_segment)
 
 
 def run(ctx: StageContext) -> None:
@@ -234,7 +232,7 @@ def run(ctx: StageContext) -> None:
         parts = [datas[n] for n in chosen]
         pooled = pooled_data = compat.concat(parts, chosen)
         ctx.progress.task(f"pooled fit of {len(chosen)} flights", 1)
-        res = pooled_res = executor.current().map(fit_flight, [(pooled, shared, per, "pooled")], ctx.progress,
+        res = pooled_res = executor.current().map(fit_flight, [(pooled, shared, per)], ctx.progress,
                                                   items=["pooled"])[0]
         report.update(fit_flights=chosen, iterations=res.iterations, converged=res.converged,
                       warnings=res.warnings, input_noise=res.input_noise, errors=res.errors(),
@@ -257,7 +255,7 @@ def run(ctx: StageContext) -> None:
     catalogs = {name: compat.catalog(tuple(cfg["outputs"]), set() if cfg["pool"] else free,
                                      values=values[name] if cfg["pool"] else None, skews=skews,
                                      position_error=cfg["position_error"]) for name in todo}
-    done = executor.current().map(fit_flight, [(datas[n], catalogs[n], per, n) for n in todo], ctx.progress,
+    done = executor.current().map(fit_flight, [(datas[n], catalogs[n], per) for n in todo], ctx.progress,
                                   items=todo)
     for name, res in zip(todo, done, strict=True):
         if not cfg["pool"]:

@@ -121,22 +121,13 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
                         artefacts=found, makes=STAGE.patterns())
 
 
-def identify_group(group, base, data, names: list[str], library, settings, moves):
-    """One increment group's estimate on its fixed basic model (a work unit)."""
-    from ..common import progress
-    from ..diagnose.increments import identify
-
-    with progress.naming(group.name):
-        return identify(group, base, data, names, library, settings, moves)
-
-
 def run(ctx: StageContext) -> None:
     import pandas as pd
 
     from ..common import executor
     from ..diagnose.build import Data
     from ..diagnose.fit import Settings
-    from ..diagnose.increments import load_increments, with_group
+    from ..diagnose.increments import identify, load_increments, with_group
     from ..model import load_model
     from .point_identify import calibration_moves, load_segments, segment_table, select
 
@@ -180,7 +171,7 @@ def run(ctx: StageContext) -> None:
         jobs.append((g, base, data, names, library, settings, calibration_moves(sel, segments)))
         chosen.append(names)
     ctx.progress.task("increment groups", len(groups))
-    results = executor.current().map(identify_group, jobs, ctx.progress, items=[g.name for g in groups])
+    results = executor.current().map(identify, jobs, ctx.progress, items=[g.name for g in groups])
     for g, names, res in zip(groups, chosen, results, strict=True):
         for n in res.notes:
             ctx.warn(f"{g.name}: {n}")
