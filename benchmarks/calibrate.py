@@ -1,22 +1,27 @@
 """Benchmark of `tsid calibrate`: the pooled flight-path reconstruction over the sample campaign.
 
-Ingests sample_logs/ (12 logs) into a temporary workspace and runs the calibrate stage with the
-Transall pipeline's settings (figures off) twice in this process: with the reconstruction's
-outputs handed to the estimator as distinct rows (oem.Rows: a perturbed initial state is
-integrated and differenced for its own segment only), and as the baseline, expanded to the dense
-[members, segments, samples, outputs] batch every member used to get. Prints wall and CPU
-seconds of each, the ratio, and whether compatibility.json is byte-identical.
+Ingests sample_logs/ into temporary workspaces and runs the calibrate stage with the Transall
+pipeline's settings (figures off) three times in this process: as it runs by default (compiled
+backend, the reconstruction's outputs handed to the estimator as distinct rows, oem.Rows: a
+perturbed initial state is integrated and differenced for its own segment only), on the numpy
+backend (TSID_BACKEND=numpy: the reconstruction integrated by dynamics.integrate), and on numpy
+with the rows expanded to the dense [members, segments, samples, outputs] batch every member used
+to get. The compiled kernel is compiled (or loaded) before the clock starts. Prints wall and CPU
+seconds of each (CPU of this process: the stage's worker processes are not in it), the ratios
+against the default, and whether compatibility.json is byte-identical.
 
     .venv/bin/python benchmarks/calibrate.py
 """
 
 from __future__ import annotations
 
-import shutil
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -46,25 +51,29 @@ def main() -> None:
         y, bad = rows_simulate(self, theta)
         return y.dense(), bad
 
-    with tempfile.TemporaryDirectory() as tmp:
-        a, b = Workspace(Path(tmp) / "rows"), Workspace(Path(tmp) / "dense")
-        run(a, ingest, {**cfg["ingest"], "logs": logs})
-        shutil.copytree(a.stage_dir("ingest"), b.stage_dir("ingest"))
-        shutil.copy(a.manifest_path("ingest"), b.manifest_path("ingest"))
-        wall_rows, cpu_rows = run(a, calibrate, cal)
-        compat.Reconstruction.simulate = dense_simulate
-        try:
-            wall_dense, cpu_dense = run(b, calibrate, cal)
-        finally:
-            compat.Reconstruction.simulate = rows_simulate
-        same = (a.stage_dir("calibrate") / "compatibility.json").read_bytes() == \
-            (b.stage_dir("calibrate") / "compatibility.json").read_bytes()
-    print(f"calibrate, {len(logs)} logs, pooled, figures off")
-    print(f"  rows (default)    {wall_rows:7.1f} s wall {cpu_rows:7.1f} s CPU")
-    print(f"  dense (baseline)  {wall_dense:7.1f} s wall {cpu_dense:7.1f} s CPU")
-    print(f"  speed-up {wall_dense / wall_rows:.2f}x wall, {cpu_dense / cpu_rows:.2f}x CPU; "
-          f"compatibility.json {'byte-identical' if same else 'DIFFERS'}")
+    from tsid_cli.calibrate import kernel
 
+    kernel.integrate(np.zeros((1, 2, 6)), np.zeros((1, 7)), 0.02)        # compiled or loaded, untimed
+    times, out = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in ("compiled", "numpy", "numpy, dense"):
+            w = Workspace(Path(tmp) / case.replace(", ", "-"))
+            run(w, ingest, {**cfg["ingest"], "logs": logs})
+            os.environ["TSID_BACKEND"] = case.split(",")[0]
+            if "dense" in case:
+                compat.Reconstruction.simulate = dense_simulate
+            try:
+                times[case] = run(w, calibrate, cal)
+            finally:
+                compat.Reconstruction.simulate = rows_simulate
+                os.environ.pop("TSID_BACKEND")
+            out[case] = (w.stage_dir("calibrate") / "compatibility.json").read_bytes()
+    print(f"calibrate, {len(logs)} logs, pooled, figures off, {os.environ.get('TSID_WORKERS', 'default')} workers")
+    wall0, cpu0 = times["compiled"]
+    for case, (wall, cpu) in times.items():
+        same = "byte-identical" if out[case] == out["compiled"] else "DIFFERS"
+        print(f"  {case:14s} {wall:7.1f} s wall {cpu:7.1f} s CPU   {wall / wall0:5.2f}x wall "
+              f"{cpu / cpu0:5.2f}x CPU of the default   compatibility.json {same}")
 
 if __name__ == "__main__":
     main()

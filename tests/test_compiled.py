@@ -13,6 +13,7 @@ are cached on disk by the hash of their source.
 from __future__ import annotations
 
 import gc
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -216,10 +217,21 @@ def test_the_backend_switch_for_both_kinds(monkeypatch):
         '"x2"\nx2 =', '"delay(lagged + x1, 0.1)"\nx2 =', 1)
     assert "delay() inside" in compiled.unsupported(spec_from_text(nested))
     truth = ROOT / "pipelines" / "transall" / "truth.toml"
-    assert load_model(truth).system.kernel is None                     # numpy is the default
+    monkeypatch.delenv("TSID_BACKEND", raising=False)
+    assert load_model(truth).backend == "compiled"                     # the default
+    monkeypatch.setenv("TSID_BACKEND", "numpy")
+    assert load_model(truth).system.kernel is None
     asked = EVERY_OP.format(method="rk4", hold="linear").replace('input_hold = "linear"',
                                                                    'input_hold = "linear"\nbackend = "compiled"')
-    assert model_from_text(asked).backend == "compiled"
+    assert model_from_text(asked).backend == "compiled"                # the file's word beats the environment
+    monkeypatch.delenv("TSID_BACKEND")
+    monkeypatch.setattr(compiled, "available", lambda: False)         # numba not installed:
+    monkeypatch.setitem(sys.modules, "numba", None)
+    assert load_model(truth).backend == "numpy"                        # the default falls back,
+    with pytest.raises(TsidError, match="needs numba"):                # a file asking for it is told why
+        m = model_from_text(asked)
+        m.simulate(m.theta0, m.prepare(flight_segments(m, [30], 0.02, 1)))
+    monkeypatch.undo()
     monkeypatch.setenv("TSID_BACKEND", "compiled")
     assert load_model(truth).backend == "compiled"
     assert load_model(truth).use_backend("numpy").backend == "numpy"

@@ -4,4 +4,4 @@ Staged pipeline (ingest, calibrate, trim, point-identify, ...) over a workspace 
 README.md and docs/. Numerics live in pure modules; `tsid_cli.cli` is the thin command layer.
 """
 
-__version__ = "0.7.0"
+__version__ = "0.8.0"

@@ -43,6 +43,7 @@ import numpy as np
 from ..common.physics import G
 from ..common.signals import shift
 from ..estimation.oem import Rows
+from ..model.compiled import available, chosen
 
 if TYPE_CHECKING:
     from .sensor_errors import Param
@@ -277,7 +278,14 @@ class Reconstruction:
 
     def integrate(self, u: np.ndarray, x0: np.ndarray, seg: np.ndarray | None = None) -> np.ndarray:
         """States [N, 7, M] from x0 [M, 7] under inputs u [N, 6, M] (RK4, inputs linear in a step)
-        of members in segments seg [M] (needed with earth terms, which are linear in a step too)."""
+        of members in segments seg [M] (needed with earth terms, which are linear in a step too):
+        compiled (kernel.py) unless TSID_BACKEND = "numpy" or numba is missing."""
+        if compiled_backend():
+            from .kernel import integrate as compiled_integrate
+
+            env = None if self.data.earth is None else self.data.earth[seg]
+            X = compiled_integrate(u.transpose(2, 0, 1), x0, self.data.dt, env)
+            return X.transpose(1, 2, 0)
         from ..dynamics.integrate import integrate
 
         u_mid = 0.5 * (u[1:] + u[:-1])
@@ -383,6 +391,12 @@ class Reconstruction:
 
 
 _SENSOR = {"v_tas": "pitot", "alpha": "alpha", "beta": "beta"}
+
+
+def compiled_backend() -> bool:
+    """True when the reconstruction integrates on the compiled backend (kernel.py): the
+    environment's backend (TSID_BACKEND, default compiled) and numba installed."""
+    return chosen() == "compiled" and available()
 
 
 def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:

@@ -23,7 +23,8 @@ differentiates the expression trees symbolically; the tangents are integrated wi
 i.e. the derivative of the discrete simulation, in a second kernel compiled and cached the same
 way.
 `backend(spec)` is the backend a model asks for: `options.backend` of the file, else the
-`TSID_BACKEND` environment variable, else "numpy"; `wanted(spec)` whether it gets it.
+`TSID_BACKEND` environment variable, else "compiled" (`DEFAULT`); `wanted(spec)` whether it gets
+it (without numba installed, only where asked for, which then fails naming the install).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from ..common.expr import COMPARE, Node, fold, substitute, walk
 from ..errors import TsidError
 from .spec import BACKENDS, Spec
 
+DEFAULT = "compiled"  # the backend of a model that names none, without TSID_BACKEND
 DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
 
 VERSION = "3"        # bump when the generated code changes meaning: new cache keys
@@ -162,25 +164,35 @@ def _dinterp2(xg, yg, z, x, y, wrt_y):
 
 
 def backend(spec: Spec) -> str:
-    """The backend the model asks for: options.backend, else TSID_BACKEND, else 'numpy'."""
-    b = spec.options.get("backend")
-    if b is None:
-        b = os.environ.get("TSID_BACKEND", "").strip() or "numpy"
-        if b not in BACKENDS:
-            raise TsidError(f"TSID_BACKEND = {b!r}: expected one of {', '.join(map(repr, BACKENDS))}")
+    """The backend the model asks for: options.backend, else TSID_BACKEND, else 'compiled'."""
+    return spec.options.get("backend") or chosen()
+
+
+def chosen() -> str:
+    """The backend the environment asks for: TSID_BACKEND, else 'compiled' (also for code
+    without a model file: calibrate's reconstruction)."""
+    b = os.environ.get("TSID_BACKEND", "").strip() or DEFAULT
+    if b not in BACKENDS:
+        raise TsidError(f"TSID_BACKEND = {b!r}: expected one of {', '.join(map(repr, BACKENDS))}")
     return b
 
 
+def available() -> bool:
+    """True when numba can be imported (looked up, not imported)."""
+    return importlib.util.find_spec("numba") is not None
+
+
 def wanted(spec: Spec) -> bool:
-    """True when the model runs on the compiled backend: asked for (`backend`) and supported. A
-    file asking for it (options.backend) that it cannot serve is an error; the environment's
-    TSID_BACKEND is a preference, so such a model stays on numpy."""
+    """True when the model runs on the compiled backend: asked for (`backend`, the default) and
+    supported. A file asking for it (options.backend) that it cannot serve is an error; the
+    environment's TSID_BACKEND and the default are preferences, so such a model stays on numpy
+    (as every model does where numba is not installed and nobody asked for it)."""
     if backend(spec) != "compiled":
         return False
     why = unsupported(spec)
-    if why is None:
+    if why is None and (available() or spec.options.get("backend") or os.environ.get("TSID_BACKEND", "").strip()):
         return True
-    if spec.options.get("backend") == "compiled":
+    if why is not None and spec.options.get("backend") == "compiled":
         raise TsidError(f"{spec.path}: [options] backend = 'compiled' does not support {why}; "
                         "use backend = 'numpy'")
     return False
@@ -638,7 +650,7 @@ class Kernel:
             try:
                 import numba  # noqa: F401
             except ImportError:
-                raise TsidError("the compiled backend needs numba: pip install 'tsid-cli[fast]' "
+                raise TsidError("the compiled backend needs numba (a dependency of tsid-cli): pip install numba "
                                 "(or set options.backend / TSID_BACKEND to 'numpy')") from None
             self._mod = _load(self.source)
         return self._mod

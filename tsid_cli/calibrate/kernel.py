@@ -1,0 +1,134 @@
+"""The reconstruction's integration as compiled code (numba): the compiled backend of calibrate.
+
+`integrate(u [M, N, 6], x0 [M, 7], dt s, env [M, N, 6] | None) -> X [M, N, 7]` integrates the
+flight-path reconstruction's kinematics (reconstruction.kinematics, or earth.kinematics when the
+earth terms env are given) of M members with classical RK4, inputs and earth terms linear over a
+step, in the operation order of the numpy path (dynamics.integrate), so the two agree to rounding
+(tests/test_calibrate_kernel.py). States u v w (m/s) phi theta psi (rad) h (m); inputs ax ay az
+(m/s^2) p q r (rad/s); earth terms as earth.environment. Members run in `compiled.threads()`
+threads (the code releases the GIL). Compiled once per machine into numba's cache.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from numba import njit
+
+from ..common.physics import G
+from ..model.compiled import threads
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _flat(x, a, out):
+    u, v, w, phi, th = x[0], x[1], x[2], x[3], x[4]
+    ax, ay, az, p, q, r = a[0], a[1], a[2], a[3], a[4], a[5]
+    sphi, cphi, sth, cth = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th)
+    qr = q * sphi + r * cphi
+    out[0] = r * v - q * w - G * sth + ax
+    out[1] = p * w - r * u + G * cth * sphi + ay
+    out[2] = q * u - p * v + G * cth * cphi + az
+    out[3] = p + qr * sth / cth
+    out[4] = q * cphi - r * sphi
+    out[5] = qr / cth
+    out[6] = u * sth - (v * sphi + w * cphi) * cth
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _round(x, a, e, out):
+    u, v, w, phi, th, psi = x[0], x[1], x[2], x[3], x[4], x[5]
+    g = e[0]
+    sf, cf, st, ct, sp, cp = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th), np.sin(psi), np.cos(psi)
+    c00, c01, c02 = ct * cp, ct * sp, -st
+    c10, c11, c12 = sf * st * cp - cf * sp, sf * st * sp + cf * cp, sf * ct
+    c20, c21, c22 = cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct
+    vn0 = c00 * u + c10 * v + c20 * w
+    vn1 = c01 * u + c11 * v + c21 * w
+    en0, en1, en2 = vn1 * e[4], -vn0 * e[3], -vn1 * e[4] * e[5]
+    ie0 = c00 * e[1] + c01 * 0.0 + c02 * e[2]
+    ie1 = c10 * e[1] + c11 * 0.0 + c12 * e[2]
+    ie2 = c20 * e[1] + c21 * 0.0 + c22 * e[2]
+    p = a[3] - ie0 - (c00 * en0 + c01 * en1 + c02 * en2)
+    q = a[4] - ie1 - (c10 * en0 + c11 * en1 + c12 * en2)
+    r = a[5] - ie2 - (c20 * en0 + c21 * en1 + c22 * en2)
+    w0, w1, w2 = a[3] + ie0, a[4] + ie1, a[5] + ie2
+    out[0] = a[0] - g * st - (w1 * w - w2 * v)
+    out[1] = a[1] + g * ct * sf - (w2 * u - w0 * w)
+    out[2] = a[2] + g * ct * cf - (w0 * v - w1 * u)
+    qr = q * sf + r * cf
+    out[3] = p + qr * st / ct
+    out[4] = q * cf - r * sf
+    out[5] = qr / ct
+    out[6] = u * st - (v * sf + w * cf) * ct
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _run(u, x0, env, dt, X):
+    M, N = u.shape[0], u.shape[1]
+    earth = env.shape[0] > 0
+    h, h2, h6 = dt, 0.5 * dt, dt / 6.0
+    x = np.empty(7)
+    xs = np.empty(7)
+    k1, k2, k3, k4 = np.empty(7), np.empty(7), np.empty(7), np.empty(7)
+    am = np.empty(6)
+    em = np.empty(6)
+    for m in range(M):
+        for j in range(7):
+            x[j] = x0[m, j]
+            X[m, 0, j] = x[j]
+        for k in range(N - 1):
+            a0, a1 = u[m, k], u[m, k + 1]
+            for j in range(6):
+                am[j] = 0.5 * (a1[j] + a0[j])
+            if earth:
+                e0, e1 = env[m, k], env[m, k + 1]
+                for j in range(6):
+                    em[j] = 0.5 * (e1[j] + e0[j])
+                _round(x, a0, e0, k1)
+            else:
+                _flat(x, a0, k1)
+            for j in range(7):
+                xs[j] = x[j] + h2 * k1[j]
+            if earth:
+                _round(xs, am, em, k2)
+            else:
+                _flat(xs, am, k2)
+            for j in range(7):
+                xs[j] = x[j] + h2 * k2[j]
+            if earth:
+                _round(xs, am, em, k3)
+            else:
+                _flat(xs, am, k3)
+            for j in range(7):
+                xs[j] = x[j] + h * k3[j]
+            if earth:
+                _round(xs, a1, e1, k4)
+            else:
+                _flat(xs, a1, k4)
+            for j in range(7):
+                x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])
+                X[m, k + 1, j] = x[j]
+
+
+def integrate(u: np.ndarray, x0: np.ndarray, dt: float, env: np.ndarray | None = None) -> np.ndarray:
+    """States [M, N, 7] of M members from x0 [M, 7] under inputs u [M, N, 6] (and earth terms
+    env [M, N, 6]); see the module docstring."""
+    u = np.ascontiguousarray(u, dtype=float)
+    x0 = np.ascontiguousarray(x0, dtype=float)
+    env = np.zeros((0, 0, 6)) if env is None else np.ascontiguousarray(env, dtype=float)
+    M, N = u.shape[0], u.shape[1]
+    X = np.empty((M, N, 7))
+    parts = min(threads(), M)
+    if parts < 2 or M < 8:
+        _run(u, x0, env, float(dt), X)
+        return X
+    cuts = np.linspace(0, M, parts + 1).round().astype(int)
+
+    def part(i):
+        a, b = cuts[i], cuts[i + 1]
+        _run(u[a:b], x0[a:b], env[a:b] if env.shape[0] else env, float(dt), X[a:b])
+
+    with ThreadPoolExecutor(parts) as pool:
+        list(pool.map(part, range(len(cuts) - 1)))
+    return X
