@@ -3,8 +3,9 @@ plain scipy implementation of the same fits run in the same process (benchmarks/
 solve_ivp inside least_squares).
 
 Both start from the same values (HFB-320: the README's; ATTAS: tsid's equation-error values).
-Prints per case: tsid wall time (best of 3 fits), iterations, largest relative deviation from the
-published values; the baseline's wall time, model evaluations, deviation (relative, and in
+Prints per case: tsid wall time (best of 3 fits) on the default (compiled) backend and on the
+numpy backend, with the largest difference of their estimates, iterations, largest relative
+deviation from the published values; the baseline's wall time, model evaluations, deviation (relative, and in
 Cramer-Rao sigmas from tsid's estimate); the speed ratio.
 Usage: python benchmarks/oem_real.py [--cases tc3,tc11,hfb320] [--skip-baseline]
 """
@@ -65,12 +66,18 @@ def tsid_case(key: str, work: Path):
         ee = run_fit(model, data, dataclasses.replace(options, start="equation-error"), flights, segments=segs)
         start = ee.equation_error
     options = dataclasses.replace(options, values=dict(zip(model.param_names, start.tolist(), strict=True)))
-    best, fit = np.inf, None
-    for _ in range(3):
-        t0 = time.perf_counter()
-        fit = run_fit(model, data, options, flights)
-        best = min(best, time.perf_counter() - t0)
-    return model, fit, best, start
+    best, fits = {}, {}
+    for backend in (model.backend, "numpy"):
+        model.use_backend(backend)
+        run_fit(model, data, options, flights)                  # kernel compiled or loaded, untimed
+        best[backend] = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fits[backend] = run_fit(model, data, options, flights)
+            best[backend] = min(best[backend], time.perf_counter() - t0)
+    first = next(iter(fits))
+    diff = float(np.max(np.abs(fits[first].result.value - fits["numpy"].result.value) / fits["numpy"].result.std))
+    return model, fits[first], best, start, diff
 
 
 def baseline_case(key: str, start: np.ndarray):
@@ -89,13 +96,16 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for key in args.cases.split(","):
-            model, fit, secs, start = tsid_case(key, Path(tmp))
+            model, fit, times, start, diff = tsid_case(key, Path(tmp))
+            secs = next(iter(times.values()))
             ref = np.array(PUBLISHED[key])
             r = fit.result
             dev = float(np.max(np.abs(r.value[: len(ref)] / ref - 1)))
-            row = {"case": key, "tsid_s": secs, "iterations": r.iterations, "dev": dev, "det_r": r.det_r}
-            print(f"{key}: tsid {secs:.3f} s, {r.iterations} iterations, det R {r.det_r:.6g}, "
-                  f"max rel. deviation from published {dev:.1e}", flush=True)
+            row = {"case": key, "tsid_s": secs, "numpy_s": times["numpy"], "iterations": r.iterations, "dev": dev,
+                   "det_r": r.det_r}
+            print(f"{key}: tsid {secs:.3f} s on {next(iter(times))}, {times['numpy']:.3f} s on numpy "
+                  f"({times['numpy'] / secs:.1f}x; estimates {diff:.1e} sigma apart), {r.iterations} iterations, "
+                  f"det R {r.det_r:.6g}, max rel. deviation from published {dev:.1e}", flush=True)
             if not args.skip_baseline:
                 b = baseline_case(key, start)
                 bref = np.array(HFB_TIGHT) if key == "hfb320" else ref
@@ -109,12 +119,12 @@ def main() -> None:
                       f"{sig:.2f} sigma from tsid's estimate, ratio {b['seconds'] / secs:.0f}x", flush=True)
             rows.append(row)
     print()
-    head = f"{'case':8s} {'tsid s':>8s} {'iter':>5s} {'dev':>8s}"
+    head = f"{'case':8s} {'tsid s':>8s} {'numpy s':>8s} {'iter':>5s} {'dev':>8s}"
     if not args.skip_baseline:
         head += f" {'scipy s':>9s} {'evals':>6s} {'dev':>8s} {'sigma':>6s} {'speed-up':>9s}"
     print(head)
     for r in rows:
-        line = f"{r['case']:8s} {r['tsid_s']:8.3f} {r['iterations']:5d} {r['dev']:8.1e}"
+        line = f"{r['case']:8s} {r['tsid_s']:8.3f} {r['numpy_s']:8.3f} {r['iterations']:5d} {r['dev']:8.1e}"
         if "base_s" in r:
             line += (f" {r['base_s']:9.1f} {r['base_evals']:6d} {r['base_dev']:8.1e} {r['base_sigma']:6.2f}"
                      f" {r['base_s'] / r['tsid_s']:8.0f}x")

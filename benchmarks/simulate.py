@@ -1,9 +1,11 @@
 """Benchmark of `tsid simulate`: simulated seconds per wall second for the default campaign.
 
 Flies pipelines/transall/campaign.toml (default subset: every test type, ~4900 s of flight) into a
-temporary folder and prints the wall time per phase and simulated seconds per wall second. Baseline
-in the same run: the same tests integrated one engine call per test (the first `--baseline N`,
-default 6) against the one batched call, as integration seconds per simulated second.
+temporary folder, on the default (compiled) backend and on the numpy backend (the truth model's
+kernel compiled or loaded before the clock starts), and prints the wall time per phase, simulated
+seconds per wall second and the ratio of the two. Baseline in the same run: the same tests
+integrated one engine call per test (the first `--baseline N`, default 6) against the one batched
+call, as integration seconds per simulated second.
 
     .venv/bin/python benchmarks/simulate.py [--baseline N]
 """
@@ -11,6 +13,7 @@ default 6) against the one batched call, as integration seconds per simulated se
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -29,17 +32,28 @@ def main() -> None:
     ap.add_argument("--baseline", type=int, default=6, help="tests integrated one by one for the baseline")
     args = ap.parse_args()
     campaign = ROOT / "pipelines" / "transall" / "campaign.toml"
-    with tempfile.TemporaryDirectory() as tmp:
-        s = simulate_campaign(campaign, Path(tmp) / "out")
+    camp = C.load_campaign(campaign)
+    load_model(camp.truth).compile()                              # the kernel compiled or loaded, untimed
+    runs = {}
+    for backend in ("compiled", "numpy"):
+        os.environ["TSID_BACKEND"] = backend
+        with tempfile.TemporaryDirectory() as tmp:
+            runs[backend] = simulate_campaign(campaign, Path(tmp) / "out")
+        os.environ.pop("TSID_BACKEND")
+    s = runs["compiled"]
     print(f"default campaign: {len(s['tests'])} tests, {s['simulated_s']:.0f} s simulated at 50 Hz")
+    print(f"  {'phase':22s} {'compiled':>9s} {'numpy':>9s}")
     for k, v in s["phases_s"].items():
-        print(f"  {k:22s} {v:8.2f} s")
-    print(f"  {'total wall':22s} {s['wall_s']:8.2f} s")
-    print(f"simulated s per wall s (whole pipeline, incl. CSV and sidecars): {s['sim_s_per_wall_s']:.1f}")
+        print(f"  {k:22s} {v:8.2f}s {runs['numpy']['phases_s'][k]:8.2f}s")
+    print(f"  {'total wall':22s} {s['wall_s']:8.2f}s {runs['numpy']['wall_s']:8.2f}s")
+    for backend, r in runs.items():
+        print(f"{backend}: simulated s per wall s (whole pipeline, incl. CSV and sidecars): "
+              f"{r['sim_s_per_wall_s']:.1f}")
+    print(f"compiled / numpy speed ratio: whole {runs['numpy']['wall_s'] / s['wall_s']:.2f}x, integration "
+          f"{runs['numpy']['phases_s']['integrate_s'] / s['phases_s']['integrate_s']:.2f}x")
     batched = s["phases_s"]["integrate_s"] / s["simulated_s"]
     print(f"batched integration: {1 / batched:.1f} simulated s per wall s ({len(s['tests'])} tests in one call)")
 
-    camp = C.load_campaign(campaign)
     model = load_model(camp.truth)
     theta = model.theta0
     tests = [t for t in camp.tests if t.kind == "sysid"][: args.baseline]

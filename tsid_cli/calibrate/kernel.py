@@ -5,7 +5,7 @@ flight-path reconstruction's kinematics (reconstruction.kinematics, or earth.kin
 earth terms env are given) of M members with classical RK4, inputs and earth terms linear over a
 step, in the operation order of the numpy path (dynamics.integrate), so the two agree to rounding
 (tests/test_calibrate_kernel.py). States u v w (m/s) phi theta psi (rad) h (m); inputs ax ay az
-(m/s^2) p q r (rad/s); earth terms as earth.environment. Members run in `compiled.threads()`
+(m/s^2) p q r (rad/s); earth terms as earth.environment. Members run in `kernel_threads()`
 threads (the code releases the GIL). Compiled once per machine into numba's cache.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from ..common.physics import G
-from ..model.compiled import threads
+from ..model import kernel_threads
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -119,7 +119,7 @@ def integrate(u: np.ndarray, x0: np.ndarray, dt: float, env: np.ndarray | None =
     env = np.zeros((0, 0, 6)) if env is None else np.ascontiguousarray(env, dtype=float)
     M, N = u.shape[0], u.shape[1]
     X = np.empty((M, N, 7))
-    parts = min(threads(), M)
+    parts = min(kernel_threads(), M)
     if parts < 2 or M < 8:
         _run(u, x0, env, float(dt), X)
         return X

@@ -43,7 +43,7 @@ import numpy as np
 from ..common.physics import G
 from ..common.signals import shift
 from ..estimation.oem import Rows
-from ..model.compiled import available, chosen
+from ..model import compiled_by_default
 
 if TYPE_CHECKING:
     from .sensor_errors import Param
@@ -280,7 +280,7 @@ class Reconstruction:
         """States [N, 7, M] from x0 [M, 7] under inputs u [N, 6, M] (RK4, inputs linear in a step)
         of members in segments seg [M] (needed with earth terms, which are linear in a step too):
         compiled (kernel.py) unless TSID_BACKEND = "numpy" or numba is missing."""
-        if compiled_backend():
+        if compiled_by_default():
             from .kernel import integrate as compiled_integrate
 
             env = None if self.data.earth is None else self.data.earth[seg]
@@ -391,12 +391,6 @@ class Reconstruction:
 
 
 _SENSOR = {"v_tas": "pitot", "alpha": "alpha", "beta": "beta"}
-
-
-def compiled_backend() -> bool:
-    """True when the reconstruction integrates on the compiled backend (kernel.py): the
-    environment's backend (TSID_BACKEND, default compiled) and numba installed."""
-    return chosen() == "compiled" and available()
 
 
 def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:

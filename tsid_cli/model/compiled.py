@@ -182,6 +182,12 @@ def available() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
+def environment_wants() -> bool:
+    """True when code without a model file (calibrate's reconstruction) runs compiled: the
+    environment's backend (`chosen`) is 'compiled' and numba is installed."""
+    return chosen() == "compiled" and available()
+
+
 def wanted(spec: Spec) -> bool:
     """True when the model runs on the compiled backend: asked for (`backend`, the default) and
     supported. A file asking for it (options.backend) that it cannot serve is an error; the

@@ -325,6 +325,15 @@ class Model:
             self.system.kernel = Kernel(self.spec, self.system)
         return self
 
+    def compile(self) -> Model:
+        """Compile the kernel that integrates this model (or load it from the disk cache) now
+        rather than at the first simulation; nothing on the numpy backend or where the exact
+        affine recurrence integrates the model. Returns the model."""
+        s = self.system
+        if s.kernel is not None and not (s.linear_fast_path and s.affine is not None and s._linear_ok is not False):
+            s.kernel.module()
+        return self
+
     def sensitivities(self, theta, data: Prepared, cols, x0=None, dx0=None):
         """Outputs and their exact derivatives for one parameter vector, or None where this model
         has none (numpy backend, or the affine fast path integrates it).
