@@ -4,9 +4,10 @@ per-member Python loop of the same equations (scalar math, RK4, same inputs), in
 Two loops of the same equations are timed: one in plain Python float math (the fastest a
 per-member Python loop gets) and one with numpy vectors per member (3-vectors, np.cross, a
 linear solve for the rotational equations). Both are checked to reproduce the engine's trajectory
-before they are timed. Prints, for batch sizes 1, 64, 256, 1024: engine seconds, member-steps/s,
-microseconds per member-step, and the ratio of each loop's cost per member-step to the engine's.
-Target: ratio >= 50 at batch >= 256.
+before they are timed (against the numpy engine). Prints, for batch sizes 1, 64, 256, 1024: the
+numpy engine's and the compiled backend's microseconds per member-step, their ratio, and the
+ratio of each loop's cost per member-step to the compiled engine's. Targets: at most 0.3 us per
+member-step at batch >= 256, at most 50 us at batch 1.
 
 Then the backend comparison, each as a ratio against the numpy backend in the same process: the
 HFB-320 state-space model (nonlinear: the generic integration) simulated by the numpy runtime and
@@ -380,7 +381,7 @@ def six_dof_numba(steps: int) -> None:
     from tsid_cli.model import model_from_text
 
     dt, n = 0.02, steps + 1
-    m = model_from_text(MODEL, "bench.toml")
+    m = model_from_text(MODEL, "bench.toml").use_backend("numpy")
     data = m.prepare([inputs(n, dt)])
     W = np.ascontiguousarray(data.E[0])
     x0 = m.initial_state(m.theta0, data)[0, 0]
@@ -573,7 +574,7 @@ def main() -> None:
                     "files on both backends")
     args = ap.parse_args()
     dt, n = 0.02, args.steps + 1
-    m = model_from_text(MODEL, "bench.toml")
+    m = model_from_text(MODEL, "bench.toml").use_backend("numpy")
     data = m.prepare([inputs(n, dt)])
     W = [list(row) for row in data.E[0]]
     P = dict(zip(m.param_names, m.theta0.tolist(), strict=True))
@@ -601,20 +602,26 @@ def main() -> None:
     print(f"6-DoF aircraft model, RK4, {n - 1} steps, same equations checked to {max(err, err_np):.1e}")
     print(f"plain Python loop, float math:   {loop_cost * 1e6:8.1f} us/member-step ({1 / loop_cost:,.0f}/s)")
     print(f"plain Python loop, numpy vectors: {np_cost * 1e6:8.1f} us/member-step ({1 / np_cost:,.0f}/s)")
-    print(f"{'batch':>6} {'seconds':>9} {'member-steps/s':>15} {'us/member-step':>15} "
-          f"{'float-loop/engine':>18} {'numpy-loop/engine':>18}")
+    mc = model_from_text(MODEL, "bench.toml").use_backend("compiled")
+    mc.simulate(m.theta0, data, detail=False)                     # the kernel compiled or loaded, untimed
+    print(f"{'batch':>6} {'numpy us/member-step':>21} {'compiled us/member-step':>24} {'numpy/compiled':>15} "
+          f"{'float-loop/compiled':>20} {'numpy-loop/compiled':>20}")
     rng = np.random.default_rng(0)
+    per = {}
     for B in (1, 64, 256, 1024):
         theta = m.theta0 * (1 + 0.05 * rng.standard_normal((B, len(m.theta0))))
-        m.simulate(theta[:1], data, detail=False)
-        reps = 3 if B <= 256 else 1
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            m.simulate(theta, data, detail=False)
-        sec = (time.perf_counter() - t0) / reps
-        per = sec / (B * (n - 1))
-        print(f"{B:>6} {sec:>9.3f} {1 / per:>15,.0f} {per * 1e6:>15.2f} {loop_cost / per:>18.1f} "
-              f"{np_cost / per:>18.1f}")
+        for name, model in (("numpy", m), ("compiled", mc)):
+            model.simulate(theta[:1], data, detail=False)
+            reps = 3 if B <= 256 else 1
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                model.simulate(theta, data, detail=False)
+            per[name, B] = (time.perf_counter() - t0) / reps / (B * (n - 1))
+        c = per["compiled", B]
+        print(f"{B:>6} {per['numpy', B] * 1e6:>21.2f} {c * 1e6:>24.2f} {per['numpy', B] / c:>15.1f} "
+              f"{loop_cost / c:>20.1f} {np_cost / c:>20.1f}")
+    print(f"targets: at most 0.3 us per member-step at batch >= 256 (compiled {per['compiled', 256] * 1e6:.2f}, "
+          f"{per['compiled', 1024] * 1e6:.2f}), at most 50 us at batch 1 (compiled {per['compiled', 1] * 1e6:.2f})")
     if not args.no_backends:
         backends(args.steps)
     if args.transall:

@@ -207,6 +207,30 @@ def test_every_aircraft_model_agrees_with_numpy(label, text):
     assert compare(m, data, theta) < REL
 
 
+@pytest.mark.parametrize("label,text", [a for a in aircraft_texts() if a[0] not in HEAVY][:4] + [
+    ("every-op", EVERY_OP.format(method="rk4", hold="linear"))], ids=lambda v: v if len(v) < 40 else "")
+def test_points_agree_with_evaluate(label, text):
+    """Model.at_points on the kernel (delays steady) gives evaluate's state derivatives and
+    every point variable to rounding (bit for bit on the aircraft files; the every-operator
+    model within 3e-16, as its simulation), at points along a simulated trajectory; on numpy it
+    is evaluate."""
+    path = next((p for p in model_files() if p.name == label), None)
+    m = load_model(path) if path else model_from_text(text, f"{label}.toml")
+    make = flight_segments if m.kind == "aircraft" else segments
+    data = m.prepare(make(m, [60], 0.02, 7))
+    x = m.simulate(m.theta0, data).x[0, 0, ::7]
+    w = data.E[0, ::7]
+    names = m.system.kernel.point_names
+    assert len(names) >= 3
+    xdot, got = m.at_points(m.theta0, x, w, 0.3, [*names, *m.states[:2], *m.exo[:1]])
+    pt = m.evaluate(m.theta0, x, w, 0.3)
+    np.testing.assert_allclose(xdot, pt.xdot, rtol=1e-13, atol=0)
+    for n, v in got.items():
+        np.testing.assert_allclose(v, np.broadcast_to(pt[n], v.shape), rtol=1e-13, atol=1e-300, err_msg=n)
+    m.use_backend("numpy")
+    assert np.array_equal(m.at_points(m.theta0, x, w, 0.3, names[:2])[0], pt.xdot)
+
+
 def test_the_backend_switch_for_both_kinds(monkeypatch):
     """TSID_BACKEND and [options] backend choose the kernel for either kind; what the backend
     cannot run (a delay inside a delay's argument, which the numpy runtime refuses too) is

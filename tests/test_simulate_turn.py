@@ -14,6 +14,7 @@ surfaces recorded are the ones flown). Adding the tests changed none of the ten 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from pathlib import Path
 
@@ -165,6 +166,18 @@ def test_older_logs_unchanged(tmp_path):
     assert summary["tests"][0]["log_sha256"] == OLD_LOGS["sb100_h08_v110_f30"]
     assert (tmp_path / "truth" / "sb100_h08_v110_f30.parquet").read_bytes() == \
         (LOGS / "truth" / "sb100_h08_v110_f30.parquet").read_bytes()
+
+
+def test_the_piloted_logs_regenerate_byte_for_byte(tmp_path):
+    """The pilot's rehearsal and Newton iteration (compiled point evaluations and integrations
+    by default) fly the committed turn and stall approach again to the same bytes."""
+    index = json.loads((LOGS / "campaign.json").read_text())
+    want = {t["name"]: t["log_sha256"] for t in index["tests"]}
+    summary = simulate_campaign(TRANSALL / "campaign.toml", tmp_path, only=[TURN, STALL], compress=True)
+    for t in summary["tests"]:
+        assert t["log_sha256"] == want[t["name"]], t["name"]
+        assert (tmp_path / "truth" / f"{t['name']}.parquet").read_bytes() == \
+            (LOGS / "truth" / f"{t['name']}.parquet").read_bytes(), t["name"]
 
 
 def test_campaign_lists_the_piloted_tests():

@@ -33,6 +33,7 @@ import hashlib
 import importlib.util
 import multiprocessing
 import os
+import re
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -43,6 +44,7 @@ from ..common.expr import COMPARE, Node, fold, substitute, walk
 from ..errors import TsidError
 from .spec import BACKENDS, Spec
 
+_LOCAL = re.compile(r"v\d+")   # a generated local's identifier
 DEFAULT = "compiled"  # the backend of a model that names none, without TSID_BACKEND
 DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
 
@@ -436,6 +438,11 @@ def kernel_source(spec: Spec, system=None) -> str | None:
     `system` is the model's compiled System (model/system.py; built from the spec when None)."""
     if unsupported(spec) is not None:
         return None
+    return _generate(spec, system)[0]
+
+
+def _generate(spec: Spec, system=None) -> tuple[str, list[str]]:
+    """(kernel source, the variables its `points` function returns, in order)."""
     if system is None:
         from .core import Model
 
@@ -449,6 +456,7 @@ def kernel_source(spec: Spec, system=None) -> str | None:
         dx, ys = aircraft_body(g, spec, system)
     detail = [g.ids.get(n, "np.nan") for group in ("definitions", "coefficients")
               for n in system.extras.get(group, {})]
+    pvars = [n for n, ident in g.ids.items() if not n.startswith("_") and _LOCAL.fullmatch(ident)]
     method, hold = spec.options["method"], spec.options["input_hold"]
     lines = [HEADER.format(version=VERSION, what=spec.kind, method=method, hold=hold, nx=len(dx), ny=len(ys)),
              *g.table_lines(), "", "",
@@ -463,13 +471,51 @@ def kernel_source(spec: Spec, system=None) -> str | None:
              "    if mode == 2:",
              *(f"        dv[{j}] = {e}" for j, e in enumerate(detail)),
              "        pass",
+             "    if mode == 3:",
+             *(f"        dv[{j}] = {g.ids[n]}" for j, n in enumerate(pvars)),
+             "        pass",
              "    return", "", ""]
     lines += ['@njit(cache=True, error_model="numpy")', "def data_delays(w, p, t, out):",
               *(f"    out[{j}] = {g.em(fold(system.b.delays[i].arg))}" for j, i in enumerate(g.data_delays)),
               "    return", "", ""]
     lines += _driver(method, hold, len(dx), len(ys), len(detail), g.nw, g.data_delays,
                      len(g.state_delays), len(system.b.delays))
-    return "\n".join(lines) + "\n"
+    lines += _points_driver(len(dx), len(ys), max(len(detail), len(pvars), 1), len(pvars), g.nw,
+                            len(g.data_delays), len(g.state_delays), len(system.b.delays))
+    return "\n".join(lines) + "\n", pvars
+
+
+def _points_driver(nx: int, ny: int, nd: int, npv: int, nw: int, ndd: int, nsd: int, n_delays: int) -> list[str]:
+    """The model at M points (delays at their steady value: a state delay reads its argument's
+    value at the point, a data-only delay its argument evaluated on the point's data; the
+    numpy runtime's point mode): the state derivatives and the `points` variables."""
+    return [
+        '@njit(cache=True, error_model="numpy", nogil=True)',
+        "def points(theta, X, W, T):",
+        "    M = X.shape[0]",
+        f"    DX = np.empty((M, {nx}))",
+        f"    PV = np.empty((M, {npv}))",
+        f"    dx = np.empty({nx})",
+        f"    y = np.empty({ny})",
+        f"    dv = np.empty({nd})",
+        f"    w = np.empty({nw + ndd})",
+        f"    dsv = np.empty({ndd})",
+        f"    H = np.zeros((1, {max(nsd, 1)}))",
+        f"    tn = np.zeros({max(n_delays, 1)})",
+        "    for m in range(M):",
+        "        p = theta[m]",
+        "        t = T[m]",
+        f"        for j in range({nw}):",
+        "            w[j] = W[m, j]",
+        *([] if not ndd else ["        data_delays(W[m], p, t, dsv)",
+                              f"        for j in range({ndd}):",
+                              f"            w[{nw} + j] = dsv[j]"]),
+        "        stage(X[m], w, p, t, 0, 0.0, True, H, tn, dx, y, dv, 3)",
+        f"        for j in range({nx}):",
+        "            DX[m, j] = dx[j]",
+        f"        for j in range({npv}):",
+        "            PV[m, j] = dv[j]",
+        "    return DX, PV", ""]
 
 
 def _window(hold: str, c: float) -> str:
@@ -642,14 +688,25 @@ class Kernel:
             from .core import Model
 
             system = Model(spec).system
-        self.source = kernel_source(spec, system)
+        self.source, self.point_names = _generate(spec, system)
         self.detail_names = [(group, n) for group in ("definitions", "coefficients")
                              for n in system.extras.get(group, {})]
         self.delays = bool(system.delays)
         self.sensitive = spec.kind == "state-space" and not self.delays
         self.spec = spec
+        self.shape = (len(system.b.params), len(system.b.exo), len(system.b.states), len(system.delays))
         self._mod = None
         self._sens = None
+
+    def warm(self) -> None:
+        """Compile `run` and `points` (or load their machine code from the disk cache) now, by
+        calling them once on two samples of zeros with the argument types of every real call."""
+        P, nw, nx, nd = self.shape
+        mod = self.module()
+        with np.errstate(all="ignore"):
+            mod.run(np.zeros((1, P)), np.zeros((1, 2, nw)), np.zeros((1, nd)), np.zeros(1), 0.02,
+                    np.zeros((1, nx)), np.full(1, 2, dtype=np.int64), False)
+            mod.points(np.zeros((1, P)), np.zeros((1, nx)), np.zeros((1, nw)), np.zeros(1))
 
     def module(self):
         if self._mod is None:
@@ -677,6 +734,13 @@ class Kernel:
                                    np.ascontiguousarray(t0, dtype=float), float(dt),
                                    np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(S0, dtype=float),
                                    col, np.ascontiguousarray(n, dtype=np.int64))
+
+    def points(self, theta: np.ndarray, X: np.ndarray, W: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model at M points, delays steady: theta [M, P], states X [M, nx], exogenous W
+        [M, nw], times T [M] (s) -> state derivatives [M, nx] and the `point_names` [M, npv]
+        (the numpy runtime's System.point, to rounding)."""
+        f = np.ascontiguousarray
+        return self.module().points(f(theta, dtype=float), f(X, dtype=float), f(W, dtype=float), f(T, dtype=float))
 
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
             n: np.ndarray, detail: bool, TN: np.ndarray | None = None

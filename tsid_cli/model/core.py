@@ -331,7 +331,7 @@ class Model:
         affine recurrence integrates the model. Returns the model."""
         s = self.system
         if s.kernel is not None and not (s.linear_fast_path and s.affine is not None and s._linear_ok is not False):
-            s.kernel.module()
+            s.kernel.warm()
         return self
 
     def sensitivities(self, theta, data: Prepared, cols, x0=None, dx0=None):
@@ -411,6 +411,32 @@ class Model:
                 raise ValueError(f"evaluate: override '{bad[0]}' is not a variable of {self.path}")
         v = self.system.point(th, x.T, w.T, t, overrides)
         return Point(self.system, v, M, self.outputs)
+
+    def at_points(self, theta, states, exo, t=0.0, names=()) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """State derivatives [M, nx] and the variables `names` ({name: [M]}) at M points, as
+        `evaluate(theta, states, exo, t)` gives them (arrays only: theta [P] or [M, P], states
+        [M, nx], exo [M, nw], t scalar or [M]), by the compiled kernel where the model runs on
+        it and every name is a state, an exogenous channel or one of its point variables; for
+        loops that evaluate a model at a few points many times (the simulator's pilot)."""
+        s = self.system
+        ker = s.kernel
+        own = set(self.states) | set(self.exo)
+        if ker is None or not all(n in own or n in ker.point_names for n in names):
+            pt = self.evaluate(theta, states, exo, t)
+            return pt.xdot, {n: pt[n] for n in names}
+        x = np.asarray(states, dtype=float)
+        w = np.asarray(exo, dtype=float)
+        M = x.shape[0]
+        th = np.broadcast_to(self._theta(theta), (M, len(self.param_names)))
+        T = np.broadcast_to(np.asarray(t, dtype=float), (M,))
+        xdot, pv = ker.points(th, x, w, T)
+        out = {}
+        for n in names:
+            if n in ker.point_names:
+                out[n] = pv[:, ker.point_names.index(n)]
+            else:
+                out[n] = x[:, self.states.index(n)] if n in self.states else w[:, self.exo.index(n)]
+        return xdot, out
 
     # -- services ----------------------------------------------------------------------------
     def trim(self, condition: dict, theta=None):

@@ -98,9 +98,8 @@ def observe(model, theta: np.ndarray, x: np.ndarray, w: np.ndarray) -> dict[str,
     """What the pilot sees at states x [nx, M] with exogenous values w [nw, M]: phi, p, q, r, h
     (states), hdot, V, alpha, beta (the truth's air data, gusts included), and the derivatives
     xdot [nx, M]."""
-    pt = model.evaluate(theta, x.T, w.T)
-    out = {k: pt[k] for k in ("phi", "p", "q", "r", "h", "V", "alpha", "beta", "hdot")}
-    out["xdot"] = pt.xdot.T
+    xdot, out = model.at_points(theta, x.T, w.T, names=("phi", "p", "q", "r", "h", "V", "alpha", "beta", "hdot"))
+    out["xdot"] = xdot.T
     return out
 
 
@@ -193,7 +192,7 @@ def rehearse(model, theta: np.ndarray, tests: list[Piloted], dt: float) -> list[
     cmds = np.zeros((3, N, S))
 
     def deriv(x, w, t):
-        return np.ascontiguousarray(model.evaluate(th, x.T, w.T, t).xdot.T)
+        return np.ascontiguousarray(model.at_points(th, x.T, w.T, t)[0].T)
 
     for k in range(N):
         w = W[:, k].copy()
