@@ -3,9 +3,9 @@
 Flies pipelines/transall/campaign.toml (default subset: every test type, ~4900 s of flight) into a
 temporary folder, on the default (compiled) backend and on the numpy backend (the truth model's
 kernel compiled or loaded before the clock starts), and prints the wall time per phase, simulated
-seconds per wall second and the ratio of the two. Baseline in the same run: the same tests
-integrated one engine call per test (the first `--baseline N`, default 6) against the one batched
-call, as integration seconds per simulated second.
+seconds per wall second and the ratio of the two. Then the first `--baseline N` (default 6)
+open-loop tests integrated one engine call per test against one call for all of them, as
+simulated seconds per wall second of integration.
 
     .venv/bin/python benchmarks/simulate.py [--baseline N]
 """
@@ -18,6 +18,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -58,17 +60,20 @@ def main() -> None:
     theta = model.theta0
     tests = [t for t in camp.tests if t.kind == "sysid"][: args.baseline]
     prep = [_prepare_test(model, theta, camp, t, camp.seed, 1.0 / camp.rate_hz) for t in tests]
+    sim = sum(p["segment"]["t"][-1] for p in prep)
     t0 = time.perf_counter()
-    sim = 0.0
     for p in prep:
         data = model.prepare([p["segment"]])
         model.simulate(theta[None, :], data, p["x0"][None, None, :])
-        sim += p["segment"]["t"][-1]
     one_by_one = (time.perf_counter() - t0) / sim
-    print(f"baseline, one engine call per test ({len(tests)} tests): {1 / one_by_one:.1f} simulated s per wall s")
-    print(f"batched / one-by-one speed ratio: {one_by_one / batched:.1f}")
-    ok = s["wall_s"] < 180.0
-    print(f"target: default campaign in a few minutes on 2 cores -> {s['wall_s']:.0f} s ({'met' if ok else 'MISSED'})")
+    t0 = time.perf_counter()
+    data = model.prepare([p["segment"] for p in prep])
+    model.simulate(theta[None, :], data, np.stack([p["x0"] for p in prep])[None])
+    together = (time.perf_counter() - t0) / sim
+    print(f"{len(tests)} open-loop tests, compiled: one engine call per test {1 / one_by_one:.0f}, all in one call "
+          f"{1 / together:.0f} simulated s per wall s (ratio {one_by_one / together:.1f})")
+    print(f"target: at least 1,000 simulated s per wall s -> whole campaign {s['sim_s_per_wall_s']:.0f}, "
+          f"its integration {1 / batched:.0f}")
 
 
 if __name__ == "__main__":

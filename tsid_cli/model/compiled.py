@@ -48,7 +48,7 @@ _LOCAL = re.compile(r"v\d+")   # a generated local's identifier
 DEFAULT = "compiled"  # the backend of a model that names none, without TSID_BACKEND
 DIVERGED = 1e10      # |state| beyond which a member has diverged (system.DIVERGED)
 
-VERSION = "3"        # bump when the generated code changes meaning: new cache keys
+VERSION = "4"        # bump when the generated code changes meaning: new cache keys
 MIN_MEMBERS_PER_THREAD = 4   # a kernel run splits over threads only with this many members per thread
 
 # expression function -> numba-supported scalar function (the same numpy functions the numpy
@@ -493,6 +493,8 @@ def _points_driver(nx: int, ny: int, nd: int, npv: int, nw: int, ndd: int, nsd: 
         '@njit(cache=True, error_model="numpy", nogil=True)',
         "def points(theta, X, W, T):",
         "    M = X.shape[0]",
+        "    yes, zero = M >= 0, M * 0      # the types of run's stage calls: the same specialisation",
+        "    three = zero + 3",
         f"    DX = np.empty((M, {nx}))",
         f"    PV = np.empty((M, {npv}))",
         f"    dx = np.empty({nx})",
@@ -510,7 +512,7 @@ def _points_driver(nx: int, ny: int, nd: int, npv: int, nw: int, ndd: int, nsd: 
         *([] if not ndd else ["        data_delays(W[m], p, t, dsv)",
                               f"        for j in range({ndd}):",
                               f"            w[{nw} + j] = dsv[j]"]),
-        "        stage(X[m], w, p, t, 0, 0.0, True, H, tn, dx, y, dv, 3)",
+        "        stage(X[m], w, p, t, zero, 0.0, yes, H, tn, dx, y, dv, three)",
         f"        for j in range({nx}):",
         "            DX[m, j] = dx[j]",
         f"        for j in range({npv}):",
@@ -570,6 +572,7 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, data: li
         "    B = theta.shape[0]",
         "    S, N, nw = E.shape",
         "    M = B * S",
+        "    yes, no, zero = M >= 0, M < 0, M * 0      # bool, bool, int64, not literals: one stage type",
         f"    X = np.empty((M, N, {nx}))",
         f"    Y = np.empty((M, N, {ny}))",
         f"    D = np.empty((M, N if detail else 0, {nd}))",
@@ -627,7 +630,7 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, data: li
         f"{ind}    break",
         f"{ind}mode = out if k < ns else 0",
         f"{ind}if k == N - 1:",
-        f"{ind}    {call('w0', 0.0, 'x', 'kx', 'mode', 'True')}",
+        f"{ind}    {call('w0', 0.0, 'x', 'kx', 'mode', 'yes')}",
         *take(ind + "    "),
         f"{ind}    break",
         *inputs("w1", "k + 1", ind),
@@ -637,12 +640,12 @@ def _driver(method: str, hold: str, nx: int, ny: int, nd: int, nw: int, data: li
     for i, (coef, c) in enumerate(stages):
         xs, kk = ("x", "k1") if i == 0 else ("xs", f"k{i + 1}")
         if i == 0:
-            body.append(ind + call(_window(hold, c), c, xs, kk, "0" if own_call else "mode", "True"))
+            body.append(ind + call(_window(hold, c), c, xs, kk, "zero" if own_call else "mode", "yes"))
             if own_call:
-                body.append(ind + call("w0", 0.0, "x", "kx", "mode", "False"))
+                body.append(ind + call("w0", 0.0, "x", "kx", "mode", "no"))
             body += take(ind)
         else:
-            body.append(ind + call(_window(hold, c), c, xs, kk, "0", "False"))
+            body.append(ind + call(_window(hold, c), c, xs, kk, "zero", "no"))
         if coef is not None:
             body += [f"{ind}for j in range({nx}):", f"{ind}    xs[j] = x[j] + {coef} * k{i + 1}[j]"]
     update = {"rk4": "x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])", "rk2": "x[j] + h * k2[j]",
