@@ -1,7 +1,8 @@
-"""The reconstruction's compiled integration (tsid_cli/calibrate/kernel.py) against the numpy
-path (dynamics.integrate over reconstruction.kinematics / earth.kinematics): bit-identical states
-on the flat and the round, rotating earth, in one thread and split over threads; a broken
-member stays its own; and the calibrate stage writes the same bytes on either backend.
+"""The reconstruction's compiled code (tsid_cli/calibrate/kernel.py) against the numpy path:
+the integration (dynamics.integrate over reconstruction.kinematics / earth.kinematics) gives
+bit-identical states on the flat and the round, rotating earth, in one thread and split over
+threads, a broken member staying its own; the flow at a lever arm and the cubic time shift are
+the numpy ones bit for bit; and the calibrate stage writes the same bytes on either backend.
 """
 
 from __future__ import annotations
@@ -69,6 +70,24 @@ def test_a_broken_member_leaves_the_others_alone():
     got = kernel.integrate(u.transpose(2, 0, 1), x0, DT)
     assert np.isnan(got[3, 1:][:, [0, 1, 2, 6]]).all() and np.abs(got[5, -1, 5]) > 1e4
     np.testing.assert_array_equal(got.transpose(1, 2, 0), numpy_states(u, x0))
+
+
+def test_flow_at_a_lever_arm_and_the_time_shift_are_the_numpy_ones_bit_for_bit():
+    from tsid_cli.common.signals import shift
+
+    rng = np.random.default_rng(8)
+    x = rng.normal(100, 5, (300, 7, 6))
+    vel, omega = x[:, 0:3], rng.normal(0, 0.2, (300, 6, 6))[:, 3:6]          # strided, as the fit's
+    arm = np.moveaxis(rng.normal(0, 6, (6, 300, 3)), 0, -1)
+    local = vel + np.cross(omega, arm, axis=1)
+    speed = np.sqrt((local * local).sum(axis=1))
+    want = (speed, np.arctan2(local[:, 2], local[:, 0]), np.arcsin(local[:, 1] / speed))
+    for which, w in enumerate(want):
+        np.testing.assert_array_equal(kernel.air(vel, omega, arm, which), w.T)
+    y = rng.standard_normal((6, 300)).cumsum(axis=1)
+    lag = np.array([0.0, 0.37, -0.81, 2.5, 0.37, -400.0])                      # repeated, past the ends
+    np.testing.assert_array_equal(kernel.shift(y, lag), shift(y, lag))
+    np.testing.assert_array_equal(kernel.shift(y.T.copy().T, lag), shift(y, lag))
 
 
 def test_the_stage_writes_the_same_bytes_on_either_backend(tmp_path, monkeypatch):

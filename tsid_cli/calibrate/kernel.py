@@ -1,4 +1,5 @@
-"""The reconstruction's integration as compiled code (numba): the compiled backend of calibrate.
+"""The reconstruction's integration and output equations as compiled code (numba): the compiled
+backend of calibrate.
 
 `integrate(u [M, N, 6], x0 [M, 7], dt s, env [M, N, 6] | None) -> X [M, N, 7]` integrates the
 flight-path reconstruction's kinematics (reconstruction.kinematics, or earth.kinematics when the
@@ -6,7 +7,12 @@ earth terms env are given) of M members with classical RK4, inputs and earth ter
 step, in the operation order of the numpy path (dynamics.integrate), so the two agree to rounding
 (tests/test_calibrate_kernel.py). States u v w (m/s) phi theta psi (rad) h (m); inputs ax ay az
 (m/s^2) p q r (rad/s); earth terms as earth.environment. Members run in `kernel_threads()`
-threads (the code releases the GIL). Compiled once per machine into numba's cache.
+threads (the code releases the GIL).
+`air(vel [N, 3, M], omega [N, 3, M], arm [N, 3, M], which) -> [M, N]`: the flow at a sensor
+lever arm (body axes, m/s, rad/s, m): its speed (which 0, m/s), angle of attack (1) or sideslip
+(2, rad), as reconstruction.true_outputs computes them. `shift(y [R, N], lag [R]) -> [R, N]`:
+each row delayed by its lag (samples) as common.signals.shift with ends "hold". Both in the numpy
+code's operation order: the same bits. Compiled once per machine into numba's cache.
 """
 
 from __future__ import annotations
@@ -132,3 +138,53 @@ def integrate(u: np.ndarray, x0: np.ndarray, dt: float, env: np.ndarray | None =
     with ThreadPoolExecutor(parts) as pool:
         list(pool.map(part, range(len(cuts) - 1)))
     return X
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _air(vel, omega, arm, which, out):
+    N, M = vel.shape[0], vel.shape[2]
+    for n in range(N):
+        for m in range(M):
+            o0, o1, o2 = omega[n, 0, m], omega[n, 1, m], omega[n, 2, m]
+            a0, a1, a2 = arm[n, 0, m], arm[n, 1, m], arm[n, 2, m]
+            l0 = vel[n, 0, m] + (o1 * a2 - o2 * a1)
+            l1 = vel[n, 1, m] + (o2 * a0 - o0 * a2)
+            l2 = vel[n, 2, m] + (o0 * a1 - o1 * a0)
+            speed = np.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
+            if which == 0:
+                out[m, n] = speed
+            elif which == 1:
+                out[m, n] = np.arctan2(l2, l0)
+            else:
+                out[m, n] = np.arcsin(l1 / speed)
+
+
+def air(vel: np.ndarray, omega: np.ndarray, arm: np.ndarray, which: int) -> np.ndarray:
+    """Speed, alpha or beta [M, N] at a lever arm (module docstring)."""
+    out = np.empty((vel.shape[2], vel.shape[0]))
+    _air(vel, omega, arm, int(which), out)
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _shift(y, lag, out):
+    R, n = y.shape
+    top = n - 1.0
+    for r in range(R):
+        for k in range(n):
+            pos = min(max(k - lag[r], 0.0), top)
+            i1 = min(int(np.floor(pos)), n - 2)
+            f = pos - i1
+            p0 = y[r, min(max(i1 - 1, 0), n - 1)]
+            p1 = y[r, min(max(i1, 0), n - 1)]
+            p2 = y[r, min(max(i1 + 1, 0), n - 1)]
+            p3 = y[r, min(max(i1 + 2, 0), n - 1)]
+            cubic = 2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0)
+            out[r, k] = p1 + 0.5 * f * (p2 - p0 + f * cubic)
+
+
+def shift(y: np.ndarray, lag: np.ndarray) -> np.ndarray:
+    """y [R, N] with row r delayed by lag[r] samples (module docstring)."""
+    out = np.empty(y.shape)
+    _shift(y, np.ascontiguousarray(np.broadcast_to(np.asarray(lag, float), y.shape[:1])), out)
+    return out

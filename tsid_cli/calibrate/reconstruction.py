@@ -271,7 +271,7 @@ class Reconstruction:
         for ch, i in self.skews:
             if ch in INPUTS:
                 j = INPUTS.index(ch)
-                u[:, j] = shift(u[:, j].T, -par[:, i] / d.dt).T
+                u[:, j] = _shift(u[:, j].T, -par[:, i] / d.dt).T
         bias = np.stack([par[:, self.index[f"bias_{ch}"]] for ch in INPUTS])   # [6, M]
         scale = np.stack([par[:, self.index[f"scale_{ch}"]] for ch in INPUTS])
         return (u - bias[None]) / scale[None]
@@ -336,7 +336,7 @@ class Reconstruction:
         for j, ch in enumerate(d.outputs):
             y[j] = par[:, ix[f"scale_{ch}"], None] * val[j][inv] + par[:, ix[f"bias_{ch}"], None]
             if ch in lags:
-                y[j] = shift(y[j], par[:, lags[ch]] / d.dt)
+                y[j] = _shift(y[j], par[:, lags[ch]] / d.dt)
         return np.ascontiguousarray(np.moveaxis(y, 0, -1))
 
     def true_outputs(self, x: np.ndarray, u: np.ndarray, par: np.ndarray, seg: np.ndarray,
@@ -365,11 +365,17 @@ class Reconstruction:
             speed_cg = np.sqrt((vel * vel).sum(axis=1))
             h_ind, v_ind = airdata.indicated(x[:, 6], speed_cg, alpha_cg, par[:, ix["pe_k0"]], par[:, ix["pe_kalpha"]])
         out = np.empty((len(d.outputs), x.shape[2], x.shape[0]))
+        fast = compiled_by_default()
+        if fast:
+            from . import kernel
         for j, ch in enumerate(d.outputs):
             if pe and ch == "h":
                 val = h_ind
             elif pe and ch == "v_tas":
                 val = v_ind
+            elif ch in AIR and fast:
+                out[j] = kernel.air(vel, omega, np.moveaxis(d.arms[_SENSOR[ch]][seg], 0, -1), AIR.index(ch))
+                continue
             elif ch in AIR:
                 arm = np.moveaxis(d.arms[_SENSOR[ch]][seg], 0, -1)         # [N, 3, M]
                 local = vel + np.cross(omega, arm, axis=1)
@@ -391,6 +397,15 @@ class Reconstruction:
 
 
 _SENSOR = {"v_tas": "pitot", "alpha": "alpha", "beta": "beta"}
+
+
+def _shift(y: np.ndarray, lag: np.ndarray) -> np.ndarray:
+    """common.signals.shift of rows y [M, N] by lag [M] samples, compiled where the backend is."""
+    if compiled_by_default():
+        from .kernel import shift as compiled_shift
+
+        return compiled_shift(y, lag)
+    return shift(y, lag)
 
 
 def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:
