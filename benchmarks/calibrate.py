@@ -7,7 +7,8 @@ perturbed initial state is integrated and differenced for its own segment only),
 backend (TSID_BACKEND=numpy: the reconstruction integrated by dynamics.integrate), and on numpy
 with the rows expanded to the dense [members, segments, samples, outputs] batch every member used
 to get. The compiled kernel is compiled (or loaded) before the clock starts. Prints wall and CPU
-seconds of each (CPU of this process: the stage's worker processes are not in it), the ratios
+seconds of each (CPU of this process: the stage's worker processes are not in it; BLAS on one
+thread, as under the tsid command), the ratios
 against the default, and whether compatibility.json is byte-identical.
 
     .venv/bin/python benchmarks/calibrate.py
@@ -21,11 +22,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import tsid_cli.cli  # noqa: E402, F401, I001  (before numpy: BLAS on one thread, as under tsid)
+import numpy as np  # noqa: E402
 from tsid_cli.calibrate import compat  # noqa: E402
 from tsid_cli.pipeline import load_pipeline  # noqa: E402
 from tsid_cli.stages import calibrate, ingest  # noqa: E402
