@@ -1,5 +1,5 @@
 """The reconstruction's compiled code (tsid_cli/calibrate/kernel.py) against the numpy path:
-the integration (dynamics.integrate over reconstruction.kinematics / earth.kinematics) gives
+the integration (reconstruction.integrate_states: dynamics.integrate over the kinematics) gives
 bit-identical states on the flat and the round, rotating earth, in one thread and split over
 threads, a broken member staying its own; the flow at a lever arm and the cubic time shift are
 the numpy ones bit for bit; and the calibrate stage writes the same bytes on either backend.
@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tsid_cli.calibrate import earth, kernel, reconstruction
+from tsid_cli.calibrate import kernel, reconstruction
 from tsid_cli.common.physics import G0
-from tsid_cli.dynamics.integrate import integrate
 
 N, M, DT = 600, 9, 0.02
 
@@ -37,20 +36,7 @@ def flight(seed: int):
 
 
 def numpy_states(u, x0, env=None):
-    u_mid = 0.5 * (u[1:] + u[:-1])
-    if env is None:
-        def rhs(x, k, c):
-            return reconstruction.kinematics(x, u[k] if c == 0.0 else (u_mid[k] if c == 0.5 else u[k + 1]))
-    else:
-        env_mid = 0.5 * (env[1:] + env[:-1])
-
-        def rhs(x, k, c):
-            if c == 0.0:
-                return earth.kinematics(x, u[k], env[k])
-            if c == 0.5:
-                return earth.kinematics(x, u_mid[k], env_mid[k])
-            return earth.kinematics(x, u[k + 1], env[k + 1])
-    return integrate(rhs, x0.T.copy(), N - 1, DT)
+    return reconstruction.integrate_states(u, x0, DT, env)
 
 
 @pytest.mark.parametrize("round_earth", [False, True], ids=["flat", "round"])

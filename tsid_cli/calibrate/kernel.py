@@ -69,6 +69,14 @@ def _round(x, a, e, out):
     out[6] = u * st - (v * sf + w * cf) * ct
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _deriv(x, a, e, earth, out):
+    if earth:
+        _round(x, a, e, out)
+    else:
+        _flat(x, a, out)
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _run(u, x0, env, dt, X):
     M, N = u.shape[0], u.shape[1]
@@ -87,31 +95,21 @@ def _run(u, x0, env, dt, X):
             a0, a1 = u[m, k], u[m, k + 1]
             for j in range(6):
                 am[j] = 0.5 * (a1[j] + a0[j])
+            e0 = e1 = em
             if earth:
                 e0, e1 = env[m, k], env[m, k + 1]
                 for j in range(6):
                     em[j] = 0.5 * (e1[j] + e0[j])
-                _round(x, a0, e0, k1)
-            else:
-                _flat(x, a0, k1)
+            _deriv(x, a0, e0, earth, k1)
             for j in range(7):
                 xs[j] = x[j] + h2 * k1[j]
-            if earth:
-                _round(xs, am, em, k2)
-            else:
-                _flat(xs, am, k2)
+            _deriv(xs, am, em, earth, k2)
             for j in range(7):
                 xs[j] = x[j] + h2 * k2[j]
-            if earth:
-                _round(xs, am, em, k3)
-            else:
-                _flat(xs, am, k3)
+            _deriv(xs, am, em, earth, k3)
             for j in range(7):
                 xs[j] = x[j] + h * k3[j]
-            if earth:
-                _round(xs, a1, e1, k4)
-            else:
-                _flat(xs, a1, k4)
+            _deriv(xs, a1, e1, earth, k4)
             for j in range(7):
                 x[j] = x[j] + h6 * ((k1[j] + (k2[j] + k3[j]) * 2.0) + k4[j])
                 X[m, k + 1, j] = x[j]

@@ -280,31 +280,12 @@ class Reconstruction:
         """States [N, 7, M] from x0 [M, 7] under inputs u [N, 6, M] (RK4, inputs linear in a step)
         of members in segments seg [M] (needed with earth terms, which are linear in a step too):
         compiled (kernel.py) unless TSID_BACKEND = "numpy" or numba is missing."""
+        env = None if self.data.earth is None else self.data.earth[seg]             # [M, N, 6]
         if compiled_by_default():
             from .kernel import integrate as compiled_integrate
 
-            env = None if self.data.earth is None else self.data.earth[seg]
-            X = compiled_integrate(u.transpose(2, 0, 1), x0, self.data.dt, env)
-            return X.transpose(1, 2, 0)
-        from ..dynamics.integrate import integrate
-
-        u_mid = 0.5 * (u[1:] + u[:-1])
-        if self.data.earth is None:
-            def rhs(x, k, c):
-                a = u[k] if c == 0.0 else (u_mid[k] if c == 0.5 else u[k + 1])
-                return kinematics(x, a)
-        else:
-            env = np.moveaxis(self.data.earth[seg], 0, -1)                  # [N, 6, M]
-            env_mid = 0.5 * (env[1:] + env[:-1])
-
-            def rhs(x, k, c):
-                if c == 0.0:
-                    return earth.kinematics(x, u[k], env[k])
-                if c == 0.5:
-                    return earth.kinematics(x, u_mid[k], env_mid[k])
-                return earth.kinematics(x, u[k + 1], env[k + 1])
-
-        return integrate(rhs, x0.T.copy(), u.shape[0] - 1, self.data.dt, "rk4")
+            return compiled_integrate(u.transpose(2, 0, 1), x0, self.data.dt, env).transpose(1, 2, 0)
+        return integrate_states(u, x0, self.data.dt, None if env is None else np.moveaxis(env, 0, -1))
 
     def derivative(self, x: np.ndarray, u: np.ndarray, seg: np.ndarray) -> np.ndarray:
         """The kinematics on trajectories x [N, 7, M], u [N, 6, M] of segments seg [M] -> [N, 7, M]."""
@@ -423,6 +404,28 @@ def kinematics(x: np.ndarray, a: np.ndarray) -> np.ndarray:
     out[5] = qr / cth
     out[6] = u * sth - (v * sphi + w * cphi) * cth
     return out
+
+
+def integrate_states(u: np.ndarray, x0: np.ndarray, dt: float, env: np.ndarray | None = None) -> np.ndarray:
+    """States [N, 7, M] from x0 [M, 7] under inputs u [N, 6, M] and earth terms env [N, 6, M]
+    (None: flat, still) by classical RK4 with both linear over a step (s): the numpy path."""
+    from ..dynamics.integrate import integrate
+
+    u_mid = 0.5 * (u[1:] + u[:-1])
+    if env is None:
+        def rhs(x, k, c):
+            return kinematics(x, u[k] if c == 0.0 else (u_mid[k] if c == 0.5 else u[k + 1]))
+    else:
+        env_mid = 0.5 * (env[1:] + env[:-1])
+
+        def rhs(x, k, c):
+            if c == 0.0:
+                return earth.kinematics(x, u[k], env[k])
+            if c == 0.5:
+                return earth.kinematics(x, u_mid[k], env_mid[k])
+            return earth.kinematics(x, u[k + 1], env[k + 1])
+
+    return integrate(rhs, x0.T.copy(), u.shape[0] - 1, dt, "rk4")
 
 
 def kinematics_along(x: np.ndarray, u: np.ndarray) -> np.ndarray:
