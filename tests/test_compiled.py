@@ -270,6 +270,27 @@ def test_the_backend_switch_for_both_kinds(monkeypatch):
         model_from_text(text.replace('input_hold = "linear"', 'input_hold = "linear"\nbackend = "fast"'))
 
 
+def test_numba_refusing_a_kernel_is_a_bug_said_in_one_line(monkeypatch):
+    """Generated code numba cannot compile is tsid's bug: exit code 1, one line naming the model
+    and the reference backend as the way round it, not numba's traceback."""
+    from numba.core.errors import TypingError
+
+    from tsid_cli.errors import BUG, BackendFailed
+
+    m = model_from_text(EVERY_OP.format(method="rk4", hold="linear"), "every_op.toml")
+    data = m.prepare(segments(m, [20], 0.04, 3))
+    mod = m.system.kernel.module()
+
+    def refuse(*args):
+        raise TypingError("Failed in nopython mode pipeline (step: nopython frontend)\nmore lines")
+
+    monkeypatch.setattr(mod, "run", refuse)
+    with pytest.raises(BackendFailed) as err:
+        m.simulate(m.theta0, data)
+    assert err.value.exit_code == BUG and "\n" not in str(err.value)
+    assert "every_op.toml" in str(err.value) and "TSID_BACKEND=numpy" in str(err.value)
+
+
 def test_kernels_are_cached_on_disk_by_source_hash(cache):
     text = EVERY_OP.format(method="rk4", hold="linear")
     a = compiled.Kernel(model_from_text(text).spec)

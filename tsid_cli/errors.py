@@ -3,7 +3,8 @@
 `TsidError` is bad input or a refused operation: the CLI prints its one-line message (naming the
 file, line, column or channel) to stderr and exits with the error's `exit_code` without a
 traceback: 2 bad input (a file-system fault too: `FileFault`), 3 workspace locked
-(`WorkspaceLocked`), 4 an estimation failed (`FitFailed`). `fault(err, path, doing)` turns an
+(`WorkspaceLocked`), 4 an estimation failed (`FitFailed`); 1 the compiled backend failed on a
+model (`BackendFailed`: a bug, said in one line with the way round it). `fault(err, path, doing)` turns an
 `OSError` into a `FileFault` naming the path, what was being done and the errno's meaning.
 """
 
@@ -33,6 +34,13 @@ class FitFailed(TsidError):
     step reduces the cost); exit code 4."""
 
     exit_code = FIT_FAILED
+
+
+class BackendFailed(TsidError):
+    """The compiled backend could not compile or run a model's kernel (numba refused the
+    generated code): a tsid bug, exit code 1, with the numpy backend named as the way on."""
+
+    exit_code = BUG
 
 
 class FileFault(TsidError):

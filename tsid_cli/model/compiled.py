@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from ..common.expr import COMPARE, Node, fold, substitute, walk
-from ..errors import TsidError
+from ..errors import BackendFailed, TsidError
 from .spec import BACKENDS, Spec
 
 _LOCAL = re.compile(r"v\d+")   # a generated local's identifier
@@ -701,15 +701,27 @@ class Kernel:
         self._mod = None
         self._sens = None
 
+    def _call(self, fn, *args):
+        """fn(*args) of the kernel module; numba refusing the generated code is BackendFailed."""
+        from numba.core.errors import NumbaError
+
+        try:
+            return fn(*args)
+        except NumbaError as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise BackendFailed(f"{self.spec.path}: the compiled backend could not compile this model's kernel "
+                                f"({type(err).__name__}: {first}); a tsid bug: please report it, and run with "
+                                "TSID_BACKEND=numpy (the reference backend) meanwhile") from err
+
     def warm(self) -> None:
         """Compile `run` and `points` (or load their machine code from the disk cache) now, by
         calling them once on two samples of zeros with the argument types of every real call."""
         P, nw, nx, nd = self.shape
         mod = self.module()
         with np.errstate(all="ignore"):
-            mod.run(np.zeros((1, P)), np.zeros((1, 2, nw)), np.zeros((1, nd)), np.zeros(1), 0.02,
-                    np.zeros((1, nx)), np.full(1, 2, dtype=np.int64), False)
-            mod.points(np.zeros((1, P)), np.zeros((1, nx)), np.zeros((1, nw)), np.zeros(1))
+            self._call(mod.run, np.zeros((1, P)), np.zeros((1, 2, nw)), np.zeros((1, nd)), np.zeros(1), 0.02,
+                       np.zeros((1, nx)), np.full(1, 2, dtype=np.int64), False)
+            self._call(mod.points, np.zeros((1, P)), np.zeros((1, nx)), np.zeros((1, nw)), np.zeros(1))
 
     def module(self):
         if self._mod is None:
@@ -733,17 +745,17 @@ class Kernel:
             self._sens = _load(sensitivity_source(self.spec))
         col = np.full(len(theta), -1, dtype=np.int64)
         col[np.asarray(cols, dtype=np.int64)] = np.arange(len(cols))
-        return self._sens.run_sens(np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(E, dtype=float),
-                                   np.ascontiguousarray(t0, dtype=float), float(dt),
-                                   np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(S0, dtype=float),
-                                   col, np.ascontiguousarray(n, dtype=np.int64))
+        f = np.ascontiguousarray
+        return self._call(self._sens.run_sens, f(theta, dtype=float), f(E, dtype=float), f(t0, dtype=float),
+                          float(dt), f(x0, dtype=float), f(S0, dtype=float), col, f(n, dtype=np.int64))
 
     def points(self, theta: np.ndarray, X: np.ndarray, W: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model at M points, delays steady: theta [M, P], states X [M, nx], exogenous W
         [M, nw], times T [M] (s) -> state derivatives [M, nx] and the `point_names` [M, npv]
         (the numpy runtime's System.point, to rounding)."""
         f = np.ascontiguousarray
-        return self.module().points(f(theta, dtype=float), f(X, dtype=float), f(W, dtype=float), f(T, dtype=float))
+        return self._call(self.module().points, f(theta, dtype=float), f(X, dtype=float), f(W, dtype=float),
+                          f(T, dtype=float))
 
     def run(self, theta: np.ndarray, E: np.ndarray, t0: np.ndarray, dt: float, x0: np.ndarray,
             n: np.ndarray, detail: bool, TN: np.ndarray | None = None
@@ -767,7 +779,7 @@ class Kernel:
         detail = bool(detail and self.detail_names)
         parts = min(threads(), S if S > 1 else B)
         if parts < 2 or M < MIN_MEMBERS_PER_THREAD * parts:
-            return mod.run(theta, E, TN, t0, dt, x0, n, detail)
+            return self._call(mod.run, theta, E, TN, t0, dt, x0, n, detail)
         by_segment = S > 1
         cuts = np.linspace(0, S if by_segment else B, parts + 1).round().astype(int)
         x0b, TNb = x0.reshape(B, S, -1), TN.reshape(B, S, -1)
@@ -775,9 +787,10 @@ class Kernel:
         def part(i):
             a, b = cuts[i], cuts[i + 1]
             if by_segment:
-                return mod.run(theta, E[a:b], np.ascontiguousarray(TNb[:, a:b].reshape((b - a) * B, -1)), t0[a:b],
-                               dt, np.ascontiguousarray(x0b[:, a:b].reshape((b - a) * B, -1)), n[a:b], detail)
-            return mod.run(theta[a:b], E, TN[a * S:b * S], t0, dt, x0[a * S:b * S], n, detail)
+                return self._call(mod.run, theta, E[a:b], np.ascontiguousarray(TNb[:, a:b].reshape((b - a) * B, -1)),
+                                  t0[a:b], dt, np.ascontiguousarray(x0b[:, a:b].reshape((b - a) * B, -1)), n[a:b],
+                                  detail)
+            return self._call(mod.run, theta[a:b], E, TN[a * S:b * S], t0, dt, x0[a * S:b * S], n, detail)
 
         with ThreadPoolExecutor(parts) as pool:
             got = list(pool.map(part, range(parts)))
