@@ -232,10 +232,12 @@ def test_points_agree_with_evaluate(label, text):
 
 
 def test_the_backend_switch_for_both_kinds(monkeypatch):
-    """TSID_BACKEND and [options] backend choose the kernel for either kind; what the backend
-    cannot run (a delay inside a delay's argument, which the numpy runtime refuses too) is
-    named; models with delays or of the aircraft kind have no exact sensitivities (None: the
-    estimator takes differences); an unknown backend is a user error."""
+    """The compiled backend is the default (numpy where numba is missing, while a file asking
+    for it is told it needs numba); TSID_BACKEND and [options] backend choose the kernel for
+    either kind, the file's word first; what the backend cannot run (a delay inside a delay's
+    argument, which the numpy runtime refuses too) is named; models with delays or of the
+    aircraft kind have no exact sensitivities (None: the estimator takes differences); an
+    unknown backend is a user error."""
     text = EVERY_OP.format(method="rk4", hold="linear")
     nested = text.replace('[definitions]\n', '[definitions]\nlagged = "delay(u, 0.1)"\n', 1).replace(
         '"x2"\nx2 =', '"delay(lagged + x1, 0.1)"\nx2 =', 1)
