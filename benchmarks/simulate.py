@@ -54,7 +54,8 @@ def main() -> None:
     print(f"compiled / numpy speed ratio: whole {runs['numpy']['wall_s'] / s['wall_s']:.2f}x, integration "
           f"{runs['numpy']['phases_s']['integrate_s'] / s['phases_s']['integrate_s']:.2f}x")
     batched = s["phases_s"]["integrate_s"] / s["simulated_s"]
-    print(f"batched integration: {1 / batched:.1f} simulated s per wall s ({len(s['tests'])} tests in one call)")
+    print(f"integration: {1 / batched:.1f} simulated s per wall s ({len(s['tests'])} tests: the open-loop ones in "
+          "batched calls, the piloted ones in their own)")
 
     model = load_model(camp.truth)
     theta = model.theta0
