@@ -2,8 +2,9 @@
 
 Through the console script, each run into a fresh workspace: with an empty kernel cache
 (TSID_CACHE: cold) and with the filled one (warm; ATTAS TC3 is affine, so neither loads a
-kernel), with the pipeline's figures and with `figures = false` (a copy of the pipeline), and
-`tsid --help` as the floor of any command (interpreter, imports, the command tree). Prints the
+kernel), with the pipeline's figures and with `figures = false` (a copy of the pipeline); as
+floors, `tsid --help` (interpreter, the CLI's imports, the command tree) and `tsid status` on
+the finished workspace (that and the stage modules' imports, every manifest read). Prints the
 best of `--repeat` runs of each in s, against the aims of at most 3 s cold and 1.5 s warm.
 
     .venv/bin/python benchmarks/whole_run.py [--repeat 3]
@@ -64,6 +65,8 @@ def main() -> None:
                     best = min(best, timed(["run", str(pipe), "--work", str(tmp / f"w{n}")], env))
                 rows[f"{label}, {state} cache"] = best
         rows["tsid --help"] = min(timed(["--help"], base) for _ in range(args.repeat))
+        rows["tsid status (the workspace)"] = min(timed(["status", "--work", str(tmp / "w1")], base)
+                                                  for _ in range(args.repeat))
     print(f"tsid run pipelines/attas-tc3, best of {args.repeat}, fresh workspace each")
     for label, s in rows.items():
         print(f"  {label:30s} {s:6.2f} s")

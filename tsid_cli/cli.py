@@ -755,9 +755,11 @@ def diagnose(
 
 
 def _stage_names() -> list[str]:
+    """The built stages for the help text, without importing their modules (every command builds
+    the help texts when it starts)."""
     from . import stages
 
-    return stages.names()
+    return stages.built()
 
 
 @app.command()

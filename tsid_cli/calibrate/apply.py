@@ -26,7 +26,8 @@ from ..common.files import read_toml
 from ..common.signals import rate_derivative, shift, smooth
 from ..errors import TsidError
 from . import airdata, levers
-from .reconstruction import GROUND, INPUTS, OUTPUTS, FprData, wind_basis
+from .names import GROUND, INPUTS, OUTPUTS
+from .reconstruction import FprData, wind_basis
 
 ACCEL = ("ax", "ay", "az")
 RATES = ("p", "q", "r")

@@ -12,13 +12,9 @@ measured air data and attitudes, in modules by concept:
 
 from ..common.signals import shift
 from .fitting import Compatibility, current_keys, fit, sensitivities, wind_history, wind_summary
+from .names import AIR, GROUND, INPUTS, OUTPUTS, STATES
 from .noise import input_noise, input_noise_info
 from .reconstruction import (
-    AIR,
-    GROUND,
-    INPUTS,
-    OUTPUTS,
-    STATES,
     FprData,
     Reconstruction,
     concat,

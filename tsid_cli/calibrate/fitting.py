@@ -16,8 +16,9 @@ import numpy as np
 
 from ..estimation.inputnoise import linear_total
 from ..estimation.oem import dense
+from .names import INPUTS, STATES
 from .noise import input_noise, input_noise_info
-from .reconstruction import INPUTS, STATES, FprData, Reconstruction, initial_states, initial_wind
+from .reconstruction import FprData, Reconstruction, initial_states, initial_wind
 from .sensor_errors import BOUNDS, STATE_UNITS, Param
 
 

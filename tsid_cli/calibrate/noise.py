@@ -15,7 +15,8 @@ import numpy as np
 
 from ..common.signals import noise_std
 from ..estimation.inputnoise import linear_info
-from .reconstruction import INPUTS, STATES, Reconstruction
+from .names import INPUTS, STATES
+from .reconstruction import Reconstruction
 
 
 def input_noise(u: np.ndarray, mask: np.ndarray) -> np.ndarray:

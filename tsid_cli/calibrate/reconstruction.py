@@ -48,12 +48,7 @@ from ..model import compiled_by_default
 if TYPE_CHECKING:
     from .sensor_errors import Param
 from . import airdata, earth, levers
-
-STATES = ("u", "v", "w", "phi", "theta", "psi", "h")
-INPUTS = ("ax", "ay", "az", "p", "q", "r")
-OUTPUTS = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
-GROUND = ("v_north", "v_east", "v_down")     # outputs of a reconstruction with a wind model
-AIR = ("v_tas", "alpha", "beta")
+from .names import AIR, GROUND, INPUTS, STATES
 
 
 @dataclass

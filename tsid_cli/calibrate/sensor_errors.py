@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..common import channels
-from .reconstruction import INPUTS, STATES
+from .names import INPUTS, STATES
 
 STATE_UNITS = {"u": "m/s", "v": "m/s", "w": "m/s", **{x: channels.unit(x) for x in STATES[3:]}}
 DEFAULT_FREE = ("bias_ax", "bias_ay", "bias_az", "bias_p", "bias_q", "bias_r",

@@ -131,6 +131,12 @@ def makers(artefact: str) -> list[str]:
     return [s for s in _all() if makes(s, artefact)]
 
 
+def built() -> list[str]:
+    """The stages built in this version in PROCESS order (no stage module imported: for help
+    texts; `names()` orders them by their declared needs)."""
+    return _all()
+
+
 def _all() -> list[str]:
     built = (m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
     return sorted(built, key=lambda s: (PROCESS.index(s) if s in PROCESS else len(PROCESS), s))

@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from ..calibrate.compat import INPUTS
 from ..calibrate.earth import GRAVITY
+from ..calibrate.names import GROUND, INPUTS
+from ..calibrate.names import OUTPUTS as AIR_AND_ATTITUDE
 from ..common import channels
 from ..common.files import write_parquet
 from ..errors import TsidError
@@ -40,8 +41,6 @@ from . import Artefact, Need, Part, Stage
 from .ingest import FLIGHTS
 
 STAGE_NAME = "calibrate"
-AIR_AND_ATTITUDE = ("v_tas", "alpha", "beta", "phi", "theta", "psi", "h")
-GROUND = ("v_north", "v_east", "v_down")
 OUTPUTS = (*AIR_AND_ATTITUDE, *GROUND)
 WIND = ("none", "steady", "varying")
 DEFAULTS: dict[str, Any] = {
