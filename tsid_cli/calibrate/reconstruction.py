@@ -14,8 +14,8 @@ v_down (INS/GPS, at the `ins` lever arm) tie the states to the earth. The kinema
     w' = q u - p v + g cos(theta) cos(phi) + az   psi' = (q sin(phi) + r cos(phi)) / cos(theta)
     h' = u sin(theta) - (v sin(phi) + w cos(phi)) cos(theta)
 h' is the climb rate of the states' velocity (inertial with a wind model).
-Inputs (INPUTS): specific force at the c.g. ax ay az (m/s^2) and rates p q r (rad/s), each read as
-measured = true + bias_<ch>. Outputs (OUTPUTS): v_tas, alpha, beta seen at the pitot and vane
+Inputs (names.INPUTS): specific force at the c.g. ax ay az (m/s^2) and rates p q r (rad/s), each
+read as measured = true + bias_<ch>. Outputs (names.OUTPUTS): v_tas, alpha, beta seen at the pitot and vane
 positions (lever arms, `levers.flow_at`), phi theta psi h, and (with a wind model) the ground
 velocities v_north v_east v_down at the INS; each read as
 measured(t) = scale_<ch> * true(t - skew_<ch>) + bias_<ch>. Any channel may carry a time skew
