@@ -14,7 +14,7 @@ compiled backend) and `kernel_threads()` (the threads a kernel run may use).
 Everything else in the package is internal.
 """
 
-from .compiled import environment_wants as compiled_by_default
+from .compiled import compiled_by_default
 from .compiled import threads as kernel_threads
 from .core import TRIM_ROW, Model, Prepared, load_model, model_files, model_from_text
 from .extend import correlation_table

@@ -29,6 +29,7 @@ it (without numba installed, only where asked for, which then fails naming the i
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import multiprocessing
@@ -179,12 +180,13 @@ def chosen() -> str:
     return b
 
 
+@functools.cache
 def available() -> bool:
-    """True when numba can be imported (looked up, not imported)."""
+    """True when numba can be imported (looked up once, not imported)."""
     return importlib.util.find_spec("numba") is not None
 
 
-def environment_wants() -> bool:
+def compiled_by_default() -> bool:
     """True when code without a model file (calibrate's reconstruction) runs compiled: the
     environment's backend (`chosen`) is 'compiled' and numba is installed."""
     return chosen() == "compiled" and available()
@@ -692,6 +694,7 @@ class Kernel:
 
             system = Model(spec).system
         self.source, self.point_names = _generate(spec, system)
+        self.point_index = {n: i for i, n in enumerate(self.point_names)}
         self.detail_names = [(group, n) for group in ("definitions", "coefficients")
                              for n in system.extras.get(group, {})]
         self.delays = bool(system.delays)
@@ -703,11 +706,13 @@ class Kernel:
 
     def _call(self, fn, *args):
         """fn(*args) of the kernel module; numba refusing the generated code is BackendFailed."""
-        from numba.core.errors import NumbaError
-
         try:
             return fn(*args)
-        except NumbaError as err:
+        except Exception as err:
+            from numba.core.errors import NumbaError
+
+            if not isinstance(err, NumbaError):
+                raise
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise BackendFailed(f"{self.spec.path}: the compiled backend could not compile this model's kernel "
                                 f"({type(err).__name__}: {first}); a tsid bug: please report it, and run with "

@@ -418,22 +418,19 @@ class Model:
         [M, nx], exo [M, nw], t scalar or [M]), by the compiled kernel where the model runs on
         it and every name is a state, an exogenous channel or one of its point variables; for
         loops that evaluate a model at a few points many times (the simulator's pilot)."""
-        s = self.system
-        ker = s.kernel
-        own = set(self.states) | set(self.exo)
-        if ker is None or not all(n in own or n in ker.point_names for n in names):
+        ker = self.system.kernel
+        if ker is None or not all(n in ker.point_index or n in self.states or n in self.exo for n in names):
             pt = self.evaluate(theta, states, exo, t)
             return pt.xdot, {n: pt[n] for n in names}
         x = np.asarray(states, dtype=float)
         w = np.asarray(exo, dtype=float)
         M = x.shape[0]
         th = np.broadcast_to(self._theta(theta), (M, len(self.param_names)))
-        T = np.broadcast_to(np.asarray(t, dtype=float), (M,))
-        xdot, pv = ker.points(th, x, w, T)
+        xdot, pv = ker.points(th, x, w, np.broadcast_to(np.asarray(t, dtype=float), (M,)))
         out = {}
         for n in names:
-            if n in ker.point_names:
-                out[n] = pv[:, ker.point_names.index(n)]
+            if n in ker.point_index:
+                out[n] = pv[:, ker.point_index[n]]
             else:
                 out[n] = x[:, self.states.index(n)] if n in self.states else w[:, self.exo.index(n)]
         return xdot, out

@@ -100,7 +100,7 @@ class Found:
 
 def names() -> list[str]:
     """Stages built in this version (module names with '-' for '_'), sorted by their needs."""
-    return order(_all())
+    return order(built())
 
 
 def get(name: str) -> ModuleType:
@@ -128,18 +128,14 @@ def makes(stage: str, artefact: str) -> bool:
 
 def makers(artefact: str) -> list[str]:
     """The built stages that make `artefact`."""
-    return [s for s in _all() if makes(s, artefact)]
+    return [s for s in built() if makes(s, artefact)]
 
 
 def built() -> list[str]:
     """The stages built in this version in PROCESS order (no stage module imported: for help
     texts; `names()` orders them by their declared needs)."""
-    return _all()
-
-
-def _all() -> list[str]:
-    built = (m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
-    return sorted(built, key=lambda s: (PROCESS.index(s) if s in PROCESS else len(PROCESS), s))
+    found = (m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+    return sorted(found, key=lambda s: (PROCESS.index(s) if s in PROCESS else len(PROCESS), s))
 
 
 def _before(a: str, b: str) -> bool:
