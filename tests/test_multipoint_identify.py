@@ -7,9 +7,10 @@ its full-rate time) and cut, the global model over both 3-2-1-1s in one fit: dat
 a model file every command reads (estimates as values, sigmas as std, the [identified] table
 with the condition range of the segments), per-segment fit metrics, and a filter selecting
 nothing is an error naming it.
-Slow (`-m slow`): the pipeline's chain over the five clean conditions and the level turns with
-calibration, the point fits per condition as guidance, and the global model against the
-truth's local derivatives at each condition (docs/estimation.md, "Multipoint identification").
+The truth check (about 25 s): the pipeline's chain over the five clean conditions and the level
+turns with calibration, the point fits per condition as guidance, and every local derivative of
+the global model within 3 sigma of the truth's at each condition (docs/estimation.md,
+"Multipoint identification").
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def fast(tmp_path_factory):
     run(work, calibrate, {**cfg["calibrate"], "figures": False, "decimate": 4})
     run(work, trim, cfg["trim"])
     run(work, multipoint_identify, {"model": "global.toml", "where": "kind == 'elevator_3211'", "figures": False,
-                                    "fix": ["Cm_aa", "Cm_dwa", "Cm_dea", "CN_dea", "Cm_dd"]})
+                                    "fix": ["Cm_aa", "Cm_dwa", "Cm_dea", "CN_dea", "Cm_dd", "CN_aa", "CN_CS", "Cm_CS"]})
     return work
 
 
@@ -108,10 +109,10 @@ def truth_at(flight: str) -> dict[str, float]:
             "Cm_q": d["Cm_q"], "Cm_de": d["Cm_de"]}
 
 
-@pytest.mark.slow
 def test_global_model_against_the_truth_at_each_condition(tmp_path):
     """The pipeline's point-identify guidance fits and multipoint-identify over the five clean
-    conditions: the global model's local derivatives at each condition against the truth's."""
+    conditions and the level turns: every local derivative of the global model within 3 sigma
+    of the truth's at each condition (the issue's truth check)."""
     work = Workspace(tmp_path)
     cfg = load_pipeline(PIPE).config
     run(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz") for n in [*CLEAN, TURNS]]})
@@ -123,14 +124,12 @@ def test_global_model_against_the_truth_at_each_condition(tmp_path):
     cond = pd.read_parquet(work.stage_dir("multipoint-identify") / "conditions.parquet")
     flight = {f["name"]: f["where"].split("flight == '")[1].rstrip("'") for f in guide}
     assert len(cond.fit.unique()) == 5
-    rel = {"CN_alpha": 0.03, "Cm_alpha": 0.06, "Cm_q": 0.08, "Cm_de": 0.02}
+    seen = set()
     for _, r in cond.iterrows():
-        if r.parameter not in rel:
-            continue
         t = truth_at(flight[r.fit])[r.parameter]
-        assert abs(r["global"] / t - 1) < rel[r.parameter], (r.fit, r.parameter, r["global"], t)
-        if r.parameter == "Cm_de":
-            assert abs(r["global"] - t) < 3 * r.global_std, (r.fit, r["global"], r.global_std, t)
+        seen.add(r.parameter)
+        assert abs(r["global"] - t) < 3 * r.global_std, (r.fit, r.parameter, r["global"], r.global_std, t)
+    assert seen == {"CN_alpha", "CN_q", "CN_de", "Cm_alpha", "Cm_q", "Cm_de"}
     guidance = pd.read_parquet(work.stage_dir("multipoint-identify") / "guidance.parquet").set_index(
         ["parameter", "variable"])
     assert guidance.degree["Cm_de", "alpha"] >= 1 and guidance.degree["CN_alpha", "mach"] >= 1
