@@ -109,3 +109,37 @@ def test_held_parameters_propagate_as_refitting_with_them_moved(tc3):
     j = np.nan_to_num(prop.jacobian)
     assert np.allclose(prop.std[free], np.sqrt(np.diag(j @ cov @ j.T))[free])
     assert prop.errors == held and np.all(prop.std[free] > 0)
+
+
+def test_an_error_shared_with_held_parameters_propagates_as_refitting_both(tc3):
+    """theta_moves: an error that moved the held parameters where they were estimated (an
+    increment's basic model, fitted on data with the same sensor) moves them with the channels;
+    the joint change of the estimates against a refit with the channel and the held parameters
+    moved together, and against the error alone (the two effects do not add as independent)."""
+    model, segs, _ = tc3
+    held = ["Lp", "Nr"]
+    opt = fit_options({"input_noise": False, "tol": 1e-10, "max_iter": 30, "fix": held}, "tc3")
+    every = run_fit(model, model.prepare(segs, names=FLIGHTS, dt=0.04),
+                    fit_options({"input_noise": False, "tol": 1e-10, "max_iter": 30}, "tc3"), FLIGHTS)
+    at = {n: float(every.result.value[model.param_names.index(n)]) for n in held}
+
+    def fit(segments, values):
+        return run_fit(model, model.prepare(segments, names=FLIGHTS, dt=0.04), dataclasses.replace(opt, values=values),
+                       FLIGHTS)
+
+    start = fit(segs, at)
+    data = model.prepare(segs, names=FLIGHTS, dt=0.04)
+    moves = [[{"beta": -np.ones_like(s["beta"])}] for s in segs]       # a sideslip-vane bias
+    sig = 2e-3
+    dheld = {"Lp": -0.8, "Nr": 0.5}                                    # d(held)/d(bias), per rad
+    theta_moves = np.zeros((1, len(model.param_names)))
+    for n, d in dheld.items():
+        theta_moves[0, model.param_names.index(n)] = d
+    joint = propagate_calibration(model, data, start, segs, moves, np.eye(1) * sig**2, ["bias_beta"], theta_moves)
+    alone = propagate_calibration(model, data, start, segs, moves, np.eye(1) * sig**2, ["bias_beta"])
+    moved = [{**s, "beta": np.asarray(s["beta"], float) - sig} for s in segs]
+    brute = (fit(moved, {n: at[n] + sig * d for n, d in dheld.items()}).result.value - start.result.value) / sig
+    free = start.result.free
+    miss = np.abs(joint.jacobian[:, 0] - brute) * sig - (0.03 * np.abs(brute) * sig + 0.1 * start.result.std)
+    assert np.all(miss[free] < 0), (joint.jacobian[:, 0], brute)
+    assert np.abs(joint.jacobian[free, 0] - alone.jacobian[free, 0]).max() > 0.1 * np.abs(brute[free]).max()

@@ -6,9 +6,10 @@ increments withheld (pipelines/transall/simulator.toml: the truth's aerodynamics
 thrust, mass and c.g., gear parameters set to 0 as campaign.toml [effects] gear lists them): the
 six gear increments come back within 3 std_total of the truth's, and the figures and the database
 with the increments are written. The increments file's errors name the file and the key. The
-pipeline's own groups on the global database and the point models are checked in the slow test
-(docs/increments.md gives the figures and why the gear increments on a database without power
-effects differ from the truth's).
+pipeline's own groups on the global database and the flapped point models (`tsid run
+pipelines/transall` over the sixteen logs, about 100 s) against the truth: every increment within
+3 std_total but the ramp's weathercock one (a strict xfail), the airdrop's fits as the seed's Fig. 7
+(docs/increments.md gives the figures).
 """
 
 from __future__ import annotations
@@ -180,62 +181,63 @@ def test_covariance_from_std_and_the_identified_correlation():
     assert got_names == names and np.allclose(got, cov)
 
 
-def _trim_balance(up: str, down: str) -> float:
-    """The pitching-moment increment a basic model without power effects needs at the gear-down
-    trim: both flights trimmed (the total moment zero, thrust included), so the increment is
-    -(Cm_alpha d_alpha + Cm_de d_de) with the truth's gear-up derivatives and the trims'
-    differences (the gear's own -0.012 plus the moment of the thrust it takes to fly the drag)."""
-    a, b = (json.loads((LOGS / "truth" / f"{f}.json").read_text()) for f in (up, down))
-    d = a["local_derivatives"]
-    return -(d["Cm_alpha"] * (b["trim"]["alpha"] - a["trim"]["alpha"])
-             + d["Cm_de"] * (b["trim"]["de"] - a["trim"]["de"]))
-
-
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     from tsid_cli.pipeline import run_pipeline
 
     work = Workspace(tmp_path_factory.mktemp("inc-pipeline"))
     run_pipeline(load_pipeline(TRANSALL), work)
-    inc = pd.read_parquet(work.stage_dir("increment-identify") / "increments.parquet")
-    return {(r.group, r.effect, r.parameter): r for r in inc[inc.free].itertuples()}
+    folder = work.stage_dir("increment-identify")
+    inc = pd.read_parquet(folder / "increments.parquet")
+    return {"inc": {(r.group, r.effect, r.parameter): r for r in inc[inc.free].itertuples()},
+            "fits": pd.read_parquet(folder / "fits.parquet"), "folder": folder}
 
 
-@pytest.mark.slow
 def test_pipeline_increments_against_the_truth(pipeline):
-    """pipelines/transall/increments.toml over sample_logs: each increment within 3 std_total of
-    its true value (docs/increments.md has the table)."""
-    flap60 = np.radians(60.0)
+    """The issue's truth check: pipelines/transall/increments.toml over sample_logs, each
+    increment within 3 std_total of its true value: the speed brakes' lift, drag and moment and
+    their downwash at the tail per flap (0: none, as in the seed), the gear's six, the ramp's
+    side force and yaw damping, the airdrop's load travel (docs/increments.md has the table)."""
     km = float(TRUTH_FILE["constants"]["km"])              # tail volume
-    sb_lag = _truth("eta_H0") * km * _truth("a_H") * _truth("deps_dsb_flap") * flap60
+
+    def brakes(group: str, flap_deg: float) -> dict:
+        flap = np.radians(flap_deg)
+        lag = _truth("eta_H0") * km * _truth("a_H") * _truth("deps_dsb_flap") * flap
+        return {(group, "speedbrake", "dCL"): _truth("dCL_sb_flap") * flap,
+                (group, "speedbrake", "dCD"): _truth("dCD_sb"),
+                (group, "speedbrake", "dCm"): _truth("dCm_sb_flap") * flap,
+                (group, "sb_downwash", "dCm"): lag}
+
     truth = {
-        ("speedbrake_f00", "speedbrake", "dCL"): 0.0, ("speedbrake_f00", "speedbrake", "dCm"): 0.0,
-        ("speedbrake_f00", "sb_downwash", "dCm"): 0.0,          # the seed: no downwash change at flap 0
-        ("speedbrake_f60", "speedbrake", "dCL"): _truth("dCL_sb_flap") * flap60,
-        ("speedbrake_f60", "speedbrake", "dCm"): _truth("dCm_sb_flap") * flap60,
-        ("speedbrake_f60", "sb_downwash", "dCm"): sb_lag,
-        ("gear", "gear", "dCL"): _truth("dCL_gear"),
-        ("gear", "gear", "dCm"): _trim_balance("gearup_h16_v140_f00", GEAR),
-        ("gear", "gear", "dCm_q"): _truth("dCm_q_gear"),
-        ("gear_lateral", "gear", "dCY_beta"): _truth("dCY_beta_gear"),
-        ("gear_lateral", "gear", "dCn_beta"): _truth("dCn_beta_gear"),
+        **brakes("speedbrake_f00", 0.0), **brakes("speedbrake_f30", 30.0), **brakes("speedbrake_f60", 60.0),
+        **{("gear", "gear", k): _truth(GEAR_TRUTH[k]) for k in ("dCL", "dCD", "dCm", "dCm_q")},
+        **{("gear_lateral", "gear", k): _truth(GEAR_TRUTH[k]) for k in ("dCY_beta", "dCn_beta")},
         ("ramp", "ramp", "dCY_beta"): _truth("dCY_beta_ramp"),
         ("ramp", "ramp", "dCn_r"): _truth("dCn_r_ramp"),
+        ("load_drop", "load_travel", "k"): 1.0,
     }
-    assert set(truth) <= set(pipeline)
+    inc = pipeline["inc"]
+    assert set(truth) <= set(inc)
     for key, value in truth.items():
-        r = pipeline[key]
+        r = inc[key]
         assert abs(r.value - value) < 3 * r.std_total, (key, r.value, value, r.std_total)
-    # the gear's moment on a database without power effects is not the truth's dCm_gear
-    dcm = pipeline[("gear", "gear", "dCm")]
-    assert abs(dcm.value - _truth("dCm_gear")) > 5 * dcm.std_total
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="ramp dCn_beta 0.00045 (4.4 std_total, 0.5 % of Cn_beta) below the truth: "
-                   "not explained (docs/increments.md)")
+def test_pipeline_load_drop_fits_as_the_seed_shows(pipeline):
+    """The seed's Fig. 7a against 7b on the flap-20 basic model: accounting for the load's travel
+    along the rails fits the pitch rate more than ten times better than the recorded mass and
+    balance alone, the angle of attack at least three times."""
+    fits = pipeline["fits"]
+    whole = fits[(fits.group == "load_drop") & (fits.segment == "all")].pivot(index="output", columns="model",
+                                                                                values="rms")
+    for out, share in (("q", 0.1), ("alpha", 1 / 3)):
+        assert whole.loc[out, "accounting for"] < share * whole.loc[out, "neglecting"], whole.loc[out]
+
+
+@pytest.mark.xfail(strict=True, reason="ramp dCn_beta 0.00044 (4.4 std_total, 0.5 % of Cn_beta) below the truth, "
+                   "on the simulator base as well: not explained (docs/increments.md)")
 def test_pipeline_ramp_weathercock_increment(pipeline):
-    r = pipeline[("ramp", "ramp", "dCn_beta")]
+    r = pipeline["inc"][("ramp", "ramp", "dCn_beta")]
     assert abs(r.value - _truth("dCn_beta_ramp")) < 3 * r.std_total
 
 
@@ -268,3 +270,30 @@ def test_load_drop_mass_properties_on_the_simulator(tmp_path):
     whole = fits[fits.segment == "all"].pivot(index="output", columns="model", values="rms")
     for out, share in (("q", 0.1), ("theta", 0.1), ("alpha", 0.5), ("az_cg", 0.5)):
         assert whole.loc[out, "accounting for"] < share * whole.loc[out, "neglecting"], whole.loc[out]
+
+
+def test_errors_shared_with_the_basic_model_leave_its_share(tmp_path):
+    """diagnose.increments._shared_errors: the basic model's [identified.calibration] rows for the
+    errors the group carries too become parameter moves per error, and the base covariance loses
+    exactly J C_e J^T of them (clipped to stay a covariance); without the table nothing changes."""
+    from tsid_cli.diagnose.increments import _shared_errors
+    from tsid_cli.model import calibration_table, correlation_table
+
+    base = load_model(TRANSALL / "point-longitudinal.toml")
+    names = ["CD0", "CD_alpha"]
+    sd = np.array([2e-3, 1e-2])
+    jac = np.array([[1e-3, 2e-7], [0.0, 5e-7]])                      # per bias_ax, per bias_thrust_1
+    cov = np.diag(sd**2)
+    ident = {"correlation": correlation_table(names, cov),
+             "calibration": calibration_table(names, ["bias_ax", "bias_thrust_1"], jac)}
+    db = base.with_values({}, dict(zip(names, sd, strict=True)), ident)
+    errors, cov_e = ["bias_thrust_1", "bias_q"], np.diag([1000.0**2, 1e-6])
+    got_names, got_cov = db.covariance(names)
+    moves, rest = _shared_errors(db, db, got_names, got_cov, errors, cov_e)
+    col = db.param_names.index("CD0")
+    assert moves.shape == (2, len(db.param_names)) and moves[0, col] == pytest.approx(2e-7)
+    assert not moves[1].any()
+    j = jac[:, [1]]
+    assert np.allclose(rest, np.diag(sd**2) - j @ np.diag([1000.0**2]) @ j.T)
+    assert np.all(np.linalg.eigvalsh(rest) >= -1e-18)
+    assert _shared_errors(base, base, got_names, got_cov, errors, cov_e)[0] is None

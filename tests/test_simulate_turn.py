@@ -190,8 +190,9 @@ def test_campaign_lists_the_piloted_tests():
         [("level_turn", "left", 30.0, 2), ("level_turn", "right", 30.0, 2)]
     stall = next(t for t in camp.tests if t.name == STALL)
     assert stall.flap_deg == 0 and [d.surface for d in stall.manoeuvres[0].doublets] == ["de", "da", "dr"]
-    # the test list before them is unchanged (test points and clock times of the older logs)
-    assert [t.name for t in camp.tests][-2:] == [TURN, STALL]
+    # the test list before them is unchanged (test points and clock times of the older logs); the
+    # identification sequences at the flap-30 brakes' and the load drop's conditions come after
+    assert [t.name for t in camp.tests][-4:] == [TURN, STALL, "sysid_h08_v110_f30", "sysid_h02_v130_f20"]
 
 
 BASE = f"""

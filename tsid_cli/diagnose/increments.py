@@ -18,10 +18,13 @@ effect's parameters estimated in turn ("accounting for" it); per step the correc
 likelihood-ratio and Wald evidence of that effect, and the share of the excess over the noise
 floor that closed. Sigmas: `std_corrected` (colored residuals, the data's share), `std_base`
 (the basic model's own uncertainty carried over: its std and [identified.correlation],
-estimation.calibration.propagate_parameters), `std_calibration` (the sensor errors' covariance
-of calibrate, with the basic model held) and `std_total` (the three in quadrature; what the
-database's `std` holds). Where the basic model was identified on flights corrected with the same
-sensor errors, its share and the calibration's partly cancel: std_total is then an upper bound.
+estimation.calibration.propagate_parameters), `std_calibration` (calibrate's sensor errors and
+the stated accuracy of uncalibrated channels) and `std_total` (the three in quadrature; what the
+database's `std` holds). An error the basic model was identified under as well (the same name
+in its [identified.calibration]) moves the group's channels and the basic model's parameters
+together, in `std_calibration`, and its share leaves `std_base`: the two effects partly cancel
+(a thrust-channel scale error moves the basic drag and the drag a configuration adds alike).
+Without that table the shares add as independent: std_total is then an upper bound.
 Parameter names in the model are `<group>_<effect>_<parameter>`
 (`<group>_<parameter>` in a group of one effect).
 """
@@ -246,6 +249,9 @@ def identify(group: Group, base, data: B.Data, names: list[str], library: dict[s
     if not steps:
         raise TsidError(f"increment group '{group.name}': no effect could be estimated ({'; '.join(notes)})")
     base_names, base_cov = base.covariance()
+    theta_moves = None
+    if calibration is not None:
+        theta_moves, base_cov = _shared_errors(base, current.model, base_names, base_cov, *calibration[:2])
     share = None
     if base_names:
         share = propagate_parameters(current.model, current.data, current.fit, base_names, base_cov)
@@ -256,9 +262,37 @@ def identify(group: Group, base, data: B.Data, names: list[str], library: dict[s
     if calibration is not None:
         errors, cov_e, moves = calibration
         cal = propagate_calibration(current.model, current.data, current.fit, current.segments, moves, cov_e,
-                                    errors)
+                                    errors, theta_moves)
         notes += cal.warnings
     return Result(group, data, before, steps, notes, share, cal)
+
+
+def _shared_errors(base, model, names: list[str], cov: np.ndarray, errors: list[str], cov_e: np.ndarray):
+    """The errors the basic model was identified under and the group's data carry too (the same
+    names in its [identified.calibration] and in `errors`): d(base parameter)/d(error) per error
+    as moves of `model`'s parameters [n_e, P] (None without any), and the base covariance over
+    `names` without that share, which then travels with the errors instead of beside them."""
+    tab = base.calibration_jacobian()
+    if tab is None:
+        return None, cov
+    pars, errs, jac = tab
+    at_e = {e: k for k, e in enumerate(errs)}
+    shared = [i for i, e in enumerate(errors) if e in at_e]
+    if not shared:
+        return None, cov
+    at_p = {n: a for a, n in enumerate(pars)}
+    moves = np.zeros((len(errors), len(model.param_names)))
+    for i in shared:
+        for c, n in enumerate(model.param_names):
+            if n in at_p:
+                moves[i, c] = jac[at_p[n], at_e[errors[i]]]
+    rows = np.zeros((len(names), len(shared)))
+    for a, n in enumerate(names):
+        if n in at_p:
+            rows[a] = [jac[at_p[n], at_e[errors[i]]] for i in shared]
+    rest = np.asarray(cov, float) - rows @ np.asarray(cov_e, float)[np.ix_(shared, shared)] @ rows.T
+    w, v = np.linalg.eigh(0.5 * (rest + rest.T))
+    return moves, (v * np.maximum(w, 0.0)) @ v.T
 
 
 def with_group(model, result: Result):

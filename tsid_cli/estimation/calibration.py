@@ -18,10 +18,11 @@ offsets such as CY0, Cl0, Cn0 follow a sideslip-vane bias one for one.
 `calibrate.moves.flight_moves(cols, cal)`: per sensor error, d(channel)/d(error) over one
 calibrated flight, with the errors' names and covariance (calibrate's layer: it runs calibrate's
 `correct`). `segment_moves(...)` slices them to the fit's segments.
-`propagate_calibration(model, data, fit, segments, moves, cov_e)`: the `Calibration` term
-(J [P, n_e] in parameter units per error unit, Cov_cal [P, P], std [P]; NaN for fixed
-parameters). The same function serves any output-error fit of a model file (point, multipoint
-and increment stages).
+`propagate_calibration(model, data, fit, segments, moves, cov_e, errors, theta_moves)`: the
+`Calibration` term (J [P, n_e] in parameter units per error unit, Cov_cal [P, P], std [P]; NaN for
+fixed parameters); `theta_moves` carries an error through held parameters estimated with it
+too. The same function serves any output-error fit of a model file (point, multipoint and
+increment stages).
 `propagate_parameters(model, data, fit, names, cov)`: the same step for model parameters a fit
 held at values estimated before (an increment's basic model), `cov` their covariance.
 """
@@ -56,14 +57,17 @@ def segment_moves(moves: list[dict[str, np.ndarray]], keep: np.ndarray) -> list[
 
 
 def propagate_calibration(model, data, fit, segments: list[dict], moves: list[list[dict[str, np.ndarray]]],
-                          cov_e: np.ndarray, errors: list[str]) -> Calibration:
+                          cov_e: np.ndarray, errors: list[str], theta_moves: np.ndarray | None = None) -> Calibration:
     """Calibration covariance of `fit` (a `problem.Fit` of `model` on the prepared `data`,
     prepared from the channel dicts `segments`).
 
     moves[s][i]: for segment s and sensor error i, d(channel)/d(error) of each channel the error
     moves ({} where it moves none); cov_e [n_e, n_e] the errors' covariance (their units);
     errors: their names. Segments of differently calibrated flights (calibrated one by one) give
-    errors of their own: pass them as separate entries with a block-diagonal cov_e."""
+    errors of their own: pass them as separate entries with a block-diagonal cov_e.
+    theta_moves [n_e, P_model]: d(held model parameter)/d(error) of parameters the fit holds at
+    values estimated on data with the same errors (an increment's basic model): each error then
+    moves them with the channels, and the two effects are carried jointly."""
     from .inputnoise import fit_sensitivities
 
     r = fit.result
@@ -83,7 +87,8 @@ def propagate_calibration(model, data, fit, segments: list[dict], moves: list[li
     theta = r.value[None, :p]
     y0 = _simulate(model, data, fit, theta)
     for i in range(n_e):
-        if not any(moves[s][i] for s in range(len(segments))):
+        held = theta_moves is not None and np.any(np.nan_to_num(theta_moves[i]) != 0)
+        if not held and not any(moves[s][i] for s in range(len(segments))):
             jac[idx, i] = 0.0
             continue
         h = float(np.sqrt(max(cov_e[i, i], 0.0)))    # one sigma: inside the linear range
@@ -93,7 +98,8 @@ def propagate_calibration(model, data, fit, segments: list[dict], moves: list[li
         moved = [{**seg, **{c: np.asarray(seg[c], float) + h * d for c, d in moves[s][i].items() if c in seg}}
                  for s, seg in enumerate(segments)]
         data_i = model.prepare(moved, names=data.names, dt=data.dt)
-        y_i = _simulate(model, data_i, fit, theta)
+        theta_i = theta if theta_moves is None else theta + h * np.nan_to_num(theta_moves[i])[None, :]
+        y_i = _simulate(model, data_i, fit, theta_i)
         if y_i is None or y0 is None:
             warnings.append(f"calibration: the fit's simulation diverges with {errors[i]} moved; left out")
             jac[idx, i] = 0.0

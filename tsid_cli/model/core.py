@@ -482,6 +482,14 @@ class Model:
                         corr[a, b] = m[i, j]
         return names, corr * np.outer(sd, sd)
 
+    def calibration_jacobian(self) -> tuple[list[str], list[str], np.ndarray] | None:
+        """The [identified.calibration] the identifying stage wrote: parameter names, error names
+        and d parameter / d error [n, n_e] (the calibration share of the covariance), or None."""
+        tab = self.spec.identified.get("calibration")
+        if not tab:
+            return None
+        return list(tab["parameters"]), list(tab["errors"]), np.asarray(tab["jacobian"], float)
+
     def with_values(self, values: dict | None = None, std: dict | None = None,
                     identified: dict | None = None, references: dict | None = None) -> Model:
         """A new compiled model with parameter values (and their std, an [identified] table, the

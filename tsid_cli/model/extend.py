@@ -170,6 +170,17 @@ def correlation_table(names: list[str], cov) -> dict:
     return {"parameters": list(names), "matrix": [[round(float(x), 4) for x in row] for row in np.clip(r, -1, 1)]}
 
 
+def calibration_table(names: list[str], errors: list[str], jacobian) -> dict:
+    """[identified.calibration] of parameters `names`: how each moves per unit of each sensor or
+    channel error it was propagated from (d parameter / d error [n, n_e], 6 significant digits),
+    so a fit on this model that shares those errors can carry them jointly (increment-identify)."""
+    import numpy as np
+
+    j = np.nan_to_num(np.asarray(jacobian, float))
+    return {"parameters": list(names), "errors": list(errors),
+            "jacobian": [[float(f"{x:.6g}") for x in row] for row in j]}
+
+
 def _parameter(name: str, p, fail):
     if isinstance(p, Parameter):
         entry = {k: v for k, v in asdict(p).items() if k != "name"}

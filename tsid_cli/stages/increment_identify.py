@@ -36,6 +36,7 @@ from ..schema import REQUIRED, Key
 from ..workspace import StageContext, StageRequest, Workspace, abspath, recorded
 from . import Artefact, Need, Part, Stage
 from . import diagnose as DG
+from . import point_identify as PI
 
 NAME = "increment-identify"
 FIGURES_PER_GROUP = 3
@@ -81,6 +82,7 @@ STAGE = Stage(
         "tol": Key("number", 1e-4, "relative cost change of convergence", gt=0),
         "max_iter": Key("int", 30, "Gauss-Newton iterations at most", ge=1),
         **{k: DG.STAGE.config[k] for k in ("figures", "dt", "source")},
+        "accuracy": PI.ACCURACY,
     },
 )
 
@@ -168,7 +170,7 @@ def run(ctx: StageContext) -> None:
         bases[g.name] = base
         names = list(sel["segment"])
         data = Data(segments, list(sel["flight"]), {f: flights[f] for f in dict.fromkeys(sel["flight"])}, dt)
-        jobs.append((g, base, data, names, library, settings, calibration_moves(sel, segments)))
+        jobs.append((g, base, data, names, library, settings, calibration_moves(sel, segments, p.get("accuracy"))))
         chosen.append(names)
     ctx.progress.task("increment groups", len(groups))
     results = executor.current().map(identify, jobs, ctx.progress, items=[g.name for g in groups])

@@ -109,6 +109,7 @@ STAGE = Stage(
         "guidance_fits": Key("string", "*", "the point fits used for the guidance (a shell pattern over their labels)"),
         "f_alpha": Key("number", 0.05, "significance level of the dependence F-tests", gt=0, lt=1),
         "figures": Key("bool", True, "draw the guidance figures"),
+        "accuracy": PI.ACCURACY,
         "dt": Key("number", None, "sample spacing to assume", unit="s", gt=0),
         "source": Key("string", doc="the stage whose flights are read (default: the last stage before "
                       "multipoint-identify that makes flights)"),
@@ -154,7 +155,10 @@ def run(ctx: StageContext) -> None:
     ctx.progress.task(f"global fit over {len(segments)} segments")
     try:
         with progress.naming(FIT):
-            fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT, PI.calibration_moves(table, segments))
+            # no structure check: its windows (the segments) are one condition each, where the
+            # global model's dependence on the condition is not resolved
+            fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT,
+                              PI.calibration_moves(table, segments, p.get("accuracy")), structure=False)
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
     r = fit.result
@@ -199,11 +203,10 @@ RANGE = {"alpha": "alpha", "mach": "mach", "flap": "flap", "h": "h", "v_tas": "v
 
 
 def identified(model, fit, segments: list[dict], references: dict[str, float] | None = None):
-    """The model with the fit's estimates and colored-residual sigmas (`std`), an [identified]
-    table (stage, fit, std, colored, converged, segments, range of alpha, mach, flap, h, v_tas)
-    and its shared references fixed at the values of the fit (`references`)."""
-    from ..model import correlation_table
-
+    """The model with the fit's estimates and their sigmas (`std`: the default column, with the
+    calibration term), an [identified] table (stage, fit, std, colored, converged, segments,
+    range of alpha, mach, flap, h, v_tas, the correlation of the same covariance) and its shared
+    references fixed at the values of the fit (`references`)."""
     r = fit.result
     est = [j for j, k in enumerate(fit.kinds) if k == "model" and r.free[j]]
     values = {r.names[j]: float(r.value[j]) for j in est}
@@ -215,21 +218,23 @@ def identified(model, fit, segments: list[dict], references: dict[str, float] | 
             v = np.concatenate(cols)
             ranges[key] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": FIT, "std": PI.DEFAULT_SIGMA, "colored": r.colored,
-             "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
-    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
-    if cov is not None and est:
-        ident["correlation"] = correlation_table([r.names[j] for j in est], np.asarray(cov)[np.ix_(est, est)])
+             "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges,
+             **PI.uncertainty_tables(fit, est)}
     return model.with_values(values, std, ident, references)
 
 
 def theta_cov(db, fit) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The database's parameter vector, the colored-residual covariance of its parameters (model
-    order) and which are free."""
+    """The database's parameter vector, the covariance of its parameters (model order) that its
+    sigmas are: the colored-residual one plus the calibration term (calibrate's sensor errors and
+    the stated channel accuracy) where the fit has one, and which are free."""
     r = fit.result
     at = {n: j for j, n in enumerate(r.names)}
     idx = [at[n] for n in db.param_names]
-    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
-    C = np.nan_to_num(np.asarray(cov, float)[np.ix_(idx, idx)])
+    cov = np.asarray(r.cov_corrected if r.cov_corrected is not None else r.cov, float)
+    cal = getattr(fit, "calibration", None)
+    if cal is not None:
+        cov = cov + np.nan_to_num(cal.cov)
+    C = np.nan_to_num(cov[np.ix_(idx, idx)])
     return np.asarray(db.theta0, float), C, np.asarray([bool(r.free[j]) for j in idx])
 
 

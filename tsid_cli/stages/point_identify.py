@@ -73,6 +73,12 @@ def _fit_name(v: str) -> str | None:
     return None if ok else f"'{v}' may hold only letters, digits, '_', '.', '-'"
 
 
+ACCURACY = Key("map", {}, "one-sigma accuracy of channels no stage calibrates (an engine deck's thrust): a bias in "
+                "the channel's unit and a scale factor, carried into std_calibration with calibrate's errors",
+               values=Key("table", keys={"bias": Key("number", 0.0, ge=0, doc="bias, the channel's unit"),
+                                         "scale": Key("number", 0.0, ge=0, doc="scale factor error, fraction")}),
+               keys_are="channel", says="a table of channel = { bias = number, scale = number }")
+
 FIT = {  # one fit's settings (estimation/problem.py FitOptions); at the stage level, defaults of every fit
     "name": Key("string", nonempty=True, rule=_fit_name, doc="the fit's label (default 'fit')"),
     "model": Key("file", what="model file", doc="the model file (TOML), docs/models.md"),
@@ -232,6 +238,7 @@ STAGE = Stage(
                       "point-identify that makes flights)"),
         "reference": Key("file", what="reference file", doc="published values per fit (TOML; read_reference): "
                          "each estimate is shown against them, with its deviation in sigmas"),
+        "accuracy": ACCURACY,
     },
     rules=_rules,
 )
@@ -255,6 +262,8 @@ def plan(work: Workspace, config: dict[str, Any], base: Path | None, chain: list
         "fits": plans, "defaults": defaults, "segments": cfg["segments"], "figures": cfg["figures"],
         "dt": cfg["dt"], "group": cfg["group"], "source": flights.stage,
     }
+    if cfg["accuracy"]:
+        params["accuracy"] = cfg["accuracy"]
     if cfg.get("reference"):
         ref = abspath(Path(base or Path.cwd()) / cfg["reference"])
         models.append(ref)
@@ -347,11 +356,14 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
     return out
 
 
-def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarray, list[list[dict]]] | None:
+def calibration_moves(table, segments: list[dict], accuracy: dict[str, dict] | None = None
+                      ) -> tuple[list[str], np.ndarray, list[list[dict]]] | None:
     """The sensor errors the segments' flights were calibrated with, their covariance and, per
     segment and error, how the corrected channels move (estimation/calibration.py); errors of
-    flights calibrated one by one are kept apart ('<flight>:<error>', block-diagonal). None when
-    no flight carries a covariance."""
+    flights calibrated one by one are kept apart ('<flight>:<error>', block-diagonal). Then the
+    stated `accuracy` of uncalibrated channels (channel -> {bias, scale}, one sigma): errors
+    'bias_<channel>' (moves the channel by 1) and 'scale_<channel>' (by its value), common to
+    every segment. None when there is neither."""
     import pyarrow.parquet as pq
 
     from ..calibrate.moves import calibration_of, flight_moves
@@ -374,7 +386,9 @@ def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarra
         key = json.dumps([names, cov.tolist()])
         blocks.setdefault(key, (names, cov))
         per_flight[path] = (key, df["t"].to_numpy(dtype=float), moves)
-    if not per_flight:
+    stated = [(c, kind, float(spec[kind])) for c, spec in (accuracy or {}).items() for kind in ("bias", "scale")
+              if spec.get(kind) and any(c in s for s in segments)]
+    if not per_flight and not stated:
         return None
     keys = list(blocks)
     shared = len(keys) == 1
@@ -383,18 +397,26 @@ def calibration_moves(table, segments: list[dict]) -> tuple[list[str], np.ndarra
         offsets[key] = len(errors)
         flight = next(str(r.flight) for r in table.itertuples() if per_flight.get(r.parquet, ("",))[0] == key)
         errors += [n if shared else f"{flight}:{n}" for n in blocks[key][0]]
+    n_cal = len(errors)
+    errors += [f"{kind}_{c}" for c, kind, _ in stated]
     cov_e = np.zeros((len(errors), len(errors)))
     for key in keys:
         o, n = offsets[key], len(blocks[key][0])
         cov_e[o:o + n, o:o + n] = blocks[key][1]
+    for i, (_, _, sigma) in enumerate(stated):
+        cov_e[n_cal + i, n_cal + i] = sigma * sigma
     out = []
-    for row, _ in zip(table.itertuples(index=False), segments, strict=True):
+    for row, seg in zip(table.itertuples(index=False), segments, strict=True):
         per = [{} for _ in errors]
         if row.parquet in per_flight:
             key, t, moves = per_flight[row.parquet]
             keep = (t >= row.t0 - TIME_TOL) & (t <= row.t1 + TIME_TOL)
             for i, m in enumerate(segment_moves(moves, keep)):
                 per[offsets[key] + i] = m
+        for i, (c, kind, _) in enumerate(stated):
+            if c in seg:
+                x = np.asarray(seg[c], float)
+                per[n_cal + i] = {c: np.ones_like(x) if kind == "bias" else x}
         out.append(per)
     return errors, cov_e, out
 
@@ -409,20 +431,20 @@ def _structure_summary(fit) -> dict:
 
 
 def fit_unit(model, segments: list[dict], names: list[str], dt: float | None, options, label: str,
-             calibration: tuple | None = None):
+             calibration: tuple | None = None, structure: bool = True):
     """One independent fit (a work unit for a worker process): load, prepare, estimate, the
     input-noise covariance unless the fit's `input_noise` is false, and the calibration
     covariance when the flights carry one (`calibration`: errors, their covariance, moves per
-    segment; estimation/calibration.py). Its fit steps are noted to the progress reporter
-    under `label`."""
+    segment; estimation/calibration.py), and the structure check unless `structure` is false.
+    Its fit steps are noted to the progress reporter under `label`."""
     from ..common import progress
 
     with progress.naming(label):
-        return _fit_unit(model, segments, names, dt, options, label, calibration)
+        return _fit_unit(model, segments, names, dt, options, label, calibration, structure)
 
 
 def _fit_unit(model, segments: list[dict], names: list[str], dt: float | None, options, label: str,
-              calibration: tuple | None):
+              calibration: tuple | None, structure: bool = True):
     from ..estimation.problem import run_fit
     from ..model import load_model
 
@@ -445,12 +467,13 @@ def _fit_unit(model, segments: list[dict], names: list[str], dt: float | None, o
 
             fit.simex = simex(model, fit, segments, fit.input_noise, dt=dt, where=f"fit '{label}'")
             fit.warnings += fit.simex.warnings
-    from ..estimation.structure import structure_check
+    if structure:
+        from ..estimation.structure import structure_check
 
-    fit.structure = structure_check(model, data, fit)       # after the input noise: its members count
-    for n in fit.structure.flagged:
-        fit.result.flags[fit.result.names.index(n)].append("structure")
-    fit.warnings += fit.structure.warnings
+        fit.structure = structure_check(model, data, fit)       # after the input noise: its members count
+        for n in fit.structure.flagged:
+            fit.result.flags[fit.result.names.index(n)].append("structure")
+        fit.warnings += fit.structure.warnings
     if calibration is not None:
         from ..estimation.calibration import propagate_calibration
 
@@ -508,7 +531,7 @@ def run(ctx: StageContext) -> None:
             units.append((name, opt, [rows_of[j] for j in rows], str(ctx.path(raw["model"])), raw["model"]))
     unit_of = {name: model for name, _, _, model, _ in units}
     rows_of_unit = {name: rows for name, _, rows, _, _ in units}
-    cal = calibration_moves(table, segments)
+    cal = calibration_moves(table, segments, p.get("accuracy"))
 
     def cal_of(opt, rows):
         if cal is None or opt.method != "output-error":
@@ -633,7 +656,7 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
     DEFAULT_SIGMA names) filled in, an [identified] table: stage, fit, which sigma `std` holds, the segments and
     the condition range (alpha, mach, flap rad, h m, v_tas m/s: lowest and highest sample), and the
     shared references fixed at the values of the fit."""
-    from ..model import correlation_table, load_model
+    from ..model import load_model
 
     model = load_model(model_path)
     r = fit.result
@@ -647,12 +670,30 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
             v = np.concatenate(cols)
             ranges[ch] = [float(np.min(v)), float(np.max(v))]
     ident = {"stage": NAME, "fit": label, "std": DEFAULT_SIGMA, "colored": r.colored,
-             "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges}
-    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
-    if cov is not None and est:
-        ident["correlation"] = correlation_table([r.names[j] for j in est], np.asarray(cov)[np.ix_(est, est)])
+             "converged": bool(r.converged), "segments": list(fit.segment_names), "range": ranges,
+             **uncertainty_tables(fit, est)}
     refs = model.shared_references(segments, list(fit.segment_names))
     return model.with_values(values, std, ident, refs).spec.source
+
+
+def uncertainty_tables(fit, est: list[int]) -> dict:
+    """An identified model's [identified.correlation] of the estimated parameters `est` (indices
+    into the fit's) from the covariance its `std` is (colored residuals plus the calibration
+    term), and with a calibration term its [identified.calibration] (d parameter / d error)."""
+    from ..model import calibration_table, correlation_table
+
+    r = fit.result
+    out: dict = {}
+    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
+    cal = getattr(fit, "calibration", None)
+    if cov is None or not est:
+        return out
+    cov = np.asarray(cov, float) + (np.nan_to_num(cal.cov) if cal is not None else 0.0)
+    names = [r.names[j] for j in est]
+    out["correlation"] = correlation_table(names, cov[np.ix_(est, est)])
+    if cal is not None and cal.errors:
+        out["calibration"] = calibration_table(names, cal.errors, np.asarray(cal.jacobian)[est])
+    return out
 
 
 def _file_name(label: str) -> str:
