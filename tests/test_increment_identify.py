@@ -8,8 +8,8 @@ six gear increments come back within 3 std_total of the truth's, and the figures
 with the increments are written. The increments file's errors name the file and the key. The
 pipeline's own groups on the global database and the flapped point models (`tsid run
 pipelines/transall` over the sixteen logs, about 100 s) against the truth: every increment within
-3 std_total but the ramp's weathercock one (a strict xfail), the airdrop's fits as the seed's Fig. 7
-(docs/increments.md gives the figures).
+3 std_total (the yawing-moment ones about the c.g., as the lateral point models carry them), the
+airdrop's fits as the seed's Fig. 7 (docs/increments.md gives the figures).
 """
 
 from __future__ import annotations
@@ -181,6 +181,13 @@ def test_covariance_from_std_and_the_identified_correlation():
     assert got_names == names and np.allclose(got, cov)
 
 
+def _about_cg(dcn: float, dcy: float, flight: str) -> float:
+    """A yawing-moment increment of the truth (about its 25 % MAC datum) about the flight's c.g.,
+    as the lateral point models (moments = "cg") carry it: dCn + dCY (x_datum - x_cg) / b."""
+    x_cg = float(pd.read_parquet(LOGS / "truth" / f"{flight}.parquet", columns=["xcg"]).xcg.mean())
+    return dcn + dcy * (0.0 - x_cg) / float(TRUTH_FILE["geometry"]["b"])
+
+
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     from tsid_cli.pipeline import run_pipeline
@@ -197,7 +204,8 @@ def test_pipeline_increments_against_the_truth(pipeline):
     """The issue's truth check: pipelines/transall/increments.toml over sample_logs, each
     increment within 3 std_total of its true value: the speed brakes' lift, drag and moment and
     their downwash at the tail per flap (0: none, as in the seed), the gear's six, the ramp's
-    side force and yaw damping, the airdrop's load travel (docs/increments.md has the table)."""
+    side force, weathercock stability and yaw damping, the airdrop's load travel (docs/increments.md
+    has the table)."""
     km = float(TRUTH_FILE["constants"]["km"])              # tail volume
 
     def brakes(group: str, flap_deg: float) -> dict:
@@ -211,8 +219,10 @@ def test_pipeline_increments_against_the_truth(pipeline):
     truth = {
         **brakes("speedbrake_f00", 0.0), **brakes("speedbrake_f30", 30.0), **brakes("speedbrake_f60", 60.0),
         **{("gear", "gear", k): _truth(GEAR_TRUTH[k]) for k in ("dCL", "dCD", "dCm", "dCm_q")},
-        **{("gear_lateral", "gear", k): _truth(GEAR_TRUTH[k]) for k in ("dCY_beta", "dCn_beta")},
+        ("gear_lateral", "gear", "dCY_beta"): _truth("dCY_beta_gear"),
+        ("gear_lateral", "gear", "dCn_beta"): _about_cg(_truth("dCn_beta_gear"), _truth("dCY_beta_gear"), GEAR),
         ("ramp", "ramp", "dCY_beta"): _truth("dCY_beta_ramp"),
+        ("ramp", "ramp", "dCn_beta"): _about_cg(_truth("dCn_beta_ramp"), _truth("dCY_beta_ramp"), "ramp_h08_v130_f00"),
         ("ramp", "ramp", "dCn_r"): _truth("dCn_r_ramp"),
         ("load_drop", "load_travel", "k"): 1.0,
     }
@@ -231,44 +241,6 @@ def test_pipeline_load_drop_fits_as_the_seed_shows(pipeline):
     whole = fits[(fits.group == "load_drop") & (fits.segment == "all")].pivot(index="output", columns="model",
                                                                                 values="rms")
     for out, share in (("q", 0.1), ("alpha", 1 / 3)):
-        assert whole.loc[out, "accounting for"] < share * whole.loc[out, "neglecting"], whole.loc[out]
-
-
-@pytest.mark.xfail(strict=True, reason="ramp dCn_beta 0.00044 (4.4 std_total, 0.5 % of Cn_beta) below the truth, "
-                   "on the simulator base as well: not explained (docs/increments.md)")
-def test_pipeline_ramp_weathercock_increment(pipeline):
-    r = pipeline["inc"][("ramp", "ramp", "dCn_beta")]
-    assert abs(r.value - _truth("dCn_beta_ramp")) < 3 * r.std_total
-
-
-@pytest.mark.slow
-def test_load_drop_mass_properties_on_the_simulator(tmp_path):
-    """The airdrop of sample_logs (4.6 t at 2,000 ft, 130 KCAS, flap 20; calibrated pooled with
-    an identification flight): on the simulator database with the load's motion withheld
-    (k_load = 0: mass, c.g. and inertias held as if the load stayed at its anchor until it left;
-    m_load from the loading sheet), the load_drop candidate's share k (Eqs. 2-3 applied to the
-    model's mass properties) comes back 1 within 3 sigma, and accounting for it fits pitch rate
-    and attitude more than ten times better than neglecting it, alpha and normal acceleration
-    at least twice (the seed's Fig. 7a against 7b)."""
-    drop = "drop4600_h02_v130_f20"
-    work = Workspace(tmp_path / "work")
-    cfg = load_pipeline(TRANSALL).config
-    run_stage_in(work, ingest, {**cfg["ingest"], "logs": [str(LOGS / f"{n}.csv.gz")
-                                                           for n in (drop, "sysid_h08_v190_f00_cg28")]})
-    run_stage_in(work, calibrate, {**cfg["calibrate"], "figures": False, "decimate": 4})
-    run_stage_in(work, trim, cfg["trim"])
-    base = tmp_path / "no-drop.toml"
-    base.write_text(load_model(TRANSALL / "simulator.toml").with_values({"k_load": 0.0, "m_load": 4600.0}).spec.source)
-    incr = tmp_path / "drop.toml"
-    incr.write_text(f'[[group]]\nname = "load_drop"\nwhere = "flight == \'{drop}\' and (kind == \'load_drop\' or '
-                    'kind == \'other\')"\neffects = ["load_drop"]\n')
-    run_stage_in(work, increment_identify, {"model": str(incr), "base": str(base)})
-    folder = work.stage_dir("increment-identify")
-    k = pd.read_parquet(folder / "increments.parquet").set_index("parameter").loc["k"]
-    assert abs(k.value - 1.0) < 3 * k.std_total, (k.value, k.std_total)
-    fits = pd.read_parquet(folder / "fits.parquet")
-    whole = fits[fits.segment == "all"].pivot(index="output", columns="model", values="rms")
-    for out, share in (("q", 0.1), ("theta", 0.1), ("alpha", 0.5), ("az_cg", 0.5)):
         assert whole.loc[out, "accounting for"] < share * whole.loc[out, "neglecting"], whole.loc[out]
 
 

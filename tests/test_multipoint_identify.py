@@ -138,6 +138,19 @@ def test_global_model_against_the_truth_at_each_condition(tmp_path):
         seen.add(r.parameter)
         assert abs(r["global"] - t) < 3 * r.global_std, (r.fit, r.parameter, r["global"], r.global_std, t)
     assert seen == {"CN_alpha", "CN_de", "Cm_alpha", "Cm_q", "Cm_de"}
+    # the drag polar against the same form fitted to the truth's own drag over the same segments
+    table = pd.read_parquet(work.stage_dir("trim") / "segments.parquet")
+    rows = [], []
+    for seg in table[table.segment.isin(summary["segments"])].itertuples():
+        tr = pd.read_parquet(LOGS / "truth" / f"{seg.flight}.parquet")
+        tr = tr[(tr.t >= seg.t0 - 1e-9) & (tr.t <= seg.t1 + 1e-9)]
+        a = tr.alpha.to_numpy()
+        rows[0].append(np.column_stack([np.ones_like(a), a, a**2, tr.mach.to_numpy() - 0.35]))
+        rows[1].append(tr.CD.to_numpy())
+    polar = np.linalg.lstsq(np.vstack(rows[0]), np.concatenate(rows[1]), rcond=None)[0]
+    est = pd.read_parquet(work.stage_dir("multipoint-identify") / "estimates.parquet").set_index("parameter")
+    for name, ref in zip(("CD0", "CD_a", "CD_a2", "CD_M"), polar, strict=True):
+        assert abs(est.value[name] - ref) < 3 * est.std_total_cal[name], (name, est.value[name], ref)
     guidance = pd.read_parquet(work.stage_dir("multipoint-identify") / "guidance.parquet").set_index(
         ["parameter", "variable"])
     assert guidance.degree["Cm_de", "alpha"] >= 1 and guidance.degree["CN_alpha", "mach"] >= 1

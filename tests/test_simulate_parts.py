@@ -42,7 +42,9 @@ def test_default_campaign_covers_the_programme():
 
 def test_full_grid_is_four_by_five_by_five_by_three():
     camp = C.load_campaign(TRANSALL / "campaign.toml", full=True)
-    grid = [t for t in camp.tests if t.kind == "sysid" and not t.name.startswith("rampclosed")]
+    explicit = {"sysid_h08_v110_f30", "sysid_h02_v130_f20"}           # [[tests]] entries, not the grid's
+    grid = [t for t in camp.tests
+            if t.kind == "sysid" and not t.name.startswith("rampclosed") and t.name not in explicit]
     assert len(grid) == 4 * 5 * 5 * 3
     assert {t.altitude_ft for t in grid} == {2000, 8000, 16000, 26000}
     assert {t.flap_deg for t in grid} == {0, 20, 30, 40, 60}
