@@ -100,6 +100,31 @@ def test_command_needs_a_model_or_a_config(fast):
     assert res.returncode == 2 and "give --model GLOBAL.toml or --config FILE" in res.stderr
 
 
+def test_stated_accuracy_of_a_channel_enters_the_sigmas(fast, tmp_path):
+    """accuracy = { thrust_1 = {bias, scale}, ... }: the thrust channels' stated errors join
+    calibrate's in std_calibration (the drag level leans on the thrust: CD0's sigma grows by at
+    least the scale error's share) and in the database's [identified.calibration]; a channel in no
+    flight is an error."""
+    import shutil
+
+    work = Workspace(shutil.copytree(fast.root, tmp_path / "w"))
+    held = ["Cm_aa", "Cm_dwa", "Cm_dea", "CN_dea", "Cm_dd", "CN_aa", "CN_CS", "Cm_CS", "CD_a2", "CD_M"]
+    cfg = {"model": "global.toml", "where": "kind == 'elevator_3211'", "figures": False, "fix": held}
+    acc = {c: {"bias": 1000.0, "scale": 0.03} for c in ("thrust_1", "thrust_2")}
+    run(work, multipoint_identify, {**cfg, "accuracy": acc})
+    folder = work.stage_dir("multipoint-identify")
+    est = pd.read_parquet(folder / "estimates.parquet").set_index("parameter")
+    before = pd.read_parquet(fast.stage_dir("multipoint-identify") / "estimates.parquet").set_index("parameter")
+    assert est.value["CD0"] == pytest.approx(before.value["CD0"], rel=1e-9)       # the estimates stay
+    # the thrust's share: at trim the thrust is the drag, so its 3 % scale error alone is 3 % of CD0
+    thrust = np.sqrt(est.std_calibration["CD0"] ** 2 - before.std_calibration["CD0"] ** 2)
+    assert thrust > 0.03 * est.value["CD0"] and thrust > 3 * before.std_calibration["CD0"]
+    cal = load_model(folder / "database.toml").calibration_jacobian()
+    assert cal is not None and {"bias_thrust_1", "scale_thrust_2", "bias_alpha"} <= set(cal[1])
+    with pytest.raises(TsidError, match="accuracy: channel 'thrust_9' is in none of the flights"):
+        run(work, multipoint_identify, {**cfg, "accuracy": {"thrust_9": {"bias": 1.0}}})
+
+
 def truth_at(flight: str) -> dict[str, float]:
     """The truth's local derivatives in the global model's terms at the flight's 3-2-1-1 trim."""
     meta = json.loads((LOGS / "truth" / f"{flight}.json").read_text())

@@ -170,7 +170,8 @@ def run(ctx: StageContext) -> None:
         bases[g.name] = base
         names = list(sel["segment"])
         data = Data(segments, list(sel["flight"]), {f: flights[f] for f in dict.fromkeys(sel["flight"])}, dt)
-        jobs.append((g, base, data, names, library, settings, calibration_moves(sel, segments, p.get("accuracy"))))
+        cal = calibration_moves(sel, segments, p.get("accuracy"), f"[{NAME}] ")
+        jobs.append((g, base, data, names, library, settings, cal))
         chosen.append(names)
     ctx.progress.task("increment groups", len(groups))
     results = executor.current().map(identify, jobs, ctx.progress, items=[g.name for g in groups])

@@ -158,7 +158,7 @@ def run(ctx: StageContext) -> None:
             # no structure check: its windows (the segments) are one condition each, where the
             # global model's dependence on the condition is not resolved
             fit = PI.fit_unit(model_path, segments, names, p["dt"], opts, FIT,
-                              PI.calibration_moves(table, segments, p.get("accuracy")), structure=False)
+                              PI.calibration_moves(table, segments, p.get("accuracy"), f"[{NAME}] "), structure=False)
     except FitFailed as err:
         raise FitFailed(f"{Path(model_path).name}: {err}") from None
     r = fit.result

@@ -356,14 +356,15 @@ def load_segments(table) -> list[dict[str, np.ndarray]]:
     return out
 
 
-def calibration_moves(table, segments: list[dict], accuracy: dict[str, dict] | None = None
+def calibration_moves(table, segments: list[dict], accuracy: dict[str, dict] | None = None, where: str = ""
                       ) -> tuple[list[str], np.ndarray, list[list[dict]]] | None:
     """The sensor errors the segments' flights were calibrated with, their covariance and, per
     segment and error, how the corrected channels move (estimation/calibration.py); errors of
     flights calibrated one by one are kept apart ('<flight>:<error>', block-diagonal). Then the
     stated `accuracy` of uncalibrated channels (channel -> {bias, scale}, one sigma): errors
     'bias_<channel>' (moves the channel by 1) and 'scale_<channel>' (by its value), common to
-    every segment. None when there is neither."""
+    every segment (a channel in none of the segments is an error, `where` naming the setting).
+    None when there is neither."""
     import pyarrow.parquet as pq
 
     from ..calibrate.moves import calibration_of, flight_moves
@@ -386,8 +387,11 @@ def calibration_moves(table, segments: list[dict], accuracy: dict[str, dict] | N
         key = json.dumps([names, cov.tolist()])
         blocks.setdefault(key, (names, cov))
         per_flight[path] = (key, df["t"].to_numpy(dtype=float), moves)
+    for c in accuracy or {}:
+        if not any(c in s for s in segments):
+            raise TsidError(f"{where}accuracy: channel '{c}' is in none of the flights (its name in the channel map?)")
     stated = [(c, kind, float(spec[kind])) for c, spec in (accuracy or {}).items() for kind in ("bias", "scale")
-              if spec.get(kind) and any(c in s for s in segments)]
+              if spec.get(kind)]
     if not per_flight and not stated:
         return None
     keys = list(blocks)
@@ -531,7 +535,7 @@ def run(ctx: StageContext) -> None:
             units.append((name, opt, [rows_of[j] for j in rows], str(ctx.path(raw["model"])), raw["model"]))
     unit_of = {name: model for name, _, _, model, _ in units}
     rows_of_unit = {name: rows for name, _, rows, _, _ in units}
-    cal = calibration_moves(table, segments, p.get("accuracy"))
+    cal = calibration_moves(table, segments, p.get("accuracy"), f"[{NAME}] ")
 
     def cal_of(opt, rows):
         if cal is None or opt.method != "output-error":
