@@ -153,7 +153,8 @@ def test_global_model_against_the_truth_at_each_condition(tmp_path):
     flight = {f["name"]: f["where"].split("flight == '")[1].rstrip("'") for f in guide}
     assert len(cond.fit.unique()) == 5
     summary = json.loads((work.stage_dir("multipoint-identify") / "summary.json").read_text())
-    unidentified = {w.split("parameter ")[1].split(":")[0] for w in summary["warnings"] if "not identifiable" in w}
+    est = pd.read_parquet(work.stage_dir("multipoint-identify") / "estimates.parquet").set_index("parameter")
+    unidentified = {n for n, f in est["flags"].items() if "rel_std" in f.split(",")}
     assert "CN_q" in unidentified            # a lift of 0.4 % of the turns' CL: relative sigma above 50 %
     seen = set()
     for _, r in cond.iterrows():
@@ -173,7 +174,6 @@ def test_global_model_against_the_truth_at_each_condition(tmp_path):
         rows[0].append(np.column_stack([np.ones_like(a), a, a**2, tr.mach.to_numpy() - 0.35]))
         rows[1].append(tr.CD.to_numpy())
     polar = np.linalg.lstsq(np.vstack(rows[0]), np.concatenate(rows[1]), rcond=None)[0]
-    est = pd.read_parquet(work.stage_dir("multipoint-identify") / "estimates.parquet").set_index("parameter")
     for name, ref in zip(("CD0", "CD_a", "CD_a2", "CD_M"), polar, strict=True):
         assert abs(est.value[name] - ref) < 3 * est.std_total_cal[name], (name, est.value[name], ref)
     guidance = pd.read_parquet(work.stage_dir("multipoint-identify") / "guidance.parquet").set_index(

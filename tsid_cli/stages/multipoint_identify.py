@@ -60,7 +60,7 @@ DATABASE = Artefact("database", "the basic aerodynamic database: a global model 
     "estimates": Part("estimates.parquet", "one row per parameter (model, x0, bias)",
                       columns={"parameter": "", "kind": "", "value": "", "std": "", "std_corrected": "",
                                "std_calibration": "", "std_total_cal": "", "rel_std": "1", "unit": "",
-                               "free": ""}),
+                               "free": "", "flags": ""}),
     "fits": Part("fits.parquet", "per segment (and 'all') and output: n, rms (output unit), theil, "
                                          "noise_var (R's diagonal, output unit^2)",
                  columns={"segment": "", "output": "", "n": "1", "rms": "", "theil": "1", "noise_var": ""}),
@@ -172,7 +172,7 @@ def run(ctx: StageContext) -> None:
     est = pd.DataFrame([{"parameter": n, "kind": fit.kinds[j], "value": r.value[j], "std": r.std[j],
                          "std_corrected": r.std_corrected[j], "std_calibration": sig["std_calibration"][j],
                          "std_total_cal": sig["std_total_cal"][j], "rel_std": r.rel_std[j], "unit": fit.units[j],
-                         "free": bool(r.free[j])} for j, n in enumerate(r.names)])
+                         "free": bool(r.free[j]), "flags": ",".join(r.flags[j])} for j, n in enumerate(r.names)])
     rows = []
     n_seg = fit.mask.sum(axis=1)
     for s, seg in enumerate(fit.segment_names):
