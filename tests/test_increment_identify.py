@@ -246,8 +246,10 @@ def test_pipeline_load_drop_fits_as_the_seed_shows(pipeline):
 
 def test_errors_shared_with_the_basic_model_leave_its_share(tmp_path):
     """diagnose.increments._shared_errors: the basic model's [identified.calibration] rows for the
-    errors the group carries too become parameter moves per error, and the base covariance loses
-    exactly J C_e J^T of them (clipped to stay a covariance); without the table nothing changes."""
+    errors the group carries too (same name and sigma) become parameter moves per error, and the
+    base covariance loses exactly J C_e J^T of them (clipped to stay a covariance); an error of
+    the same name with another sigma (another calibration) is not shared; without the table
+    nothing changes."""
     from tsid_cli.diagnose.increments import _shared_errors
     from tsid_cli.model import calibration_table, correlation_table
 
@@ -257,7 +259,7 @@ def test_errors_shared_with_the_basic_model_leave_its_share(tmp_path):
     jac = np.array([[1e-3, 2e-7], [0.0, 5e-7]])                      # per bias_ax, per bias_thrust_1
     cov = np.diag(sd**2)
     ident = {"correlation": correlation_table(names, cov),
-             "calibration": calibration_table(names, ["bias_ax", "bias_thrust_1"], jac)}
+             "calibration": calibration_table(names, ["bias_ax", "bias_thrust_1"], jac, [0.01, 1000.0])}
     db = base.with_values({}, dict(zip(names, sd, strict=True)), ident)
     errors, cov_e = ["bias_thrust_1", "bias_q"], np.diag([1000.0**2, 1e-6])
     got_names, got_cov = db.covariance(names)
@@ -269,3 +271,5 @@ def test_errors_shared_with_the_basic_model_leave_its_share(tmp_path):
     assert np.allclose(rest, np.diag(sd**2) - j @ np.diag([1000.0**2]) @ j.T)
     assert np.all(np.linalg.eigvalsh(rest) >= -1e-18)
     assert _shared_errors(base, base, got_names, got_cov, errors, cov_e)[0] is None
+    other = _shared_errors(db, db, got_names, got_cov, ["bias_ax"], np.diag([0.02**2]))   # another calibration
+    assert other[0] is None and np.allclose(other[1], got_cov)

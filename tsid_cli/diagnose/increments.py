@@ -269,15 +269,18 @@ def identify(group: Group, base, data: B.Data, names: list[str], library: dict[s
 
 def _shared_errors(base, model, names: list[str], cov: np.ndarray, errors: list[str], cov_e: np.ndarray):
     """The errors the basic model was identified under and the group's data carry too (the same
-    names in its [identified.calibration] and in `errors`): d(base parameter)/d(error) per error
+    name and sigma in its [identified.calibration] and in `errors`, `cov_e`: another
+    calibration's error of the same name is another error): d(base parameter)/d(error) per error
     as moves of `model`'s parameters [n_e, P] (None without any), and the base covariance over
     `names` without that share, which then travels with the errors instead of beside them."""
     tab = base.calibration_jacobian()
     if tab is None:
         return None, cov
-    pars, errs, jac = tab
+    pars, errs, jac, sig = tab
     at_e = {e: k for k, e in enumerate(errs)}
-    shared = [i for i, e in enumerate(errors) if e in at_e]
+    own = np.sqrt(np.maximum(np.diag(np.asarray(cov_e, float)), 0.0))
+    shared = [i for i, e in enumerate(errors)
+              if e in at_e and np.isclose(own[i], sig[at_e[e]], rtol=1e-4, atol=0.0)]
     if not shared:
         return None, cov
     at_p = {n: a for a, n in enumerate(pars)}

@@ -44,6 +44,7 @@ class Calibration:
     std: np.ndarray              # [P] parameter units
     correlation: np.ndarray      # [P, n_e] correlation of each parameter with each error
     warnings: list[str] = field(default_factory=list)
+    sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))   # [n_e] the errors' own sigmas
 
     def total(self, std: np.ndarray) -> np.ndarray:
         """std combined with the calibration term (independent sources add in variance)."""
@@ -180,4 +181,4 @@ def _result(errors: list[str], jac: np.ndarray, cov_e: np.ndarray, r, warnings: 
     corr[~free] = np.nan
     jac = jac.copy()
     jac[~free] = np.nan
-    return Calibration(list(errors), jac, cov, std, corr, warnings)
+    return Calibration(list(errors), jac, cov, std, corr, warnings, se)

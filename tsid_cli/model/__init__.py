@@ -9,7 +9,7 @@ backend, use_backend(name) -> Model, compile() -> Model and sensitivities(theta,
 the compiled backend, docs/models.md); `Parameter`, `Prepared`,
 `SimResult` (with `terms`), `Point`, `Spec`, `TrimResult`; `toml_text(doc)` writes a model file's
 tables as TOML text; `correlation_table(names, cov)` the [identified.correlation] of a fit and
-`calibration_table(names, errors, jacobian)` its [identified.calibration];
+`calibration_table(names, errors, jacobian, sigma)` its [identified.calibration];
 for compiled code outside model files, `compiled_by_default()` (TSID_BACKEND and numba say the
 compiled backend) and `kernel_threads()` (the threads a kernel run may use).
 Everything else in the package is internal.

@@ -482,13 +482,15 @@ class Model:
                         corr[a, b] = m[i, j]
         return names, corr * np.outer(sd, sd)
 
-    def calibration_jacobian(self) -> tuple[list[str], list[str], np.ndarray] | None:
-        """The [identified.calibration] the identifying stage wrote: parameter names, error names
-        and d parameter / d error [n, n_e] (the calibration share of the covariance), or None."""
+    def calibration_jacobian(self) -> tuple[list[str], list[str], np.ndarray, np.ndarray] | None:
+        """The [identified.calibration] the identifying stage wrote: parameter names, error names,
+        d parameter / d error [n, n_e] (the calibration share of the covariance) and the errors'
+        sigmas [n_e], or None."""
         tab = self.spec.identified.get("calibration")
         if not tab:
             return None
-        return list(tab["parameters"]), list(tab["errors"]), np.asarray(tab["jacobian"], float)
+        return (list(tab["parameters"]), list(tab["errors"]), np.asarray(tab["jacobian"], float),
+                np.asarray(tab["sigma"], float))
 
     def with_values(self, values: dict | None = None, std: dict | None = None,
                     identified: dict | None = None, references: dict | None = None) -> Model:

@@ -170,14 +170,17 @@ def correlation_table(names: list[str], cov) -> dict:
     return {"parameters": list(names), "matrix": [[round(float(x), 4) for x in row] for row in np.clip(r, -1, 1)]}
 
 
-def calibration_table(names: list[str], errors: list[str], jacobian) -> dict:
+def calibration_table(names: list[str], errors: list[str], jacobian, sigma) -> dict:
     """[identified.calibration] of parameters `names`: how each moves per unit of each sensor or
-    channel error it was propagated from (d parameter / d error [n, n_e], 6 significant digits),
-    so a fit on this model that shares those errors can carry them jointly (increment-identify)."""
+    channel error it was propagated from (d parameter / d error [n, n_e]) and each error's sigma
+    [n_e] (which tells one calibration's errors from another's of the same name), 6 significant
+    digits, so a fit on this model that shares those errors can carry them jointly
+    (increment-identify)."""
     import numpy as np
 
     j = np.nan_to_num(np.asarray(jacobian, float))
     return {"parameters": list(names), "errors": list(errors),
+            "sigma": [float(f"{x:.6g}") for x in np.asarray(sigma, float)],
             "jacobian": [[float(f"{x:.6g}") for x in row] for row in j]}
 
 

@@ -495,15 +495,18 @@ class _Loader:
                           "(one row of that many numbers per parameter)")
         if "calibration" in tab:
             cal = tab["calibration"]
-            names, errors, jac = (cal.get(k) if isinstance(cal, dict) else None
-                                  for k in ("parameters", "errors", "jacobian"))
+            names, errors, sigma, jac = (cal.get(k) if isinstance(cal, dict) else None
+                                         for k in ("parameters", "errors", "sigma", "jacobian"))
             ok = (isinstance(names, list) and isinstance(errors, list) and isinstance(jac, list)
+                  and isinstance(sigma, list) and len(sigma) == len(errors)
+                  and all(isinstance(x, int | float) for x in sigma)
                   and all(isinstance(x, str) for x in names + errors) and len(jac) == len(names)
                   and all(isinstance(row, list) and len(row) == len(errors)
                           and all(isinstance(x, int | float) for x in row) for row in jac))
             if not ok:
-                self.fail("[identified.calibration]: expected parameters = [names], errors = [names] and "
-                          "jacobian = [[...]] (one row of one number per error for each parameter)")
+                self.fail("[identified.calibration]: expected parameters = [names], errors = [names], sigma = "
+                          "[one number per error] and jacobian = [[...]] (one row of one number per error for "
+                          "each parameter)")
         return dict(tab)
 
     def constants(self) -> dict[str, float]:

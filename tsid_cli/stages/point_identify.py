@@ -696,7 +696,7 @@ def uncertainty_tables(fit, est: list[int]) -> dict:
     names = [r.names[j] for j in est]
     out["correlation"] = correlation_table(names, cov[np.ix_(est, est)])
     if cal is not None and cal.errors:
-        out["calibration"] = calibration_table(names, cal.errors, np.asarray(cal.jacobian)[est])
+        out["calibration"] = calibration_table(names, cal.errors, np.asarray(cal.jacobian)[est], cal.sigma)
     return out
 
 
