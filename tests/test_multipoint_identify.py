@@ -9,8 +9,9 @@ with the condition range of the segments), per-segment fit metrics, and a filter
 nothing is an error naming it.
 The truth check (about 25 s): the pipeline's chain over the five clean conditions and the level
 turns with calibration, the point fits per condition as guidance, and every local derivative of
-the global model within 3 sigma of the truth's at each condition (docs/estimation.md,
-"Multipoint identification").
+the global model within 3 sigma of the truth's at each condition but the one the fit flags as
+not identifiable (CN_q), and the drag polar against the truth's (docs/estimation.md,
+"Multipoint identification"). The stated accuracy of the thrust channels in the sigmas.
 """
 
 from __future__ import annotations

@@ -682,8 +682,9 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
 
 def uncertainty_tables(fit, est: list[int]) -> dict:
     """An identified model's [identified.correlation] of the estimated parameters `est` (indices
-    into the fit's) from the covariance its `std` is (colored residuals plus the calibration
-    term), and with a calibration term its [identified.calibration] (d parameter / d error)."""
+    into the fit's) from the colored-residual covariance plus the calibration term (the
+    input-noise term has no covariance of its own: it is in `std` only), and with a calibration
+    term its [identified.calibration] (d parameter / d error, the errors' sigmas)."""
     from ..model import calibration_table, correlation_table
 
     r = fit.result
