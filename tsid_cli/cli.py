@@ -610,9 +610,23 @@ def multipoint_summary(ws) -> dict:
 
 
 def show_multipoint_identify(ws) -> None:
-    """The global fit: convergence, size, where the database is."""
+    """The global fit: the database's estimated parameters with their sigma (std_total_cal,
+    the file's `std`) and flags, convergence, size, where the database is."""
+    import pandas as pd
+
     folder = ws.stage_dir("multipoint-identify")
     doc = multipoint_summary(ws)
+    est = pd.read_parquet(folder / "estimates.parquet")
+    table = Table(title="basic database (one fit over every segment)", box=box.SIMPLE_HEAD)
+    for col, just in [("parameter", "left"), ("estimate", "right"), ("std", "right"), ("rel. std", "right"),
+                      ("unit", "left"), ("flags", "left")]:
+        table.add_column(col, justify=just, no_wrap=True)
+    for r in est[(est.kind == "model") & est.free].itertuples():
+        sigma = r.std_total_cal
+        rel = abs(sigma / r.value) if r.value and sigma == sigma else float("nan")
+        table.add_row(r.parameter, f"{r.value:.5g}", "" if sigma != sigma else f"{sigma:.2g}",
+                      "" if rel != rel else f"{100 * rel:.1f} %", r.unit or "1", getattr(r, "flags", "") or "")
+    out.print(table)
     out.print(f"global fit: {'converged' if doc['converged'] else 'NOT converged'} in {doc['iterations']} "
               f"iterations, det R {doc['det_r']:.5g}; {len(doc['segments'])} segments, {doc['samples']} samples, "
               f"{doc['model_parameters']} model parameters")
