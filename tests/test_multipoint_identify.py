@@ -96,6 +96,13 @@ def test_where_selecting_nothing_is_an_error(fast):
                                         "figures": False})
 
 
+def test_show_prints_the_database_parameters(fast):
+    res = tsid("show", "multipoint-identify", "--work", fast.root)
+    assert res.returncode == 0, res.stderr
+    assert "basic database" in res.stdout and "CN_a0" in res.stdout and "CD0" in res.stdout
+    assert "Cm_aa" not in res.stdout                       # held in this fit: not an estimate
+
+
 def test_command_needs_a_model_or_a_config(fast):
     res = tsid("multipoint-identify", "--work", fast.root)
     assert res.returncode == 2 and "give --model GLOBAL.toml or --config FILE" in res.stderr
