@@ -182,10 +182,12 @@ def test_covariance_from_std_and_the_identified_correlation():
 
 
 def _about_cg(dcn: float, dcy: float, flight: str) -> float:
-    """A yawing-moment increment of the truth (about its 25 % MAC datum) about the flight's c.g.,
-    as the lateral point models (moments = "cg") carry it: dCn + dCY (x_datum - x_cg) / b."""
+    """A yawing-moment increment of the truth (about its moment reference point, 25 % MAC) about
+    the flight's c.g., as the lateral point models (moments = "cg") carry it:
+    dCn + dCY (x_ref - x_cg) / b."""
     x_cg = float(pd.read_parquet(LOGS / "truth" / f"{flight}.parquet", columns=["xcg"]).xcg.mean())
-    return dcn + dcy * (0.0 - x_cg) / float(TRUTH_FILE["geometry"]["b"])
+    geo = TRUTH_FILE["geometry"]
+    return dcn + dcy * (float(geo["mrp"][0]) - x_cg) / float(geo["b"])
 
 
 @pytest.fixture(scope="module")

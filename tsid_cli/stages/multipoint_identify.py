@@ -224,17 +224,13 @@ def identified(model, fit, segments: list[dict], references: dict[str, float] | 
 
 
 def theta_cov(db, fit) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The database's parameter vector, the covariance of its parameters (model order) that its
-    sigmas are: the colored-residual one plus the calibration term (calibrate's sensor errors and
-    the stated channel accuracy) where the fit has one, and which are free."""
+    """The database's parameter vector, the covariance of its parameters (model order;
+    point_identify.parameter_covariance: colored residuals plus calibrate's sensor errors and the
+    stated channel accuracy) and which are free."""
     r = fit.result
     at = {n: j for j, n in enumerate(r.names)}
     idx = [at[n] for n in db.param_names]
-    cov = np.asarray(r.cov_corrected if r.cov_corrected is not None else r.cov, float)
-    cal = getattr(fit, "calibration", None)
-    if cal is not None:
-        cov = cov + np.nan_to_num(cal.cov)
-    C = np.nan_to_num(cov[np.ix_(idx, idx)])
+    C = np.nan_to_num(PI.parameter_covariance(fit)[np.ix_(idx, idx)])
     return np.asarray(db.theta0, float), C, np.asarray([bool(r.free[j]) for j in idx])
 
 

@@ -680,22 +680,31 @@ def identified_model(model_path: str, fit, label: str, segments: list[dict]) -> 
     return model.with_values(values, std, ident, refs).spec.source
 
 
+def parameter_covariance(fit) -> np.ndarray | None:
+    """The covariance of a fit's parameters [P, P] that identified files and the multipoint
+    derivative sigmas carry: colored residuals (else Cramer-Rao) plus the calibration term where
+    the fit has one (the input-noise term has no covariance of its own: it is in `std` only)."""
+    r = fit.result
+    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
+    if cov is None:
+        return None
+    cal = getattr(fit, "calibration", None)
+    return np.asarray(cov, float) + (np.nan_to_num(cal.cov) if cal is not None else 0.0)
+
+
 def uncertainty_tables(fit, est: list[int]) -> dict:
     """An identified model's [identified.correlation] of the estimated parameters `est` (indices
-    into the fit's) from the colored-residual covariance plus the calibration term (the
-    input-noise term has no covariance of its own: it is in `std` only), and with a calibration
-    term its [identified.calibration] (d parameter / d error, the errors' sigmas)."""
+    into the fit's) from `parameter_covariance`, and with a calibration term its
+    [identified.calibration] (d parameter / d error, the errors' sigmas)."""
     from ..model import calibration_table, correlation_table
 
     r = fit.result
-    out: dict = {}
-    cov = r.cov_corrected if r.cov_corrected is not None else r.cov
-    cal = getattr(fit, "calibration", None)
+    cov = parameter_covariance(fit)
     if cov is None or not est:
-        return out
-    cov = np.asarray(cov, float) + (np.nan_to_num(cal.cov) if cal is not None else 0.0)
+        return {}
     names = [r.names[j] for j in est]
-    out["correlation"] = correlation_table(names, cov[np.ix_(est, est)])
+    out = {"correlation": correlation_table(names, cov[np.ix_(est, est)])}
+    cal = getattr(fit, "calibration", None)
     if cal is not None and cal.errors:
         out["calibration"] = calibration_table(names, cal.errors, np.asarray(cal.jacobian)[est], cal.sigma)
     return out
