@@ -254,13 +254,19 @@ def table(per_seed: pd.DataFrame) -> pd.DataFrame:
         params = list(dict.fromkeys(g.parameter))
         wide = {c: g.pivot_table(index="seed", columns="parameter", values=c, dropna=False)
                 .reindex(columns=params) for c in ["value", *[s for s in SIGMAS if s in g]]}
-        truth = g.groupby("parameter").truth.first().reindex(params).to_numpy()
+        # a seed's own truth: a derivative given at a reference the seed's data set (Cl_beta at the
+        # fitted segments' mean alpha_trim) moves with it, so the errors are what scatter
+        truth_k = g.pivot_table(index="seed", columns="parameter", values="truth", dropna=False) \
+            .reindex(index=wide["value"].index, columns=params).to_numpy()
+        with np.errstate(invalid="ignore"):
+            truth = np.nanmean(truth_k, axis=0) if np.isfinite(truth_k).any() else np.full(len(params), np.nan)
+        errors = wide["value"].to_numpy() - np.where(np.isfinite(truth_k), truth_k - truth, 0.0)
         flagged = (g.assign(st=g.get("flags", pd.Series("", index=g.index)).fillna("").str.contains("structure"))
                    .groupby("parameter").st.mean().reindex(params).to_numpy())
         for col in SIGMAS:
             if col not in wide or not np.isfinite(wide[col].to_numpy()).any():
                 continue
-            chk = sigma_check(wide["value"].to_numpy(), wide[col].to_numpy(), truth)
+            chk = sigma_check(errors, wide[col].to_numpy(), truth)
             for j, p in enumerate(params):
                 rows.append({"case": case, "fit": fit, "colored": colored, "parameter": p, "sigma_column": col,
                              "seeds": int(np.isfinite(wide["value"][p]).sum()), "truth": truth[j],

@@ -1,15 +1,16 @@
 """The structure flag (tsid_cli/estimation/structure.py) on a linear case with an exact truth: the
 ATTAS TC3 model (p, r from da, dr, beta) simulated at the published values on the records'
 inputs (benchmarks/sigma_mc.py's linear case), fitted with estimated initial states; windows
-are the two records.
+are the two records and the first and second halves of both (the model reads no alpha or speed).
 
 - Noise-free, with a term the model lacks (the rudder's roll moment Ldr dr, or a dihedral
   quadratic in sideslip Lbb beta |beta| that adds 14 % to Lbeta beta at 4 deg): the parameters
   the missing term biases and the windows disagree on are flagged, and each flagged one is biased.
 - Noise-free, complete model: nothing flagged.
 - Complete model, white plus AR(1) noise (sigma_mc's linear case, 12 seeds): no flag, and the
-  moves' z values have unit variance (each parameter's mean z^2 inside its chi-square interval,
-  Bonferroni over the parameters), so the yardstick is the noise's and Z_LIMIT's rate holds.
+  moves' z values have unit variance in every window (each parameter's mean z^2 inside its
+  chi-square interval, Bonferroni over windows and parameters), so the yardstick is the noise's
+  and Z_LIMIT's rate holds.
 """
 
 from __future__ import annotations
@@ -127,11 +128,12 @@ def test_no_false_flag_and_unit_z_under_colored_noise(tc3):
     for seed in range(1, SEEDS + 1):
         fit, st = check(tc3, model, records(tc3, y, seed))
         free = [j for j, k in enumerate(fit.kinds) if k == "model" and fit.result.free[j]]
-        z2.append(st.z[0, free] ** 2)
+        z2.append(st.z[:, free] ** 2)
         flagged += st.flagged
     assert flagged == []
-    mean = np.mean(z2, axis=0)
-    lo, hi = stats.chi2.ppf([ALPHA / len(mean) / 2, 1 - ALPHA / len(mean) / 2], SEEDS) / SEEDS
+    assert st.windows == ["fAttasAilRud1", "fAttasAilRud2", "first half", "second half"]
+    mean = np.mean(z2, axis=0)                                # [window, parameter]
+    lo, hi = stats.chi2.ppf([ALPHA / mean.size / 2, 1 - ALPHA / mean.size / 2], SEEDS) / SEEDS
     assert np.all((mean > lo) & (mean < hi)), mean
 
 
@@ -206,3 +208,23 @@ def test_input_variance_is_the_members_mean_square_move():
     b = rng.standard_normal((n, ny, 3)) + np.sin(np.arange(n) / 20.0)[:, None, None]
     moves = np.einsum("nyi,kny->ki", b, dy)
     assert np.allclose(structure.input_variance(b, n_fft, pbar, n), (moves ** 2).mean(axis=0), rtol=0.08)
+
+
+def test_windows_split_by_segment_time_and_condition():
+    """The windows: each segment (two or more), every segment's first and second half pooled, and
+    the samples below and above the median of alpha and v_tas where the model reads or outputs
+    them; a channel that does not vary gives no split."""
+    from types import SimpleNamespace
+
+    mask = np.ones((2, 6), bool)
+    mask[1, 4:] = False
+    alpha = np.array([[1, 2, 3, 4, 5, 6], [6, 5, 4, 3, 0, 0]], float)
+    data = SimpleNamespace(mask=mask, names=["a", "b"], z=alpha[..., None], E=np.full((2, 6, 1), 100.0))
+    model = SimpleNamespace(exo=["v_tas"], outputs=["alpha"])
+    wins = dict(structure.windows_of(data, model))
+    assert list(wins) == ["a", "b", "first half", "second half", "alpha below its median", "alpha above its median"]
+    assert wins["first half"].tolist() == [[1, 1, 1, 0, 0, 0], [1, 1, 0, 0, 0, 0]]
+    assert (wins["first half"] | wins["second half"]).tolist() == mask.tolist()
+    assert wins["alpha below its median"].sum() == 6 and not (wins["alpha above its median"] & ~mask).any()
+    lone = SimpleNamespace(mask=mask[:1], names=["a"], z=alpha[:1, :, None], E=np.zeros((1, 6, 1)))
+    assert [w for w, _ in structure.windows_of(lone, None)] == ["a first half", "a second half"]

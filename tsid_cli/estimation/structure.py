@@ -3,8 +3,11 @@
 A model that carries everything in the data gives the same parameters on every part of it, up to
 noise. Structure it cannot carry (an effect of alpha or speed over the manoeuvres' range, a
 missing term) pulls each part its own way, and no sigma computed from the residuals says so. The
-check: each window w (every segment of a fit with several, else the two halves of its one
-segment) takes one Gauss-Newton step from the whole fit's estimate on its own samples,
+check: each window w (every segment of a fit with several; the first and the second half of
+every segment, pooled; the samples below and above the median alpha and true airspeed, where the
+model reads or outputs them: so a residual that follows time or the flight condition is seen
+even when every segment has it alike) takes one Gauss-Newton step from the whole fit's estimate
+on its own samples,
 
     d_w = theta_w - theta = M_w^+ sum_w S^T R^-1 e,
 
@@ -52,6 +55,7 @@ REL_FLOOR = 1e-3     # and a move that changes an output by 0.1 % of its variati
 BAND_PER_PAR = 3     # a band of the noise spectrum spans 3 frequency bins per sensitivity fitted in it,
 MIN_BAND = 12        # and at least 12 bins; what is left is averaged over spans holding
 SMOOTH = 4           # 2 SMOOTH + 1 = 9 bins' worth of degrees of freedom
+SPLIT_BY = ("alpha", "v_tas")   # canonical channels whose median splits the samples into two windows
 
 
 @dataclass
@@ -63,25 +67,48 @@ class Structure:
     warnings: list[str] = field(default_factory=list)
 
 
-def windows_of(data) -> list[tuple[str, np.ndarray]]:
-    """(label, mask [S, N]) of each window: the segments, or the two halves of a lone segment."""
+def windows_of(data, model=None) -> list[tuple[str, np.ndarray]]:
+    """(label, mask [S, N]) of each window: the segments (when there are several), the first and
+    the second half of every segment (time), and, where the model reads or outputs them, the
+    samples below and above the median angle of attack and true airspeed (the condition a local
+    model's derivatives depend on). Each split holds every segment's samples on its side."""
     mask = np.asarray(data.mask, bool)
     S = mask.shape[0]
+    out = []
     if S >= 2:
-        out = []
         for s in range(S):
             m = np.zeros_like(mask)
             m[s] = mask[s]
             out.append((str(data.names[s]), m))
-        return out
-    idx = np.flatnonzero(mask[0])
-    half = idx[: len(idx) // 2], idx[len(idx) // 2:]
-    out = []
-    for label, part in zip(("first half", "second half"), half, strict=True):
-        m = np.zeros_like(mask)
-        m[0, part] = True
-        out.append((f"{data.names[0]} {label}", m))
+    first = np.zeros_like(mask)
+    for s in range(S):
+        idx = np.flatnonzero(mask[s])
+        first[s, idx[: len(idx) // 2]] = True
+    label = f"{data.names[0]} " if S == 1 else ""
+    out += [(f"{label}first half", first), (f"{label}second half", mask & ~first)]
+    for name in SPLIT_BY:
+        x = _signal(data, model, name)
+        if x is None:
+            continue
+        ok = mask & np.isfinite(x)
+        if ok.sum() < 2 or np.ptp(x[ok]) <= 0:
+            continue
+        low = ok & (x <= np.median(x[ok]))
+        if low.any() and (ok & ~low).any():
+            out += [(f"{name} below its median", low), (f"{name} above its median", ok & ~low)]
     return out
+
+
+def _signal(data, model, name: str) -> np.ndarray | None:
+    """[S, N] values of a channel the model reads (exogenous) or outputs, else None."""
+    if model is None:
+        return None
+    if name in getattr(model, "exo", []):
+        return np.asarray(data.E[..., list(model.exo).index(name)], float)
+    outputs = list(getattr(model, "outputs", []) or [])
+    if name in outputs:
+        return np.asarray(data.z[..., outputs.index(name)], float)
+    return None
 
 
 def noise_spectrum(e: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
@@ -177,7 +204,7 @@ def structure_check(model, data, fit) -> Structure:
     r = fit.result
     idx = np.flatnonzero(r.free)
     n_par = len(r.names)
-    wins = windows_of(data)
+    wins = windows_of(data, model)
     move = np.full((len(wins), n_par), np.nan)
     z = np.full((len(wins), n_par), np.nan)
     effect = np.full((len(wins), n_par), np.nan)
