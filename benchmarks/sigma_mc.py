@@ -258,8 +258,8 @@ def table(per_seed: pd.DataFrame) -> pd.DataFrame:
         # fitted segments' mean alpha_trim) moves with it, so the errors are what scatter
         truth_k = g.pivot_table(index="seed", columns="parameter", values="truth", dropna=False) \
             .reindex(index=wide["value"].index, columns=params).to_numpy()
-        with np.errstate(invalid="ignore"):
-            truth = np.nanmean(truth_k, axis=0) if np.isfinite(truth_k).any() else np.full(len(params), np.nan)
+        known = np.isfinite(truth_k).sum(axis=0)
+        truth = np.where(known > 0, np.nansum(truth_k, axis=0) / np.maximum(known, 1), np.nan)
         errors = wide["value"].to_numpy() - np.where(np.isfinite(truth_k), truth_k - truth, 0.0)
         flagged = (g.assign(st=g.get("flags", pd.Series("", index=g.index)).fillna("").str.contains("structure"))
                    .groupby("parameter").st.mean().reindex(params).to_numpy())

@@ -88,7 +88,8 @@ def test_tc3_structure_flag_is_where_the_user_reads(tc3):
     est = pd.read_parquet(tc3 / "point-identify" / "estimates.parquet").set_index("parameter")
     fit = json.loads((tc3 / "point-identify" / "summary.json").read_text())["fits"][0]
     st = fit["structure"]
-    assert st["windows"] == ["fAttasAilRud1", "fAttasAilRud2", "first half", "second half"]   # no alpha, no v_tas
+    assert st["windows"] == ["fAttasAilRud1", "fAttasAilRud2", "first half of every segment",
+                             "second half of every segment"]                  # no alpha, no v_tas
     assert {"Lp", "Lda"} <= set(st["flagged"])
     assert sorted(st["flagged"]) == sorted(est.index[est["flags"].str.contains("structure")])
     assert set(st["z"]) == set(TC3)

@@ -131,7 +131,8 @@ def test_no_false_flag_and_unit_z_under_colored_noise(tc3):
         z2.append(st.z[:, free] ** 2)
         flagged += st.flagged
     assert flagged == []
-    assert st.windows == ["fAttasAilRud1", "fAttasAilRud2", "first half", "second half"]
+    assert st.windows == ["fAttasAilRud1", "fAttasAilRud2", "first half of every segment",
+                          "second half of every segment"]
     mean = np.mean(z2, axis=0)                                # [window, parameter]
     lo, hi = stats.chi2.ppf([ALPHA / mean.size / 2, 1 - ALPHA / mean.size / 2], SEEDS) / SEEDS
     assert np.all((mean > lo) & (mean < hi)), mean
@@ -222,9 +223,10 @@ def test_windows_split_by_segment_time_and_condition():
     data = SimpleNamespace(mask=mask, names=["a", "b"], z=alpha[..., None], E=np.full((2, 6, 1), 100.0))
     model = SimpleNamespace(exo=["v_tas"], outputs=["alpha"])
     wins = dict(structure.windows_of(data, model))
-    assert list(wins) == ["a", "b", "first half", "second half", "alpha below its median", "alpha above its median"]
-    assert wins["first half"].tolist() == [[1, 1, 1, 0, 0, 0], [1, 1, 0, 0, 0, 0]]
-    assert (wins["first half"] | wins["second half"]).tolist() == mask.tolist()
+    assert list(wins) == ["a", "b", "first half of every segment", "second half of every segment",
+                          "alpha below its median", "alpha above its median"]
+    assert wins["first half of every segment"].tolist() == [[1, 1, 1, 0, 0, 0], [1, 1, 0, 0, 0, 0]]
+    assert (wins["first half of every segment"] | wins["second half of every segment"]).tolist() == mask.tolist()
     assert wins["alpha below its median"].sum() == 6 and not (wins["alpha above its median"] & ~mask).any()
     lone = SimpleNamespace(mask=mask[:1], names=["a"], z=alpha[:1, :, None], E=np.zeros((1, 6, 1)))
-    assert [w for w, _ in structure.windows_of(lone, None)] == ["a first half", "a second half"]
+    assert [w for w, _ in structure.windows_of(lone, None)] == ["first half of a", "second half of a"]

@@ -84,8 +84,8 @@ def windows_of(data, model=None) -> list[tuple[str, np.ndarray]]:
     for s in range(S):
         idx = np.flatnonzero(mask[s])
         first[s, idx[: len(idx) // 2]] = True
-    label = f"{data.names[0]} " if S == 1 else ""
-    out += [(f"{label}first half", first), (f"{label}second half", mask & ~first)]
+    of = f" of {data.names[0]}" if S == 1 else " of every segment"
+    out += [(f"first half{of}", first), (f"second half{of}", mask & ~first)]
     for name in SPLIT_BY:
         x = _signal(data, model, name)
         if x is None:
