@@ -357,3 +357,21 @@ def test_delay_time_from_a_signal_at_each_segments_first_sample():
             assert np.max(np.abs(y["ud"] - np.interp(t - tau, t, u, left=0.0))) < 1e-12
             x1_shift = np.interp(t - k * tau, t, y["x1"], left=0.0)
             assert np.max(np.abs(y["x1d"] - x1_shift)) < 1e-12
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_negative_delay_of_data_reads_ahead_and_of_states_is_zero(backend):
+    """delay(u, tau) with tau < 0 advances a recorded series (an input's skew removed: the
+    recorder's channel is late, its future samples are on file), interpolated linearly between
+    samples and held at the segment's last sample; a state's history has no future, so a state
+    delay's negative tau counts as 0."""
+    m = model_from_text(DELAY).use_backend(backend)
+    dt, n = 0.01, 300
+    t = dt * np.arange(n)
+    u = np.sin(3.0 * t) + (t >= 1.5)
+    data = m.prepare([{"t": t, "u": u}])
+    for tau in (-0.005, -0.137):
+        y = dict(zip(m.outputs, np.moveaxis(m.simulate([[tau]], data).y[0, 0], -1, 0), strict=True))
+        assert np.max(np.abs(y["ud"] - np.interp(t - tau, t, u))) < 1e-12
+        assert y["ud"][-1] == u[-1]
+        assert np.max(np.abs(y["x1d"] - y["x1"])) < 1e-12

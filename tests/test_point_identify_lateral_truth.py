@@ -22,12 +22,16 @@ Well excited (colored-residual corrected relative sigma < 10 %): all 18 derivati
 sidecar's lateral list, CY_beta CY_p CY_r CY_dr, Cl_beta Cl_p Cl_r Cl_da Cl_dr Cl_sp_l Cl_sp_r,
 Cn_beta Cn_p Cn_r Cn_da Cn_dr Cn_sp_l Cn_sp_r (worst CY_r, 2.1 %): the large bank-to-bank reaches
 22 deg/s of roll rate and 21 deg of bank, the doublet 3.7 deg of sideslip, and the lateral
-accelerometer pins the side-force derivatives. Each lies within 3 corrected sigmas of the truth
-(asserted; largest deviations Cn_r -2.2 sigma, one flight, and -2.8 sigma, campaign). What had
-to be in the model for that (each measured by refitting):
+accelerometer pins the side-force derivatives. Each lies within 3 sigmas of the truth, the
+default sigma std_total_cal (the controls' recorded noise counted: the 30-seed study of
+docs/estimation.md finds the corrected sigma 1.6-2.6 times too small for the roll and spoiler
+derivatives, std_total_cal 1.0-1.4). What had to be in the model for that (each measured by
+refitting):
 - the control-position skew: the recorder's 10 ms on da_l, da_r, dr, sp_l, sp_r (not calibrated)
   makes Cl_p, Cl_da and the spoilers' Cl 3-4 % too large (9-13 sigma) when ignored (asserted);
-  tau_u, estimated with the derivatives, recovers the 10 ms;
+  tau_u, estimated with the derivatives, recovers the 10 ms, the controls read tau_u ahead
+  (delay(u, -tau_u)); the one-sample backward difference used before left every roll derivative
+  0.3 % small over 30 seeds;
 - Cl_beta's alpha dependence: the noise-free truth fitted without it gives Cl_p 0.6 % and Cl_da
   0.55 % off (5 sigmas of the flight-data fit); with it the noise-free fit is exact (asserted);
 - the residual alpha bias of the calibrated data (0.05 deg) in p sin(alpha): without d_alpha,
@@ -156,10 +160,10 @@ def sensor_truth(result: dict) -> dict[str, float]:
     return {"tau_u": next(iter(skews.values())), "k_beta": slope, "d_alpha": d_alpha}
 
 
-def check(est: pd.DataFrame, truth: dict[str, float], names: list[str]) -> list[str]:
-    """Names whose estimate is farther than NSIGMA corrected sigmas from the truth."""
-    return [f"{n}: {est.value[n]:.5f} +- {est.std_corrected[n]:.5f}, truth {truth[n]:.5f}"
-            for n in names if abs(est.value[n] - truth[n]) > NSIGMA * est.std_corrected[n]]
+def check(est: pd.DataFrame, truth: dict[str, float], names: list[str], sigma: str = "std_corrected") -> list[str]:
+    """Names whose estimate is farther than NSIGMA sigmas (column `sigma`) from the truth."""
+    return [f"{n}: {est.value[n]:.5f} +- {est[sigma][n]:.5f}, truth {truth[n]:.5f}"
+            for n in names if abs(est.value[n] - truth[n]) > NSIGMA * est[sigma][n]]
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +184,7 @@ def test_well_excited_set_is_the_stated_one(one_flight):
 
 
 def test_derivatives_within_three_sigma_of_the_truth(one_flight):
-    assert check(one_flight["est"], truth_local(one_flight), DERIVATIVES) == []
+    assert check(one_flight["est"], truth_local(one_flight), DERIVATIVES, "std_total_cal") == []
 
 
 def test_calibration_residuals_are_recovered(one_flight):

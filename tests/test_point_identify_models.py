@@ -71,10 +71,10 @@ alpha_ref = {alpha_ref}
 h_s = 0.02
 [definitions]
 alpha_c = "alpha + d_alpha"
-da_c = "da + tau_u * (da - delay(da, h_s)) / h_s"
-dr_c = "dr + tau_u * (dr - delay(dr, h_s)) / h_s"
-sp_l_c = "sp_l + tau_u * (sp_l - delay(sp_l, h_s)) / h_s"
-sp_r_c = "sp_r + tau_u * (sp_r - delay(sp_r, h_s)) / h_s"
+da_c = "delay(da, -tau_u)"
+dr_c = "delay(dr, -tau_u)"
+sp_l_c = "delay(sp_l, -tau_u)"
+sp_r_c = "delay(sp_r, -tau_u)"
 p_hat = "p * b / (2 * v_tas)"
 r_hat = "r * b / (2 * v_tas)"
 CY = "CY0 + CY_beta*beta + CY_p*p_hat + CY_r*r_hat + CY_dr*dr_c"

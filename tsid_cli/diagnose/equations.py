@@ -103,12 +103,13 @@ def named_delays(model):
 
 def shifted(x: np.ndarray, t: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """x [S, N] at t - tau per segment (linear interpolation, held at the first sample before a
-    segment's start), the engine's delay convention; tau [S, N] s (negative taken as 0)."""
+    segment's start and at the last after its end), the engine's convention for a delay of data:
+    a negative tau [S, N] s reads the measured history ahead."""
     out = np.array(x, dtype=float)
     for s in range(x.shape[0]):
         m = mask[s]
         ts, xs = t[s, m], x[s, m]
-        out[s, m] = np.interp(ts - np.maximum(tau[s, m], 0.0), ts, xs, left=xs[0])
+        out[s, m] = np.interp(ts - tau[s, m], ts, xs, left=xs[0], right=xs[-1])
     return out
 
 

@@ -216,8 +216,7 @@ class System:
             self.static.run(v)
         for d in self.delays:
             tau = 0.0 if d.tau_fn is not None else v[d.tau_slot]   # from signals: set by first_sample_taus
-            v[d.tau_slot] = np.broadcast_to(np.maximum(np.asarray(tau, dtype=float), 0.0),
-                                            (thetaM.shape[0],)).copy()
+            v[d.tau_slot] = np.broadcast_to(_tau_of(d, np.asarray(tau, dtype=float)), (thetaM.shape[0],)).copy()
         return v, ctx
 
     def first_sample_taus(self, v: list, w0: np.ndarray, t0M: np.ndarray) -> None:
@@ -232,8 +231,8 @@ class System:
         vv[self.slot["t"]] = t0M
         with np.errstate(all="ignore"):
             for d in taus:
-                tau = np.nan_to_num(np.asarray(d.tau_fn(vv), dtype=float), nan=0.0, posinf=0.0)
-                v[d.tau_slot] = np.broadcast_to(np.maximum(tau, 0.0), (len(t0M),)).copy()
+                tau = np.nan_to_num(np.asarray(d.tau_fn(vv), dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+                v[d.tau_slot] = np.broadcast_to(_tau_of(d, tau), (len(t0M),)).copy()
 
     def point(self, thetaM: np.ndarray, x: np.ndarray, w: np.ndarray, t: float | np.ndarray = 0.0,
               overrides: dict[str, float] | None = None, outputs: bool = False) -> list:
@@ -512,3 +511,9 @@ class System:
             res.linear = True
             return res
         return self._package(y.reshape(M, N, -1), x.reshape(M, N, -1), n[seg], B, S, {}, {}, True)
+
+
+def _tau_of(d, tau: np.ndarray) -> np.ndarray:
+    """A delay's time (s): a delay of data reads its recorded series ahead for a negative tau (an
+    advance, held at the segment's last sample); a delay of states cannot, so its tau is at least 0."""
+    return tau if d.data else np.maximum(tau, 0.0)
