@@ -229,4 +229,5 @@ def test_windows_split_by_segment_time_and_condition():
     assert (wins["first half of every segment"] | wins["second half of every segment"]).tolist() == mask.tolist()
     assert wins["alpha below its median"].sum() == 6 and not (wins["alpha above its median"] & ~mask).any()
     lone = SimpleNamespace(mask=mask[:1], names=["a"], z=alpha[:1, :, None], E=np.zeros((1, 6, 1)))
-    assert [w for w, _ in structure.windows_of(lone, None)] == ["first half of a", "second half of a"]
+    bare = SimpleNamespace(exo=[], outputs=[])
+    assert [w for w, _ in structure.windows_of(lone, bare)] == ["first half of a", "second half of a"]

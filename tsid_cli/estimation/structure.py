@@ -67,7 +67,7 @@ class Structure:
     warnings: list[str] = field(default_factory=list)
 
 
-def windows_of(data, model=None) -> list[tuple[str, np.ndarray]]:
+def windows_of(data, model) -> list[tuple[str, np.ndarray]]:
     """(label, mask [S, N]) of each window: the segments (when there are several), the first and
     the second half of every segment (time), and, where the model reads or outputs them, the
     samples below and above the median angle of attack and true airspeed (the condition a local
@@ -101,13 +101,10 @@ def windows_of(data, model=None) -> list[tuple[str, np.ndarray]]:
 
 def _signal(data, model, name: str) -> np.ndarray | None:
     """[S, N] values of a channel the model reads (exogenous) or outputs, else None."""
-    if model is None:
-        return None
-    if name in getattr(model, "exo", []):
+    if name in model.exo:
         return np.asarray(data.E[..., list(model.exo).index(name)], float)
-    outputs = list(getattr(model, "outputs", []) or [])
-    if name in outputs:
-        return np.asarray(data.z[..., outputs.index(name)], float)
+    if name in model.outputs:
+        return np.asarray(data.z[..., list(model.outputs).index(name)], float)
     return None
 
 
